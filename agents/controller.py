@@ -1,0 +1,189 @@
+"""An ASV's controller: the MPC (26)-(33) and its side of the ADMM negotiation (Algorithm 1).
+
+Plain data in, plain data out: no clock, no socket. Each time step:
+
+    begin(state, plan, others, obstacles)   linearise, build the QP, solve iteration 1
+    respond(plan) -> AsvReply               step 3 for the coordinator's plan s
+                                            (dual update, residuals), then step 1 for s+1
+    command(plan) -> (tau, tow)             what to apply once the negotiation stops
+
+The ASV tracks w_i = h_i(the coordinator's last plan), not the fixed path: tracking the
+path put the ASVs at the edge of their formation box and stalled the negotiation
+(NOTES). Its input is penalised relative to the feed-forward that moving with the
+object's plan at its formation point takes. Constraints: velocity (27) soft, thrust
+(28)-(29) hard with the tow force inside the limits, formation box (30)-(31) around
+the coordinator's expected pose, separation (32) from the other ASVs' latest
+broadcast predictions and (33) obstacles, the last three soft with penalised slack.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cfot.optim.admm import AdmmSettings, residuals
+from cfot.optim.exchange import AsvReply, CoordinatorWord
+from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
+from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, Plan, SlackPenalty, build_horizon_qp, shifted
+from plant.discrete import DiscreteModel
+from plant.vessel import ASV_LIMITS, VesselLimits
+
+
+@dataclass(frozen=True)
+class AsvSettings:
+    """Weights and tolerances of an ASV's MPC (model scale)."""
+
+    horizon: int = 10  # H_p, Table 2
+    pose_scale: tuple[float, float, float] = (0.01, 0.01, 0.005)  # m, m, rad: Bryson scales of the pose tracking
+    velocity_scale: tuple[float, float, float] = (0.1, 0.1, 0.05)  # m/s, m/s, rad/s: velocity tracking
+    input_scale: float = 1.0  # the input weight is input_scale / force_max^2 (relative to feed-forward)
+    formation_tolerance: tuple[float, float] = (0.01, 0.01)  # m, eps_con (surge, sway axes of the object)
+    separation_distance: float = 1.255 / 2  # m, d_ij,safe: centre to centre
+    obstacle_reach: float = 25.0  # m: half-planes only where the prediction comes this close to a disc
+    slack: SlackPenalty = field(default_factory=SlackPenalty)
+
+    def weights(self) -> np.ndarray:
+        """The tracking weight of the pose [north, east, yaw]."""
+        return 1.0 / np.asarray(self.pose_scale, float) ** 2
+
+    def velocity_weights(self) -> np.ndarray:
+        return 1.0 / np.asarray(self.velocity_scale, float) ** 2
+
+
+class AsvController:
+    """One ASV's MPC and ADMM state."""
+
+    def __init__(
+        self,
+        index: int,
+        model: DiscreteModel,
+        settings: AsvSettings = AsvSettings(),
+        admm: AdmmSettings = AdmmSettings(),
+        limits: VesselLimits = ASV_LIMITS,
+    ) -> None:
+        self.index = index
+        self.model = model
+        self.settings = settings
+        self.admm = admm
+        self.limits = limits
+        H = settings.horizon
+        self.Q = settings.weights()
+        self.R = settings.input_scale / np.asarray(limits.force_max, float) ** 2
+        self.rho = np.asarray(admm.rho, float)
+        self._inputs = np.zeros((H, 3))  # the last plan's inputs, the seed of the next step
+        self._dual = np.zeros((H, 3))
+        self._qp: HorizonQP | None = None
+        self._word: CoordinatorWord | None = None
+        self._origin = np.zeros(3)
+        self._prediction: Plan | None = None
+        self._applied: Plan | None = None
+
+    @property
+    def horizon(self) -> int:
+        return self.settings.horizon
+
+    def begin(
+        self,
+        state: np.ndarray,
+        word: CoordinatorWord,
+        others: list[np.ndarray],
+        obstacles: ObstacleForecast,
+    ) -> AsvReply:
+        """Start a time step from the measured state and the coordinator's opening word."""
+        H, s, lim = self.horizon, self.settings, self.limits
+        state = np.asarray(state, float)
+        lin = self.model.linearise(state, self._inputs)
+        predicted_xy = lin.states[1:, :2]
+        if self._prediction is not None:
+            # The last plan, shifted, is a better guess of where the ASV will be.
+            predicted_xy = np.vstack([self._prediction.states[2:, :2], self._prediction.states[-1:, :2]])
+        tau_ff, nu_ff = self._feed_forward(word)
+        tow = word.tow
+        tau_min = np.asarray(lim.force_min) - tow
+        tau_max = np.asarray(lim.force_max) - tow
+        tau_min = np.minimum(tau_min, tau_max)
+        halfplanes = [
+            static_halfplanes(predicted_xy, obstacles.encounters, lim.safety_distance, s.obstacle_reach, penalty=s.slack),
+            moving_halfplanes(
+                predicted_xy,
+                obstacles.moving_centres,
+                obstacles.moving_velocities,
+                obstacles.moving_radii,
+                lim.safety_distance,
+                s.obstacle_reach,
+                penalty=s.slack,
+            ),
+            separation_halfplanes(predicted_xy, others, s.separation_distance, penalty=s.slack),
+        ]
+        box = FrameBox(
+            centre=word.expected[:, :2].copy(),
+            yaw=word.object_states[1:, 2].copy(),
+            half_width=np.asarray(s.formation_tolerance, float),
+            penalty=s.slack,
+        )
+        warm = self._qp.warm if self._qp is not None else None
+        eye = np.broadcast_to(np.eye(3), (H, 3, 3))
+        self._qp = build_horizon_qp(
+            lin,
+            reference_state=np.column_stack([word.expected, nu_ff]),
+            tracking_weight=np.concatenate([np.zeros(3), s.velocity_weights()]),
+            input_reference=tau_ff,
+            input_weight=self.R,
+            input_lower=tau_min,
+            input_upper=tau_max,
+            velocity_lower=np.asarray(lim.velocity_min),
+            velocity_upper=np.asarray(lim.velocity_max),
+            velocity_penalty=s.slack,
+            # J_i tracks the coordinator's latest expected pose; the ADMM term pulls to it less the dual.
+            consensus=[ConsensusTerm(eye, np.zeros((H, 3)), self.Q), ConsensusTerm(eye, np.zeros((H, 3)), self.rho)],
+            halfplanes=halfplanes,
+            boxes=[box],
+        )
+        self._qp.warm = warm
+        self._origin = state[:3].copy()
+        self._dual = self.admm.dual_decay * shifted(self._dual)
+        self._word = word
+        self._prediction = self._qp.solve([word.expected, word.expected - self._dual])
+        return AsvReply(self._prediction, self._dual.copy(), None)
+
+    def respond(self, word: CoordinatorWord) -> AsvReply:
+        """Step 3 for the coordinator's word at iteration s, then step 1 for s+1."""
+        assert self._qp is not None and self._prediction is not None and self._word is not None
+        eta = self._prediction.poses
+        self._dual = self._dual + (eta - word.expected)
+        res = residuals(eta, word.expected, self._word.expected, self._dual, self._origin, self.admm)
+        self._applied = self._prediction
+        self._word = word
+        self._qp.set_box_centres([word.expected[:, :2]])
+        self._prediction = self._qp.solve([word.expected, word.expected - self._dual])
+        return AsvReply(self._prediction, self._dual.copy(), res)
+
+    def command(self, word: CoordinatorWord) -> tuple[np.ndarray, np.ndarray]:
+        """The input to apply now (body frame) and the tow force delivered with it.
+
+        The plan is the one whose residuals ended the negotiation (or the latest one
+        at the iteration cap); its first input is kept inside the thrust limits with
+        the coordinator's final tow force.
+        """
+        plan = self._applied if self._applied is not None else self._prediction
+        assert plan is not None
+        self._prediction = plan
+        self._inputs = shifted(plan.inputs, plan.inputs[-1])
+        tow = word.tow[0]
+        lo = np.asarray(self.limits.force_min) - tow
+        hi = np.asarray(self.limits.force_max) - tow
+        tau = np.clip(plan.first_input, np.minimum(lo, hi), hi)
+        self._applied = None
+        return tau, tow.copy()
+
+    def _feed_forward(self, word: CoordinatorWord) -> tuple[np.ndarray, np.ndarray]:
+        """tau_ff(l), l = 0..H-1, and nu(l), l = 1..H, of moving with the object's plan at the formation point."""
+        H, dt = self.horizon, self.model.dt
+        obj = word.object_states  # [H+1, 6]
+        offset = np.vstack([word.offset[:1], word.offset])  # [H+1, 2]
+        u, v, r = obj[:, 3], obj[:, 4], obj[:, 5]
+        nu = np.stack([u - r * offset[:, 1], v + r * offset[:, 0], r], axis=1)
+        nu_mid = 0.5 * (nu[:-1] + nu[1:])
+        nu_dot = (nu[1:] - nu[:-1]) / dt
+        return self.model.hull.steady_force(nu_mid, nu_dot), nu[1:]

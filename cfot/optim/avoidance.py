@@ -1,0 +1,195 @@
+"""Obstacle and separation constraints, convexified around the latest predicted trajectory.
+
+A circular keep-out disc (centre c, radius R) becomes, at each predicted step, the
+half-plane n' P >= n' c + R with n a unit normal chosen from the predicted position
+P_bar: for a separating tangent, n = (P_bar - c)/|P_bar - c|. That plain choice
+makes a vessel that approaches head on stop dead in front of a static obstacle (its
+half-plane only says "go no further"), so a static obstacle is passed on a side
+chosen once for the encounter, by rows whose normals lie within ``cone`` degrees of
+the perpendicular to the path (NOTES, "What made the trial pass"), shaped as a
+trapezoid (``static_halfplanes``). For a moving
+obstacle with right of way the normal is kept from pointing ahead of it: the vessel
+may stay on its side of the obstacle's track or pass astern, never cross its bow.
+
+Rows are only made for steps whose predicted position lies within ``reach`` of the
+disc: the others are far from binding and would only cost solver time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cfot.optim.mpc import HalfPlanes, SlackPenalty
+
+
+@dataclass
+class ObstacleForecast:
+    """What a controller knows of the obstacles over its horizon (steps k+1..k+H)."""
+
+    encounters: list["Encounter"]
+    moving_centres: np.ndarray  # [Q, H, 2]
+    moving_velocities: np.ndarray  # [Q, H, 2]
+    moving_radii: np.ndarray  # [Q]
+
+
+def forecast(encounters: list["Encounter"], moving_obstacles, time: float, dt: float, horizon: int) -> ObstacleForecast:
+    """The obstacles over k+1..k+H from their published routes (start, end, speed, departure)."""
+    t = time + dt * np.arange(1, horizon + 1)
+    if moving_obstacles:
+        centres = np.stack([m.position(t) for m in moving_obstacles])
+        velocities = np.stack([m.velocity(t) for m in moving_obstacles])
+        radii = np.array([m.radius for m in moving_obstacles])
+    else:
+        centres = np.zeros((0, horizon, 2))
+        velocities = np.zeros((0, horizon, 2))
+        radii = np.zeros(0)
+    return ObstacleForecast(encounters, centres, velocities, radii)
+
+
+@dataclass(frozen=True)
+class Encounter:
+    """A static obstacle and the side the transport passes it on."""
+
+    centre: np.ndarray  # [2]
+    radius: float  # m, the obstacle's own radius
+    tangent: np.ndarray  # [2], unit direction of travel of the reference past it
+    side: float  # +1: the vessels pass with the obstacle to port (they go to starboard of it); -1 the other way
+
+
+def starboard_of(tangent: np.ndarray) -> np.ndarray:
+    """The unit vector to starboard of a NED direction (north, east)."""
+    return np.array([-tangent[1], tangent[0]])
+
+
+def plan_encounters(path: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> list[Encounter]:
+    """Choose, for each static obstacle, the side of the path to pass it on.
+
+    The vessels pass on the side away from the obstacle's offset from the reference
+    path; an obstacle exactly on the path is passed to starboard (leaving it to port).
+    """
+    out = []
+    for c, r in zip(np.asarray(centres, float).reshape(-1, 2), np.asarray(radii, float).ravel()):
+        d = np.hypot(*(path - c).T)
+        k = int(np.argmin(d))
+        a, b = path[max(k - 1, 0)], path[min(k + 1, len(path) - 1)]
+        tangent = (b - a) / np.linalg.norm(b - a)
+        offset = float((c - path[k]) @ starboard_of(tangent))
+        side = -1.0 if offset > 0 else 1.0
+        out.append(Encounter(centre=c.copy(), radius=float(r), tangent=tangent, side=side))
+    return out
+
+
+def static_halfplanes(
+    predicted: np.ndarray,
+    encounters: list[Encounter],
+    safety: float,
+    reach: float = 25.0,
+    cone: float = 10.0,
+    flat: float = 3.0,
+    penalty: SlackPenalty = SlackPenalty(),
+) -> HalfPlanes:
+    """Half-planes keeping predicted positions [H, 2] ``safety`` m off each obstacle's edge.
+
+    In the frame of the encounter (L along the path towards the obstacle, y to the
+    chosen side) the rows ask y >= clearance while |L| <= ``flat`` and a ramp of
+    ``cone`` degrees before and after it: a trapezoid that holds the whole disc out
+    (at |L| <= flat the offset is the full clearance; beyond, the ramp stays above
+    the disc), which the vessels can follow with gentle heading changes. A separating
+    tangent that follows the disc round would ask for the turn of a circle of radius
+    ``clearance`` at the apex, which the directionally unstable object cannot make.
+    """
+    steps, normals, bounds = [], [], []
+    slope = np.deg2rad(cone)
+    for enc in encounters:
+        clearance = enc.radius + safety
+        rel = predicted - enc.centre
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        near = np.nonzero(dist < clearance + flat + reach)[0]
+        if near.size == 0:
+            continue
+        back = -enc.tangent
+        side = enc.side * starboard_of(enc.tangent)
+        L = rel[near] @ back  # > 0 before the obstacle
+        sign = np.where(L > flat, 1.0, np.where(L < -flat, -1.0, 0.0))
+        n = np.sin(slope) * sign[:, None] * back + np.cos(slope * np.abs(sign))[:, None] * side
+        anchor = enc.centre + sign[:, None] * flat * back + clearance * side  # the trapezoid's corner
+        steps.append(near)
+        normals.append(n)
+        bounds.append(np.einsum("ij,ij->i", n, anchor))
+    return _rows(steps, normals, bounds, penalty)
+
+
+def moving_halfplanes(
+    predicted: np.ndarray,
+    centres: np.ndarray,
+    velocities: np.ndarray,
+    radii: np.ndarray,
+    safety: float,
+    reach: float = 6.0,
+    penalty: SlackPenalty = SlackPenalty(),
+) -> HalfPlanes:
+    """Half-planes against moving obstacles with right of way.
+
+    ``centres`` and ``velocities`` are [Q, H, 2]: each obstacle's predicted centre and
+    velocity at the steps of ``predicted`` [H, 2].
+    """
+    steps, normals, bounds = [], [], []
+    for c, v, r in zip(centres, velocities, np.ravel(radii)):
+        clearance = float(r) + safety
+        rel = predicted - c
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        near = np.nonzero(dist < clearance + reach)[0]
+        if near.size == 0:
+            continue
+        n = rel[near] / np.maximum(dist[near], 1e-9)[:, None]
+        speed = np.hypot(v[near, 0], v[near, 1])
+        moving = speed > 1e-6
+        if moving.any():
+            ahead = np.zeros_like(n)
+            ahead[moving] = v[near][moving] / speed[moving, None]
+            along = np.einsum("ij,ij->i", n, ahead)
+            # A normal pointing ahead of the obstacle would let the vessel cross its bow:
+            # keep only the part across its track.
+            fix = moving & (along > 0)
+            if fix.any():
+                n[fix] = n[fix] - along[fix, None] * ahead[fix]
+                norm = np.hypot(n[fix, 0], n[fix, 1])
+                # exactly ahead on its track: step aside to its starboard
+                degenerate = norm < 1e-6
+                n_fix = np.where(degenerate[:, None], np.stack([-ahead[fix, 1], ahead[fix, 0]], 1), n[fix] / np.maximum(norm, 1e-9)[:, None])
+                n[fix] = n_fix
+        steps.append(near)
+        normals.append(n)
+        bounds.append(np.einsum("ij,ij->i", n, c[near]) + clearance)
+    return _rows(steps, normals, bounds, penalty)
+
+
+def separation_halfplanes(
+    predicted: np.ndarray,
+    others: list[np.ndarray],
+    distance: float,
+    penalty: SlackPenalty = SlackPenalty(),
+) -> HalfPlanes:
+    """Keep predicted positions [H, 2] at least ``distance`` from each other vessel's broadcast positions [H, 2]."""
+    steps, normals, bounds = [], [], []
+    for other in others:
+        rel = predicted - other
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        near = np.nonzero(dist < 2.0 * distance + 1.0)[0]
+        if near.size == 0:
+            continue
+        n = rel[near] / np.maximum(dist[near], 1e-9)[:, None]
+        steps.append(near)
+        normals.append(n)
+        bounds.append(np.einsum("ij,ij->i", n, other[near]) + distance)
+    return _rows(steps, normals, bounds, penalty)
+
+
+def _rows(steps, normals, bounds, penalty) -> HalfPlanes:
+    if not steps:
+        hp = HalfPlanes.empty()
+        hp.penalty = penalty
+        return hp
+    return HalfPlanes(np.concatenate(steps), np.vstack(normals), np.concatenate(bounds), penalty)

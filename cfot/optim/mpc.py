@@ -1,0 +1,289 @@
+"""The successively linearised vessel MPC as a condensed QP, shared by the ASVs and the object.
+
+Over the horizon l = 1..H the prediction (8) is affine in the input deviation
+delta = U - U_seed:  x(l) = x_seed(l) + S_l delta.  The decision vector is
+``[delta (3H), slack (one per soft-constraint group)]`` and the cost is
+
+    1/2 sum_l |x(l) - x_ref(l)|_Q^2 + 1/2 sum_l |tau(l-1) - tau_ff(l-1)|_R^2
+  + 1/2 sum_terms sum_l |G_l eta(l) + c_l - t_l|_rho^2          (ADMM consensus terms)
+  + sum_groups (w1 s + 1/2 w2 s^2)                                (penalised slack)
+
+Build once per time step (the linearisation, the constraints and the Hessian are
+fixed within a step); each ADMM iteration only moves the consensus targets t, which
+changes the linear term alone: ``HorizonQP.qp(targets)`` is a vector update.
+
+Soft constraints share one slack per group over the whole horizon (an L-infinity
+penalty): velocity bounds, obstacle and separation half-planes, formation boxes. The
+input box is hard: it is always feasible by construction (the callers keep the tow
+force inside the thrust limits).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cfot.optim.qp import QP, QPSolution, solve
+from plant.discrete import Linearisation, prediction_matrices
+from plant.vessel import wrap_angle
+
+INF = np.inf
+
+
+@dataclass(frozen=True)
+class SlackPenalty:
+    """Exact-penalty weights of a slack group: w1 s + 1/2 w2 s^2 with s >= 0."""
+
+    linear: float = 1e4
+    quadratic: float = 1e4
+
+
+@dataclass
+class ConsensusTerm:
+    """1/2 sum_l |G_l eta(l) + c_l - t_l|^2_W: a pose map h(eta) ~ G eta + c, linearised.
+
+    For an ASV, G = I and c = 0 (its own pose against the coordinator's expected pose);
+    for the object, G_l eta + c_l is an ASV's formation pose h_i(eta*(l)).
+    """
+
+    G: np.ndarray  # [H, 3, 3]
+    c: np.ndarray  # [H, 3]
+    weight: np.ndarray  # [3], rho per component
+
+
+@dataclass
+class HalfPlanes:
+    """Rows n' P(l) >= b on predicted positions P(l) (l = 1..H), softened by one slack."""
+
+    step: np.ndarray  # [r] int, l - 1
+    normal: np.ndarray  # [r, 2]
+    bound: np.ndarray  # [r]
+    penalty: SlackPenalty = field(default_factory=SlackPenalty)
+
+    @staticmethod
+    def empty() -> "HalfPlanes":
+        return HalfPlanes(np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros(0))
+
+
+@dataclass
+class FrameBox:
+    """|R(yaw_l)' (P(l) - centre_l)| <= half_width per axis, softened by one slack."""
+
+    centre: np.ndarray  # [H, 2]
+    yaw: np.ndarray  # [H]
+    half_width: np.ndarray  # [2]
+    penalty: SlackPenalty = field(default_factory=SlackPenalty)
+
+
+@dataclass
+class Plan:
+    """A solved horizon: predicted states x(0..H), inputs tau(0..H-1), slack per group."""
+
+    states: np.ndarray  # [H+1, 6]
+    inputs: np.ndarray  # [H, 3]
+    slack: np.ndarray  # [groups]
+
+    @property
+    def poses(self) -> np.ndarray:
+        """eta(1..H) [H, 3]."""
+        return self.states[1:, :3]
+
+    @property
+    def first_input(self) -> np.ndarray:
+        return self.inputs[0]
+
+
+@dataclass
+class HorizonQP:
+    """One time step's MPC as a QP whose linear term follows the consensus targets."""
+
+    lin: Linearisation
+    S: np.ndarray  # [H, 6, 3H]
+    P: np.ndarray
+    q0: np.ndarray
+    C: np.ndarray
+    l: np.ndarray
+    u: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    consensus_maps: list[tuple[np.ndarray, np.ndarray]]  # per term: (M' W [n, 3H], base [H, 3])
+    n_slack: int
+    box_maps: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)  # (first row, axes, seed positions, half widths)
+    warm: QPSolution | None = None
+
+    def set_box_centres(self, centres: list[np.ndarray]) -> None:
+        """Move the formation boxes' centres [H, 2] (the rows stay, only their bounds move)."""
+        for (row, axes, seed_xy, hw), centre in zip(self.box_maps, centres):
+            offset = np.einsum("hai,hi->ha", axes, seed_xy - centre).ravel()
+            k = offset.shape[0]
+            self.u[row : row + k] = hw - offset
+            self.l[row + k : row + 2 * k] = -hw - offset
+
+    @property
+    def horizon(self) -> int:
+        return self.S.shape[0]
+
+    def qp(self, targets: list[np.ndarray] | None = None) -> QP:
+        q = self.q0.copy()
+        for (MtW, base), target in zip(self.consensus_maps, targets or []):
+            a = base - target
+            a[:, 2] = wrap_angle(a[:, 2])
+            q += MtW @ a.ravel()
+        return QP(self.P, q, self.C, self.l, self.u, self.lb, self.ub)
+
+    def solve(self, targets: list[np.ndarray] | None = None, solver: str = "daqp") -> Plan:
+        qp = self.qp(targets)
+        solution = solve(qp, solver=solver, warm=self.warm)
+        self.warm = solution
+        return self.plan(solution.x)
+
+    def plan(self, x: np.ndarray) -> Plan:
+        H = self.horizon
+        delta = x[: 3 * H]
+        states = np.empty((H + 1, 6))
+        states[0] = self.lin.states[0]
+        states[1:] = self.lin.states[1:] + self.S @ delta
+        inputs = self.lin.inputs + delta.reshape(H, 3)
+        return Plan(states=states, inputs=inputs, slack=x[3 * H :].copy())
+
+
+def build_horizon_qp(
+    lin: Linearisation,
+    reference_state: np.ndarray,
+    tracking_weight: np.ndarray,
+    input_reference: np.ndarray,
+    input_weight: np.ndarray,
+    input_lower: np.ndarray,
+    input_upper: np.ndarray,
+    velocity_lower: np.ndarray,
+    velocity_upper: np.ndarray,
+    velocity_penalty: SlackPenalty = SlackPenalty(),
+    consensus: list[ConsensusTerm] = (),
+    halfplanes: list[HalfPlanes] = (),
+    boxes: list[FrameBox] = (),
+) -> HorizonQP:
+    """Assemble the condensed QP of one vessel over one horizon (see the module doc)."""
+    H = lin.inputs.shape[0]
+    n_u = 3 * H
+    _check("reference_state", reference_state, (H, 6))
+    _check("tracking_weight", np.asarray(tracking_weight), (6,))
+    _check("input_reference", input_reference, (H, 3))
+    _check("input_lower", input_lower, (H, 3))
+    _check("input_upper", input_upper, (H, 3))
+    S, seed = prediction_matrices(lin)
+    S_pose = S[:, :3, :]  # [H, 3, n_u]
+    S_pos = S[:, :2, :]
+    S_vel = S[:, 3:, :]
+
+    groups = 1 + len(halfplanes) + len(boxes)  # velocity, then each half-plane set, each box
+    n = n_u + groups
+    P = np.zeros((n, n))
+    q = np.zeros(n)
+
+    # Tracking: 1/2 |x_seed - x_ref + S delta|_Q^2 over the full state (pose and velocity).
+    e0 = seed - reference_state
+    e0[:, 2] = wrap_angle(e0[:, 2])
+    Q = np.asarray(tracking_weight, float)
+    SQ = S * Q[None, :, None]
+    P[:n_u, :n_u] += np.einsum("hik,hij->kj", S, SQ)
+    q[:n_u] += np.einsum("hik,hi->k", SQ, e0)
+
+    # Input: 1/2 |tau_seed + delta - tau_ff|_R^2.
+    R = np.tile(np.asarray(input_weight, float), H)
+    P[np.arange(n_u), np.arange(n_u)] += R
+    q[:n_u] += R * (lin.inputs - input_reference).ravel()
+
+    # Consensus terms: fixed Hessian part now, the linear part per iteration.
+    maps = []
+    for term in consensus:
+        _check("consensus.G", term.G, (H, 3, 3))
+        M = np.einsum("hij,hjk->hik", term.G, S_pose)  # [H, 3, n_u]
+        W = np.asarray(term.weight, float)
+        MW = M * W[None, :, None]
+        P[:n_u, :n_u] += np.einsum("hik,hij->kj", M, MW)
+        base = np.einsum("hij,hj->hi", term.G, seed[:, :3]) + term.c
+        MtW = np.zeros((n, 3 * H))
+        MtW[:n_u] = MW.transpose(2, 0, 1).reshape(n_u, 3 * H)
+        maps.append((MtW, base))
+
+    rows_C, rows_l, rows_u = [], [], []
+    box_maps = []
+    n_rows = 0
+
+    def slack_column(index: int, coefficient: np.ndarray) -> np.ndarray:
+        col = np.zeros((coefficient.shape[0], groups))
+        col[:, index] = coefficient
+        return col
+
+    # Velocity bounds (soft): l - seed <= S_vel delta (+/- s) <= u - seed.
+    A_vel = S_vel.reshape(3 * H, n_u)
+    v_seed = seed[:, 3:].ravel()
+    v_lo = np.tile(np.asarray(velocity_lower, float), H) - v_seed
+    v_hi = np.tile(np.asarray(velocity_upper, float), H) - v_seed
+    ones = np.ones(3 * H)
+    rows_C += [np.hstack([A_vel, slack_column(0, -ones)]), np.hstack([A_vel, slack_column(0, ones)])]
+    rows_l += [np.full(3 * H, -INF), v_lo]
+    rows_u += [v_hi, np.full(3 * H, INF)]
+    n_rows += 6 * H
+    penalties = [velocity_penalty]
+
+    for g, hp in enumerate(halfplanes, start=1):
+        r = hp.step.shape[0]
+        if r:
+            A = np.einsum("ri,rik->rk", hp.normal, S_pos[hp.step])
+            b = hp.bound - np.einsum("ri,ri->r", hp.normal, seed[hp.step, :2])
+            rows_C.append(np.hstack([A, slack_column(g, np.ones(r))]))
+            rows_l.append(b)
+            rows_u.append(np.full(r, INF))
+            n_rows += r
+        penalties.append(hp.penalty)
+
+    for g, box in enumerate(boxes, start=1 + len(halfplanes)):
+        _check("box.centre", box.centre, (H, 2))
+        c, s = np.cos(box.yaw), np.sin(box.yaw)
+        axes = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], 1)  # [H, 2, 2]: rows = body axes in NED
+        A = np.einsum("hai,hik->hak", axes, S_pos).reshape(2 * H, n_u)
+        offset = np.einsum("hai,hi->ha", axes, seed[:, :2] - box.centre).ravel()
+        hw = np.tile(np.asarray(box.half_width, float), H)
+        ones = np.ones(2 * H)
+        rows_C += [np.hstack([A, slack_column(g, -ones)]), np.hstack([A, slack_column(g, ones)])]
+        rows_l += [np.full(2 * H, -INF), -hw - offset]
+        rows_u += [hw - offset, np.full(2 * H, INF)]
+        box_maps.append((n_rows, axes, seed[:, :2].copy(), hw))
+        n_rows += 4 * H
+        penalties.append(box.penalty)
+
+    for g, pen in enumerate(penalties):
+        P[n_u + g, n_u + g] += pen.quadratic
+        q[n_u + g] += pen.linear
+
+    lb = np.concatenate([(np.asarray(input_lower, float) - lin.inputs).ravel(), np.zeros(groups)])
+    ub = np.concatenate([(np.asarray(input_upper, float) - lin.inputs).ravel(), np.full(groups, INF)])
+    return HorizonQP(
+        lin=lin,
+        S=S,
+        P=0.5 * (P + P.T),
+        q0=q,
+        C=np.vstack(rows_C),
+        l=np.concatenate(rows_l),
+        u=np.concatenate(rows_u),
+        lb=lb,
+        ub=ub,
+        consensus_maps=maps,
+        n_slack=groups,
+        box_maps=box_maps,
+    )
+
+
+def shifted(inputs: np.ndarray, tail: np.ndarray | None = None) -> np.ndarray:
+    """The seed input of the next step: the plan shifted by one, ``tail`` (or zero) appended."""
+    out = np.empty_like(inputs)
+    out[:-1] = inputs[1:]
+    out[-1] = 0.0 if tail is None else tail
+    return out
+
+
+def _check(name: str, arr: np.ndarray, shape: tuple[int, ...]) -> None:
+    if np.shape(arr) != shape:
+        raise ValueError(f"{name} has shape {np.shape(arr)}, expected {shape}")

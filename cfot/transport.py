@@ -1,0 +1,257 @@
+"""The transport system in one process: the plant, the coordinator and the ASVs, step by step.
+
+This is ``cfot simulate``. The controllers are the ones the distributed processes run;
+here the words and replies of the negotiation are handed over directly.
+"""
+
+from __future__ import annotations
+
+import time as wallclock
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from agents.controller import AsvController, AsvSettings
+from cfot.optim.admm import AdmmSettings
+from cfot.optim.avoidance import forecast, plan_encounters
+from coordinator.allocation import AllocationSettings, ConstantAllocation, TowlineAllocation
+from coordinator.negotiation import Coordinator
+from coordinator.object_mpc import ObjectController, ObjectSettings
+from plant.catenary import MODEL_SCALE, Catenary
+from plant.discrete import DiscreteModel
+from plant.formation import TowGeometry
+from plant.reference import Reference, ReferenceSettings, make_reference
+from plant.scenario import Scenario, ScenarioError, override
+from plant.simulator import PLANT_KINDS, CoupledPlant, IdealPlant
+from plant.vessel import ASV_LIMITS, CYBERSHIP_II, DAMPING_KINDS, OBJECT_LIMITS, Hull, froude_scaled
+
+CONFIGURATIONS = ("constant", "towline")
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """How a run starts and ends."""
+
+    goal_tolerance: float = 0.5  # m: the run ends when the object is this close to the last waypoint, at rest
+    goal_speed: float = 0.05  # m/s: "at rest"
+    extra_time: float = 200.0  # s beyond the reference's duration before the run fails
+    object_scale: float = 2.0  # the object is CyberShip II Froude-scaled by this length factor
+    damping: str = "linear"  # "linear" (the paper's) or "nonlinear" (Skjetne et al. 2004)
+    coupled_substeps: int = 200  # RK4 sub-steps per sample of the coupled plant
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    scenario: Scenario
+    configuration: str = "constant"
+    plant: str = "ideal"
+    run: RunSettings = field(default_factory=RunSettings)
+    asv: AsvSettings = field(default_factory=AsvSettings)
+    object: ObjectSettings = field(default_factory=ObjectSettings)
+    admm: AdmmSettings = field(default_factory=AdmmSettings)
+    allocation: AllocationSettings = field(default_factory=AllocationSettings)
+    reference: ReferenceSettings = field(default_factory=ReferenceSettings)
+
+    def __post_init__(self) -> None:
+        if self.configuration not in CONFIGURATIONS:
+            raise ValueError(f"configuration must be one of {CONFIGURATIONS}, got {self.configuration!r}")
+        if self.plant not in PLANT_KINDS:
+            raise ValueError(f"plant must be one of {PLANT_KINDS}, got {self.plant!r}")
+        if self.run.damping not in DAMPING_KINDS:
+            raise ValueError(f"run.damping must be one of {DAMPING_KINDS}, got {self.run.damping!r}")
+
+
+#: The optional tables a scenario file may hold, and the settings each overrides.
+TABLES = ("run", "asv", "object", "admm", "allocation", "reference")
+
+
+def config_from_scenario(scenario: Scenario, **choices) -> TransportConfig:
+    """A TransportConfig from a scenario's optional tables (refusing unknown ones)."""
+    base = TransportConfig(scenario=scenario, **choices)
+    updates = {}
+    for name, table in scenario.tables.items():
+        if name not in TABLES:
+            raise ScenarioError(f"{scenario.source}: [{name}]: unknown table; valid tables are {', '.join(TABLES)}")
+        updates[name] = override(getattr(base, name), table, name)
+    try:
+        return replace(base, **updates)
+    except ValueError as err:
+        raise ScenarioError(f"{scenario.source}: {err}") from err
+
+
+@dataclass
+class Transport:
+    """Everything a run needs, built from a TransportConfig."""
+
+    config: TransportConfig
+    reference: Reference
+    geometry: TowGeometry
+    object_model: DiscreteModel
+    asv_model: DiscreteModel
+    coordinator: Coordinator
+    asvs: list[AsvController]
+    plant: IdealPlant | CoupledPlant
+    force_limits: tuple[np.ndarray, np.ndarray]
+
+
+def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
+    """ASV 3's line: the side lines' make, long enough to span its 1.255 m without sagging much."""
+    return Catenary(length=geometry.lead_distance - 0.004, weight_per_length=side.weight_per_length, axial_stiffness=side.axial_stiffness)
+
+
+def build(config: TransportConfig) -> Transport:
+    sc = config.scenario
+    H = config.asv.horizon
+    if config.object.horizon != H:
+        raise ValueError(f"the object's horizon ({config.object.horizon}) must equal the ASVs' ({H})")
+    hull_asv = Hull(CYBERSHIP_II, config.run.damping)
+    hull_obj = Hull(froude_scaled(CYBERSHIP_II, config.run.object_scale, "object"), config.run.damping)
+    asv_model = DiscreteModel(hull_asv, sc.dt)
+    object_model = DiscreteModel(hull_obj, sc.dt)
+    reference = make_reference(sc.waypoints_array(), sc.speed, sc.dt, config.reference)
+    geometry = TowGeometry()
+    catenary = MODEL_SCALE
+    if config.configuration == "constant":
+        allocation = ConstantAllocation(geometry, catenary, config.allocation, H)
+    else:
+        allocation = TowlineAllocation(geometry, catenary, config.allocation, H)
+    lo, hi = allocation.envelope()
+    statics = sc.static_array()
+    encounters = plan_encounters(reference.path, statics[:, :2], statics[:, 2])
+    obj_ctrl = ObjectController(object_model, lo, hi, config.object, config.admm, OBJECT_LIMITS)
+    coordinator = Coordinator(obj_ctrl, allocation, reference, encounters, sc.moving_obstacles, config.admm.max_iterations)
+    asvs = [AsvController(i, asv_model, config.asv, config.admm, ASV_LIMITS) for i in range(geometry.n_asv)]
+    if config.plant == "ideal":
+        plant = IdealPlant(object_model, asv_model)
+    else:
+        plant = CoupledPlant(object_model, asv_model, geometry, catenary, lead_line(geometry, catenary), config.run.coupled_substeps)
+    return Transport(config, reference, geometry, object_model, asv_model, coordinator, asvs, plant, (lo, hi))
+
+
+@dataclass
+class Timing:
+    asv: float = 0.0
+    coordinator: float = 0.0
+
+
+def initial_states(transport: Transport) -> tuple[np.ndarray, np.ndarray]:
+    """At rest, in formation, the object on the first waypoint heading along the first leg."""
+    ref = transport.reference
+    obj = np.array([ref.position[0, 0], ref.position[0, 1], ref.yaw[0], 0.0, 0.0, 0.0])
+    offsets = transport.coordinator.allocation.allocate(np.zeros((transport.config.asv.horizon, 3))).offsets[0]
+    c, s = np.cos(obj[2]), np.sin(obj[2])
+    asvs = np.array([[obj[0] + c * o[0] - s * o[1], obj[1] + s * o[0] + c * o[1], obj[2], 0, 0, 0] for o in offsets])
+    return obj, asvs, offsets
+
+
+def run(transport: Transport, progress: Callable[[int, float], None] | None = None) -> dict[str, np.ndarray]:
+    """Run the scenario to the goal (or the time limit); return results.npz's arrays."""
+    cfg = transport.config
+    sc = cfg.scenario
+    dt, H = sc.dt, cfg.asv.horizon
+    N, M = transport.geometry.n_asv, transport.geometry.n_lines
+    obj, asvs, offsets0 = initial_states(transport)
+    goal = sc.waypoints_array()[-1]
+    limit_steps = int(np.ceil((transport.reference.duration + cfg.run.extra_time) / dt))
+
+    t_log = [0.0]
+    obj_log, asv_log = [obj.copy()], [asvs.copy()]
+    tau_log, tow_log, obj_tau_log = [], [], []
+    tension_log, span_log, angle_log = [], [], []
+    offset_log = [offsets0.copy()]
+    iters_log, seconds_log = [], []
+    hardest = (-1, -1, None)
+    others_prev = [None] * N
+    reached = False
+    coord = transport.coordinator
+    for k in range(limit_steps):
+        t = k * dt
+        start = wallclock.perf_counter()
+        words = coord.begin(t, obj, asvs)
+        fc = forecast(coord.encounters, sc.moving_obstacles, t, dt, H)
+        replies = []
+        for i, asv in enumerate(transport.asvs):
+            others = [others_prev[j] if others_prev[j] is not None else np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(N) if j != i]
+            replies.append(asv.begin(asvs[i], words[i], others, fc))
+        while True:
+            words, stop = coord.iterate(replies)
+            if stop:
+                break
+            replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
+        record = coord.finish()
+        commands = [asv.command(words[i]) for i, asv in enumerate(transport.asvs)]
+        seconds = wallclock.perf_counter() - start
+        tau = np.array([c[0] for c in commands])
+        tow = np.array([c[1] for c in commands])
+        for i, asv in enumerate(transport.asvs):
+            p = asv._prediction.states[:, :2]
+            others_prev[i] = np.vstack([p[2:], p[-1:]])
+        if record.iterations > hardest[1]:
+            hardest = (k, record.iterations, record.residuals)
+        step = transport.plant.step(obj, asvs, record.object_force, tau, tow)
+        obj, asvs = step.object_state, step.asv_states
+        tau_log.append(tau)
+        tow_log.append(tow)
+        obj_tau_log.append(step.object_force)
+        if step.tension is not None:
+            tension_log.append(step.tension)
+            span_log.append(step.span)
+            angle_log.append(transport.geometry.angles(_offsets_of(obj, asvs)))
+        else:
+            tension_log.append(record.tension)
+            span_log.append(record.span)
+            angle_log.append(record.angle)
+        offset_log.append(record.offsets_next)
+        iters_log.append(record.iterations)
+        seconds_log.append(seconds)
+        t_log.append(t + dt)
+        obj_log.append(obj.copy())
+        asv_log.append(asvs.copy())
+        if progress is not None:
+            progress(k, float(np.hypot(*(obj[:2] - goal))))
+        at_end = coord.clock.index >= len(transport.reference.t) - 1
+        if at_end and np.hypot(*(obj[:2] - goal)) <= cfg.run.goal_tolerance and np.hypot(obj[3], obj[4]) <= cfg.run.goal_speed:
+            reached = True
+            break
+
+    K = len(iters_log)
+    times = np.array(t_log)
+    moving = sc.moving_positions(times) if sc.moving_obstacles else np.zeros((0, K + 1, 2))
+    results = {
+        "t": times,
+        "object_state": np.array(obj_log),
+        "asv_state": np.array(asv_log).transpose(1, 0, 2),
+        "asv_tau": np.array(tau_log).transpose(1, 0, 2),
+        "asv_tow": np.array(tow_log).transpose(1, 0, 2),
+        "object_tau": np.array(obj_tau_log),
+        "towline_tension": np.array(tension_log).reshape(K, M),
+        "towline_span": np.array(span_log).reshape(K, M),
+        "towline_angle": np.array(angle_log).reshape(K, M),
+        "formation_offset": np.array(offset_log).transpose(1, 0, 2),
+        "admm_iterations": np.array(iters_log, dtype=int),
+        "step_seconds": np.array(seconds_log),
+        "reference": transport.reference.position.copy(),
+        "static_obstacles": sc.static_array(),
+        "moving_obstacles": moving,
+        "moving_obstacle_radii": np.array([m.radius for m in sc.moving_obstacles]),
+        "damping": np.array(cfg.run.damping),
+        "reached_goal": np.array(reached),
+        "object_force_lower": transport.force_limits[0],
+        "object_force_upper": transport.force_limits[1],
+    }
+    k_hard, _, history = hardest
+    if history:
+        results["residual_history_step"] = np.array(k_hard)
+        results["residual_history_primal"] = np.array([max(r.primal for r in it) for it in history])
+        results["residual_history_dual"] = np.array([max(r.dual for r in it) for it in history])
+        results["primal_tolerance"] = np.array([min(r.primal_tolerance for r in it) for it in history])
+        results["dual_tolerance"] = np.array([min(r.dual_tolerance for r in it) for it in history])
+    return results
+
+
+def _offsets_of(obj: np.ndarray, asvs: np.ndarray) -> np.ndarray:
+    """The ASVs' actual positions in the object's body frame [N, 2]."""
+    c, s = np.cos(obj[2]), np.sin(obj[2])
+    d = asvs[:, :2] - obj[:2]
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)

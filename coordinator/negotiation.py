@@ -1,0 +1,186 @@
+"""The coordinator's side of the negotiation (Algorithm 1, step 2 and the stopping rule).
+
+Each time step:
+
+    words = begin(time, object_state, asv_states)      the opening word z^0 per ASV
+    loop:  words, stop = iterate(replies)              replies carry eta_i^s, u_i and the
+                                                       residuals of the previous word
+    record = finish()                                  what the object receives, the lines
+
+``iterate`` first reads the ASVs' residuals of the word it sent last: when every ASV
+has converged (or the iteration cap is reached) the negotiation stops and that word is
+final. Otherwise it solves the object's QP against eta_i^s + u_i (2a-2b), allocates the
+plan's forces to the towlines and derives each ASV's expected pose and tow force
+(2c). No clock and no socket: the process shell (or ``cfot.transport`` in one process)
+moves the words and replies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cfot.optim.admm import Residuals
+from cfot.optim.avoidance import Encounter, forecast
+from cfot.optim.exchange import AsvReply, CoordinatorWord
+from cfot.optim.mpc import Plan, shifted
+from coordinator.allocation import Allocation
+from coordinator.object_mpc import ObjectController, ReferenceClock, formation_poses
+from plant.reference import Reference
+
+
+@dataclass
+class StepRecord:
+    """The outcome of one negotiation."""
+
+    object_force: np.ndarray  # [3] Gamma F at k, body frame
+    tension: np.ndarray  # [M]
+    span: np.ndarray  # [M]
+    angle: np.ndarray  # [M]
+    offsets_next: np.ndarray  # [N, 2] commanded ASV positions for k+1, object frame
+    iterations: int
+    plan: Plan
+    residuals: list[list[Residuals]] = field(default_factory=list)  # per iteration, per ASV
+    allocation_residual: float = 0.0
+
+
+class Coordinator:
+    """The object's MPC, the allocation and the negotiation state."""
+
+    def __init__(
+        self,
+        controller: ObjectController,
+        allocation,
+        reference: Reference,
+        encounters: list[Encounter],
+        moving_obstacles: tuple = (),
+        max_iterations: int = 20,
+        n_asv: int = 3,
+    ) -> None:
+        self.controller = controller
+        self.allocation = allocation
+        self.reference = reference
+        self.clock = ReferenceClock(reference, controller.settings.lead)
+        self.encounters = encounters
+        self.moving_obstacles = tuple(moving_obstacles)
+        self.max_iterations = max_iterations
+        self.n_asv = n_asv
+        self.dt = controller.model.dt
+        H = controller.horizon
+        self._inputs: np.ndarray | None = None
+        self._plan: Plan | None = None
+        self._alloc: Allocation | None = None
+        self._words: list[CoordinatorWord] = []
+        self._asv_states: np.ndarray | None = None
+        self._iteration = 0
+        self._history: list[list[Residuals]] = []
+        self._first = True
+        self.horizon = H
+
+    # ------------------------------------------------------------------ step
+    def begin(self, time: float, object_state: np.ndarray, asv_states: np.ndarray) -> list[CoordinatorWord]:
+        H = self.horizon
+        object_state = np.asarray(object_state, float)
+        self._asv_states = np.asarray(asv_states, float)
+        index = self.clock.advance(object_state[:2], first=self._first)
+        self._first = False
+        position, yaw, velocity, acceleration = self.reference.window(index, H + 1)
+        reference_state = np.column_stack([position[1:], yaw[1:], velocity[1:]])
+        tau_ff = self.controller.feed_forward(velocity, acceleration)
+        seed = tau_ff.copy() if self._inputs is None else shifted(self._inputs, tau_ff[-1])
+        if self._alloc is None:
+            self._alloc = self.allocation.allocate(seed)
+        offsets = self._offsets_ahead(self._alloc)
+        obstacles = forecast(self.encounters, self.moving_obstacles, time, self.dt, H)
+        predicted_xy = None
+        if self._plan is not None:
+            predicted_xy = np.vstack([self._plan.states[2:, :2], self._plan.states[-1:, :2]])
+        lin = self.controller.prepare(
+            object_state,
+            seed,
+            reference_state,
+            tau_ff,
+            offsets,
+            obstacles.encounters,
+            obstacles.moving_centres,
+            obstacles.moving_velocities,
+            obstacles.moving_radii,
+            predicted_xy,
+        )
+        self.obstacles = obstacles
+        opening = Plan(states=lin.states.copy(), inputs=lin.inputs.copy(), slack=np.zeros(0))
+        self._iteration = 0
+        self._history = []
+        self._words = self._words_for(opening, self.allocation.allocate(seed), asv_yaw=None)
+        return self._words
+
+    def iterate(self, replies: list[AsvReply]) -> tuple[list[CoordinatorWord], bool]:
+        """Step 2 for the ASVs' replies; ``True`` when the negotiation is over."""
+        if len(replies) != self.n_asv:
+            raise ValueError(f"expected {self.n_asv} replies, got {len(replies)}")
+        if self._iteration > 0:
+            res = [r.residuals for r in replies]
+            self._history.append(res)
+            if all(r is not None and r.converged for r in res) or self._iteration >= self.max_iterations:
+                return self._words, True
+        targets = np.stack([r.prediction.poses + r.scaled_dual for r in replies])
+        plan = self.controller.solve(targets)
+        alloc = self.allocation.allocate(plan.inputs)
+        asv_yaw = np.stack([r.prediction.states[:, 2] for r in replies])  # [N, H+1]
+        self._plan = plan
+        self._alloc = alloc
+        self._iteration += 1
+        self._words = self._words_for(plan, alloc, asv_yaw)
+        return self._words, False
+
+    def finish(self) -> StepRecord:
+        assert self._plan is not None and self._alloc is not None
+        alloc = self._alloc
+        self._inputs = self._plan.inputs.copy()
+        if hasattr(self.allocation, "shift"):
+            self.allocation.shift()
+        record = StepRecord(
+            object_force=alloc.force[0].copy(),
+            tension=alloc.tension[0].copy(),
+            span=alloc.span[0].copy(),
+            angle=alloc.angle[0].copy(),
+            offsets_next=self._offsets_ahead(alloc)[0].copy(),
+            iterations=self._iteration,
+            plan=self._plan,
+            residuals=self._history,
+            allocation_residual=alloc.residual,
+        )
+        return record
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _offsets_ahead(alloc: Allocation) -> np.ndarray:
+        """ASV offsets for the poses k+1..k+H [H, N, 2] from an allocation over k..k+H-1."""
+        return np.concatenate([alloc.offsets[1:], alloc.offsets[-1:]], axis=0)
+
+    def _words_for(self, plan: Plan, alloc: Allocation, asv_yaw: np.ndarray | None) -> list[CoordinatorWord]:
+        H = self.horizon
+        offsets = self._offsets_ahead(alloc)
+        expected = formation_poses(plan.poses, offsets)  # [N, H, 3]
+        object_yaw = plan.states[:H, 2]  # over k..k+H-1, where the tow forces act
+        words = []
+        for i in range(self.n_asv):
+            if asv_yaw is None:
+                asv = np.concatenate([[self._asv_states[i, 2]], expected[i, : H - 1, 2]])
+            else:
+                asv = np.concatenate([[self._asv_states[i, 2]], asv_yaw[i, 1:H]])
+            dpsi = asv - object_yaw
+            dpsi[0] = self._asv_states[i, 2] - plan.states[0, 2]
+            c, s = np.cos(dpsi), np.sin(dpsi)
+            fx, fy = alloc.tow[:, i, 0], alloc.tow[:, i, 1]
+            tow = np.stack([c * fx + s * fy, -s * fx + c * fy, np.zeros(H)], axis=1)  # R(dpsi)' F
+            words.append(
+                CoordinatorWord(
+                    expected=expected[i].copy(),
+                    tow=tow,
+                    object_states=plan.states.copy(),
+                    offset=offsets[:, i].copy(),
+                )
+            )
+        return words

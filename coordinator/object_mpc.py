@@ -1,0 +1,172 @@
+"""The object's MPC (12)-(17): the object as a virtual vessel, driven by tau*.
+
+The object tracks its reference w*(k+l), indexed by time but held back when the object
+falls behind (``ReferenceClock``), with the force penalised relative to the
+feed-forward M nu_dot + C(nu) nu + D(nu) nu along the reference; tau* lies in a box
+inside what the towlines can deliver (``coordinator.allocation.force_envelope``), not
+in Table 2's [15, 15, 2] (NOTES). (16)-(17) are half-planes around the obstacles.
+In the negotiation the QP carries, per ASV, the consensus term
+rho/2 |eta_i + u_i - h_i(eta*)|^2 with the formation map h_i linearised in yaw.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cfot.optim.admm import AdmmSettings
+from cfot.optim.avoidance import Encounter, moving_halfplanes, static_halfplanes
+from cfot.optim.mpc import ConsensusTerm, HorizonQP, Plan, SlackPenalty, build_horizon_qp
+from plant.discrete import DiscreteModel, Linearisation
+from plant.reference import Reference
+from plant.vessel import OBJECT_LIMITS, VesselLimits
+
+
+@dataclass(frozen=True)
+class ObjectSettings:
+    """Weights of the object's MPC (model scale)."""
+
+    horizon: int = 10  # H_p, Table 2
+    pose_scale: tuple[float, float, float] = (0.05, 0.05, 0.1)  # m, m, rad: Bryson scales, weight 1/scale^2
+    velocity_scale: tuple[float, float, float] = (0.1, 0.02, 0.02)  # m/s, m/s, rad/s: sideslip and yaw rate held tight
+    input_scale: float = 1.0  # input weight = input_scale / (force range / 2)^2, relative to feed-forward
+    lead: int = 3  # steps the reference may run ahead of the point nearest the object
+    obstacle_reach: float = 25.0  # m
+    slack: SlackPenalty = field(default_factory=SlackPenalty)
+
+    def weights(self) -> np.ndarray:
+        """The tracking weight of the state [north, east, yaw, u, v, r]."""
+        return 1.0 / np.asarray(self.pose_scale + self.velocity_scale, float) ** 2
+
+
+class ReferenceClock:
+    """Which reference sample the object should be at: time, held back when it lags.
+
+    p(k) = min(p(k-1) + 1, nearest(P*(k)) + lead): on the reference this is the time
+    index; when the object is held up (giving way), the reference waits for it.
+    """
+
+    def __init__(self, reference: Reference, lead: int) -> None:
+        self.reference = reference
+        self.lead = lead
+        self.index = 0
+
+    def advance(self, position: np.ndarray, first: bool = False) -> int:
+        if not first:
+            nearest = self.reference.closest_index(position, around=self.index, span=50)
+            self.index = min(self.index + 1, nearest + self.lead, len(self.reference.t) - 1)
+        return self.index
+
+
+def formation_poses(poses: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """h_i: the ASV poses [N, H, 3] at body offsets [H, N, 2] of object poses [H, 3]."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    ox, oy = offsets[..., 0].T, offsets[..., 1].T  # [N, H]
+    north = poses[None, :, 0] + c * ox - s * oy
+    east = poses[None, :, 1] + s * ox + c * oy
+    yaw = np.broadcast_to(poses[None, :, 2], north.shape)
+    return np.stack([north, east, yaw], axis=-1)
+
+
+def formation_linearisation(yaw: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """h_i(eta) ~ G eta + c around yaw [H] for one ASV's offsets [H, 2]."""
+    H = yaw.shape[0]
+    c, s = np.cos(yaw), np.sin(yaw)
+    ox, oy = offset[:, 0], offset[:, 1]
+    d_north = -s * ox - c * oy
+    d_east = c * ox - s * oy
+    G = np.zeros((H, 3, 3))
+    G[:, 0, 0] = G[:, 1, 1] = G[:, 2, 2] = 1.0
+    G[:, 0, 2] = d_north
+    G[:, 1, 2] = d_east
+    const = np.zeros((H, 3))
+    const[:, 0] = c * ox - s * oy - d_north * yaw
+    const[:, 1] = s * ox + c * oy - d_east * yaw
+    return G, const
+
+
+class ObjectController:
+    """The object's MPC, built each step and re-solved each ADMM iteration."""
+
+    def __init__(
+        self,
+        model: DiscreteModel,
+        force_lower: np.ndarray,
+        force_upper: np.ndarray,
+        settings: ObjectSettings = ObjectSettings(),
+        admm: AdmmSettings = AdmmSettings(),
+        limits: VesselLimits = OBJECT_LIMITS,
+    ) -> None:
+        self.model = model
+        self.settings = settings
+        self.limits = limits
+        self.force_lower = np.asarray(force_lower, float)
+        self.force_upper = np.asarray(force_upper, float)
+        self.Q = settings.weights()
+        half_range = 0.5 * (self.force_upper - self.force_lower)
+        self.R = settings.input_scale / half_range**2
+        self.rho = np.asarray(admm.rho, float)
+        self._qp: HorizonQP | None = None
+        self.lin: Linearisation | None = None
+
+    @property
+    def horizon(self) -> int:
+        return self.settings.horizon
+
+    def feed_forward(self, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
+        """tau_ff(l), l = 0..H-1, from reference body velocities and accelerations [H+1, 3]."""
+        nu_mid = 0.5 * (velocity[:-1] + velocity[1:])
+        nu_dot = 0.5 * (acceleration[:-1] + acceleration[1:])
+        tau = self.model.hull.steady_force(nu_mid, nu_dot)
+        return np.clip(tau, self.force_lower, self.force_upper)
+
+    def prepare(
+        self,
+        state: np.ndarray,
+        seed_inputs: np.ndarray,
+        reference_state: np.ndarray,
+        input_reference: np.ndarray,
+        offsets: np.ndarray,
+        encounters: list[Encounter],
+        moving_centres: np.ndarray,
+        moving_velocities: np.ndarray,
+        moving_radii: np.ndarray,
+        predicted_xy: np.ndarray | None = None,
+    ) -> Linearisation:
+        """Build this step's QP. ``offsets`` [H, N, 2] place the ASVs for h_i."""
+        H, s, lim = self.horizon, self.settings, self.limits
+        lin = self.model.linearise(np.asarray(state, float), seed_inputs)
+        xy = lin.states[1:, :2] if predicted_xy is None else predicted_xy
+        halfplanes = [
+            static_halfplanes(xy, encounters, lim.safety_distance, s.obstacle_reach, penalty=s.slack),
+            moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance, s.obstacle_reach, penalty=s.slack),
+        ]
+        yaw = lin.states[1:, 2]
+        consensus = []
+        for i in range(offsets.shape[1]):
+            G, c = formation_linearisation(yaw, offsets[:, i])
+            consensus.append(ConsensusTerm(G, c, self.rho))
+        warm = self._qp.warm if self._qp is not None else None
+        self._qp = build_horizon_qp(
+            lin,
+            reference_state=reference_state,
+            tracking_weight=self.Q,
+            input_reference=input_reference,
+            input_weight=self.R,
+            input_lower=np.broadcast_to(self.force_lower, (H, 3)),
+            input_upper=np.broadcast_to(self.force_upper, (H, 3)),
+            velocity_lower=np.asarray(lim.velocity_min),
+            velocity_upper=np.asarray(lim.velocity_max),
+            velocity_penalty=s.slack,
+            consensus=consensus,
+            halfplanes=halfplanes,
+        )
+        self._qp.warm = warm
+        self.lin = lin
+        return lin
+
+    def solve(self, targets: np.ndarray) -> Plan:
+        """The object's plan given each ASV's eta_i + u_i [N, H, 3]."""
+        assert self._qp is not None, "prepare() first"
+        return self._qp.solve(list(targets))

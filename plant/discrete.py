@@ -1,0 +1,148 @@
+"""The discrete model (4) and the successively linearised prediction model (8).
+
+(4) integrates the nonlinear model over one sample time Ts with a zero-order hold on
+the input, by classical Runge-Kutta with ``substeps`` sub-steps. The same map, built
+symbolically in CasADi, gives the exact Jacobians A = d x+/d x and B = d x+/d tau of
+the *discrete* map along a seed trajectory: (8) is then
+
+    x(k+l+1) ~ x_seed(k+l+1) + A_l (x(k+l) - x_seed(k+l)) + B_l (tau(k+l) - tau_seed(k+l)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from plant.compiled import compiled
+from plant.vessel import Hull
+
+#: RK4 sub-steps per sample: 10 sub-steps of 0.1 s at Ts = 1 s keep the local error
+#: of the fastest mode (sway-yaw, |lambda| < 3 /s) far below the millimetre.
+DEFAULT_SUBSTEPS = 10
+
+
+def rk4_step(hull: Hull, x: np.ndarray, tau: np.ndarray, dt: float, substeps: int = DEFAULT_SUBSTEPS) -> np.ndarray:
+    """x(k+1) from x(k) under a held input (NumPy, any batch shape [..., 6])."""
+    x = np.asarray(x, dtype=float)
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = hull.f(x, tau)
+        k2 = hull.f(x + 0.5 * h * k1, tau)
+        k3 = hull.f(x + 0.5 * h * k2, tau)
+        k4 = hull.f(x + h * k3, tau)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def _casadi_step(hull: Hull, x, tau, dt: float, substeps: int):
+    h = dt / substeps
+
+    def f(z):
+        return ca.vertcat(*hull.derivatives([z[i] for i in range(6)], [tau[0], tau[1], tau[2]], ca.cos, ca.sin, ca.fabs))
+
+    for _ in range(substeps):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+@dataclass
+class Linearisation:
+    """A seed trajectory and the discrete Jacobians along it, over H steps.
+
+    ``states`` [H+1, 6] (states[0] is the initial state), ``inputs`` [H, 3],
+    ``A`` [H, 6, 6], ``B`` [H, 6, 3].
+    """
+
+    states: np.ndarray
+    inputs: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+
+
+@dataclass
+class DiscreteModel:
+    """The discrete map of one hull at sample time ``dt``, with its Jacobians.
+
+    The map and the horizon roll-out with Jacobians are CasADi functions, compiled to C
+    once per machine (see ``plant.compiled``); where no C compiler is found they run in
+    CasADi's virtual machine, about six times slower, with a warning.
+    """
+
+    hull: Hull
+    dt: float
+    substeps: int = DEFAULT_SUBSTEPS
+    _step: ca.Function = field(init=False, repr=False)
+    _step_jac: ca.Function = field(init=False, repr=False)
+    _horizons: dict = field(init=False, repr=False, default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.dt > 0:
+            raise ValueError(f"dt must be positive, got {self.dt!r}")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"substeps must be a positive integer, got {self.substeps!r}")
+        x = ca.SX.sym("x", 6)
+        tau = ca.SX.sym("tau", 3)
+        xn = _casadi_step(self.hull, x, tau, self.dt, self.substeps)
+        step = ca.Function("step", [x, tau], [xn], ["x", "tau"], ["xn"])
+        step_jac = ca.Function(
+            "step_jac", [x, tau], [xn, ca.jacobian(xn, x), ca.jacobian(xn, tau)], ["x", "tau"], ["xn", "A", "B"]
+        )
+        self._step = compiled(step)
+        self._step_jac = step_jac
+
+    def step(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """One sample of (4): x(k+1) from x(k) under the held input tau(k)."""
+        return np.asarray(self._step(np.asarray(x, float), np.asarray(tau, float))).ravel()
+
+    def step_numpy(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """The same sample integrated in NumPy (batch shapes allowed); a cross-check."""
+        return rk4_step(self.hull, x, tau, self.dt, self.substeps)
+
+    def jacobians(self, x: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x+, A, B) at one point."""
+        xn, A, B = self._step_jac(np.asarray(x, float), np.asarray(tau, float))
+        return np.asarray(xn).ravel(), np.asarray(A), np.asarray(B)
+
+    def _horizon_function(self, horizon: int) -> ca.Function:
+        fn = self._horizons.get(horizon)
+        if fn is None:
+            fn = compiled(self._step_jac.mapaccum(f"seed{horizon}", horizon))
+            self._horizons[horizon] = fn
+        return fn
+
+    def linearise(self, x0: np.ndarray, seed_inputs: np.ndarray) -> Linearisation:
+        """Roll the seed inputs [H, 3] out from x0 and linearise along the way."""
+        seed_inputs = np.asarray(seed_inputs, dtype=float)
+        if seed_inputs.ndim != 2 or seed_inputs.shape[1] != 3:
+            raise ValueError(f"seed_inputs must be [H, 3], got shape {seed_inputs.shape}")
+        horizon = seed_inputs.shape[0]
+        X, A, B = self._horizon_function(horizon)(np.asarray(x0, float), seed_inputs.T)
+        X = np.asarray(X).T  # [H, 6]: x(1..H)
+        A = np.asarray(A).reshape(6, horizon, 6).transpose(1, 0, 2)
+        B = np.asarray(B).reshape(6, horizon, 3).transpose(1, 0, 2)
+        states = np.vstack([np.asarray(x0, float)[None, :], X])
+        return Linearisation(states=states, inputs=seed_inputs, A=A, B=B)
+
+
+def prediction_matrices(lin: Linearisation) -> tuple[np.ndarray, np.ndarray]:
+    """Condense (8): x(l) = x_seed(l) + S[l] (U - U_seed) for l = 1..H.
+
+    Returns S [H, 6, 3H] with S[l-1] mapping the stacked input deviation to x(l), and
+    the seed states x_seed(1..H) [H, 6].
+    """
+    A, B = lin.A, lin.B
+    H = B.shape[0]
+    S = np.zeros((H, 6, 3 * H))
+    prev = np.zeros((6, 3 * H))
+    for l in range(H):
+        cur = A[l] @ prev
+        cur[:, 3 * l : 3 * l + 3] += B[l]
+        S[l] = cur
+        prev = cur
+    return S, lin.states[1:]

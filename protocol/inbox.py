@@ -1,0 +1,159 @@
+"""The receiving gate: decode, validate, drop what is bad or stale, count every drop.
+
+Zenoh callbacks run on zenoh's threads, so an :class:`Inbox` is thread-safe, and it
+never raises on bad input: a bad message is a count and (rate-limited) a log line.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, OrderedDict
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from protocol.codec import decode
+from protocol.errors import RejectedMessage, Reject
+from protocol.messages import Kind, Message
+
+LOG_INTERVAL = 5.0  # s, the least time between two log lines for one reason
+MAX_TRACKED_KEYS = 1024  # keys with their own drop counters; the others share OTHER_KEYS
+MAX_TRACKED_STREAMS = 4096  # (run, sender, kind) streams whose last seq is remembered
+OTHER_KEYS = "<other keys>"
+_KEY_SHOWN = 200  # characters of a key kept in counters and logs
+
+_log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DropStats:
+    """A snapshot of an inbox's counters."""
+
+    accepted: int
+    by_reason: Mapping[Reject, int]
+    by_key: Mapping[str, Mapping[Reject, int]]
+
+    @property
+    def dropped(self) -> int:
+        return sum(self.by_reason.values())
+
+
+class Inbox:
+    """Turns ``(key, payload bytes)`` into a checked Message, or drops it.
+
+    A message is stale (dropped) unless its ``seq`` is above the last one accepted from
+    the same sender for the same kind in the same run. Streams are tracked per kind, not
+    only per sender, so that a sender's messages on two keys (which zenoh may deliver
+    in either order if their priorities differ) do not shadow each other.
+
+    Args:
+        name: Used in log lines ("coordinator inbox dropped ...").
+        logger: Where drops are logged (WARNING, at most once per ``log_interval`` per
+            reason, with the number of drops not logged since).
+        log_interval: Seconds between two log lines for the same reason.
+        clock: Monotonic clock for the rate limit (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        name: str = "inbox",
+        *,
+        logger: logging.Logger | None = None,
+        log_interval: float = LOG_INTERVAL,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.name = name
+        self._logger = logger or _log
+        self._log_interval = log_interval
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._accepted = 0
+        self._by_reason: Counter[Reject] = Counter()
+        self._by_key: dict[str, Counter[Reject]] = {}
+        self._last_seq: OrderedDict[tuple[str, str, Kind], int] = OrderedDict()
+        self._last_logged: dict[Reject, float] = {}
+        self._unlogged: Counter[Reject] = Counter()
+
+    def accept(self, key: Any, payload: Any) -> Message | None:
+        """The message in ``payload`` received on ``key``, or None if it was dropped."""
+        try:
+            key_text = str(key)
+            try:
+                message = decode(payload, key_text)
+            except RejectedMessage as error:
+                self.count_drop(error.reason, key_text, error.detail)
+                return None
+            header = message.header
+            stream = (header.run, header.sender, header.kind)
+            with self._lock:
+                last = self._last_seq.get(stream)
+                if last is not None and header.seq <= last:
+                    stale = f"seq {header.seq} from {header.sender}, last accepted {last}"
+                else:
+                    stale = None
+                    self._last_seq[stream] = header.seq
+                    self._last_seq.move_to_end(stream)
+                    if len(self._last_seq) > MAX_TRACKED_STREAMS:
+                        self._last_seq.popitem(last=False)
+                    self._accepted += 1
+            if stale is not None:
+                self.count_drop(Reject.STALE, key_text, stale)
+                return None
+            return message
+        except Exception as error:  # never raise into a zenoh callback
+            self._logger.exception("%s: failed on a message on %.200s", self.name, key)
+            try:
+                self.count_drop(Reject.INTERNAL, str(key), f"{type(error).__name__}: {error}")
+            except Exception:  # pragma: no cover - counting itself failed
+                pass
+            return None
+
+    def count_drop(self, reason: Reject, key: str, detail: str = "") -> None:
+        """Count (and maybe log) a drop; also used by subscriptions for queue overflow."""
+        key = key[:_KEY_SHOWN]
+        now = self._clock()
+        with self._lock:
+            self._by_reason[reason] += 1
+            if key not in self._by_key and len(self._by_key) >= MAX_TRACKED_KEYS:
+                key = OTHER_KEYS
+            self._by_key.setdefault(key, Counter())[reason] += 1
+            last = self._last_logged.get(reason)
+            if last is not None and now - last < self._log_interval:
+                self._unlogged[reason] += 1
+                return
+            self._last_logged[reason] = now
+            unlogged = self._unlogged.pop(reason, 0)
+        more = f" ({unlogged} more {reason.value} drops not logged)" if unlogged else ""
+        self._logger.warning(
+            "%s dropped a message on %s: %s: %.300s%s", self.name, key, reason.value, detail, more
+        )
+
+    def forget(self, sender: str, run: str | None = None) -> None:
+        """Forget the last seq of ``sender`` (it restarted: its seq starts again)."""
+        with self._lock:
+            for stream in [s for s in self._last_seq if s[1] == sender and run in (None, s[0])]:
+                del self._last_seq[stream]
+
+    def stats(self) -> DropStats:
+        """A snapshot of the counters."""
+        with self._lock:
+            return DropStats(
+                accepted=self._accepted,
+                by_reason=dict(self._by_reason),
+                by_key={key: dict(counts) for key, counts in self._by_key.items()},
+            )
+
+    @property
+    def accepted(self) -> int:
+        with self._lock:
+            return self._accepted
+
+    @property
+    def dropped(self) -> int:
+        with self._lock:
+            return sum(self._by_reason.values())
+
+
+__all__ = ["DropStats", "Inbox"]

@@ -1,0 +1,405 @@
+"""The declarative schema: field specs, symbolic dimensions and their caps, size limits.
+
+A message kind is declared once, as a frozen dataclass whose fields carry a spec::
+
+    states: np.ndarray = wire(Array(("H+1", 6)), "m, m, rad, m/s, m/s, rad/s", "...")
+
+The same spec checks a value built locally (in ``__post_init__``) and a value decoded
+from the wire (``from_wire`` then the same check), and writes it (``to_wire``), so the
+sender can never publish what a receiver would refuse. Symbolic dimensions (``H``,
+``N``, ``M``, ``Q``) must agree between the fields of one payload and stay within the
+caps of :data:`DIMENSIONS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from protocol.errors import InvalidMessage, KeyFormatError, Reject
+from protocol.keys import MAX_ASVS
+
+SCHEMA_VERSION = 1  # the version this build writes and the only one it accepts
+
+MAX_PAYLOAD_BYTES = 1 << 20  # bytes, the largest encoded message accepted (1 MiB)
+MAX_ARRAY_ELEMENTS = 1 << 16  # elements in one array
+MAX_STRING_LENGTH = 256  # characters in one string field
+MAX_INT = (1 << 63) - 1  # the largest integer field (fits msgpack int64)
+FLOAT64 = "<f8"  # the array dtype on the wire: little-endian IEEE 754 binary64
+
+
+@dataclass(frozen=True)
+class Dimension:
+    """A symbolic array dimension and its bounds (inclusive)."""
+
+    name: str
+    minimum: int
+    maximum: int
+    doc: str
+
+
+DIMENSIONS: dict[str, Dimension] = {
+    d.name: d
+    for d in (
+        Dimension("H", 1, 64, "prediction horizon, in steps"),
+        Dimension("N", 1, MAX_ASVS, "number of ASVs"),
+        Dimension("M", 0, 64, "number of towlines"),
+        Dimension("Q", 0, 64, "number of moving obstacles"),
+    )
+}
+
+_DIM_PATTERN = re.compile(r"([A-Z])(?:\+([0-9]+))?")
+
+
+def _fail(reason: Reject, path: str, detail: str) -> InvalidMessage:
+    return InvalidMessage(reason, f"{path}: {detail}")
+
+
+def _show(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class Dims:
+    """The values of the symbolic dimensions seen so far in one payload."""
+
+    def __init__(self) -> None:
+        self._values: dict[str, tuple[int, str]] = {}
+
+    def bind(self, name: str, value: int, path: str) -> None:
+        """Record ``name = value`` (seen in ``path``), refusing a disagreement or a cap."""
+        if name in self._values:
+            bound, where = self._values[name]
+            if bound != value:
+                raise _fail(
+                    Reject.SHAPE_MISMATCH, path, f"{name} = {value} here but {bound} in {where}"
+                )
+            return
+        dim = DIMENSIONS[name]
+        if value > dim.maximum:
+            raise _fail(Reject.TOO_LARGE, path, f"{name} = {value} is over its cap {dim.maximum}")
+        if value < dim.minimum:
+            raise _fail(
+                Reject.SHAPE_MISMATCH, path, f"{name} = {value} is under its minimum {dim.minimum}"
+            )
+        self._values[name] = (value, path)
+
+    def __getitem__(self, name: str) -> int:
+        return self._values[name][0]
+
+
+class Spec:
+    """How one field is typed, checked and written. Subclasses override what differs."""
+
+    def coerce(self, value: Any, path: str) -> Any:
+        """Normalise a value (built locally or read from the wire) or raise WRONG_TYPE."""
+        return value
+
+    def check(self, value: Any, path: str, dims: Dims) -> None:
+        """Check a coerced value's range, shape and finiteness."""
+
+    def from_wire(self, raw: Any, path: str) -> Any:
+        """Turn the msgpack form into the Python form (arrays); scalars pass through."""
+        return raw
+
+    def to_wire(self, value: Any) -> Any:
+        """Turn the Python form into the msgpack form."""
+        return value
+
+    def describe(self) -> str:
+        """A short type description for the documentation."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Int(Spec):
+    """An integer in [minimum, maximum]; below zero where minimum >= 0 is NEGATIVE."""
+
+    minimum: int = 0
+    maximum: int = MAX_INT
+
+    def coerce(self, value, path):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise _fail(Reject.WRONG_TYPE, path, f"expected an int, got {_show(value)}")
+        return int(value)
+
+    def check(self, value, path, dims):
+        if value < 0 <= self.minimum:
+            raise _fail(Reject.NEGATIVE, path, f"{value} is negative")
+        if not self.minimum <= value <= self.maximum:
+            raise _fail(
+                Reject.BAD_VALUE, path, f"{value} is outside [{self.minimum}, {self.maximum}]"
+            )
+
+    def describe(self):
+        if self.maximum == MAX_INT:
+            return f"int >= {self.minimum}"
+        return f"int in {self.minimum}..{self.maximum}"
+
+
+@dataclass(frozen=True)
+class Exactly(Spec):
+    """An integer that must equal ``value``; any other integer is refused with ``reason``."""
+
+    value: int
+    reason: Reject
+
+    def coerce(self, value, path):
+        return Int().coerce(value, path)
+
+    def check(self, value, path, dims):
+        if value != self.value:
+            raise _fail(self.reason, path, f"{value}, this build speaks {self.value}")
+
+    def describe(self):
+        return f"int, = {self.value}"
+
+
+@dataclass(frozen=True)
+class IntChoice(Spec):
+    """An integer that must be a value of an IntEnum (converted to the member)."""
+
+    choices: type[enum.IntEnum]
+    reason: Reject = Reject.BAD_VALUE
+
+    def coerce(self, value, path):
+        value = Int().coerce(value, path)
+        try:
+            return self.choices(value)
+        except ValueError:
+            raise _fail(self.reason, path, f"{value} is not a {self.choices.__name__}") from None
+
+    def to_wire(self, value):
+        return int(value)
+
+    def describe(self):
+        return f"int, a {self.choices.__name__}"
+
+
+@dataclass(frozen=True)
+class Float(Spec):
+    """A finite float (an int is accepted and converted), optionally >= minimum."""
+
+    minimum: float | None = None
+
+    def coerce(self, value, path):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise _fail(Reject.WRONG_TYPE, path, f"expected a float, got {_show(value)}")
+        return float(value)
+
+    def check(self, value, path, dims):
+        if not math.isfinite(value):
+            raise _fail(Reject.NON_FINITE, path, f"{value} is not finite")
+        if self.minimum is not None and value < self.minimum:
+            if self.minimum == 0:
+                raise _fail(Reject.NEGATIVE, path, f"{value} is negative")
+            raise _fail(Reject.BAD_VALUE, path, f"{value} is under {self.minimum}")
+
+    def describe(self):
+        return "float" if self.minimum is None else f"float >= {self.minimum:g}"
+
+
+@dataclass(frozen=True)
+class Bool(Spec):
+    """A boolean (msgpack true/false, not 0/1)."""
+
+    def coerce(self, value, path):
+        if not isinstance(value, (bool, np.bool_)):
+            raise _fail(Reject.WRONG_TYPE, path, f"expected a bool, got {_show(value)}")
+        return bool(value)
+
+    def describe(self):
+        return "bool"
+
+
+@dataclass(frozen=True)
+class Str(Spec):
+    """A string of at most ``max_length`` characters.
+
+    ``choices`` (a str Enum) restricts it to the enum's values and converts it to the
+    enum member; ``validator`` (raising KeyFormatError) checks a format such as a sender.
+    """
+
+    max_length: int = MAX_STRING_LENGTH
+    choices: type[enum.Enum] | None = None
+    validator: Callable[[str], Any] | None = None
+
+    def coerce(self, value, path):
+        if not isinstance(value, str):
+            raise _fail(Reject.WRONG_TYPE, path, f"expected a string, got {_show(value)}")
+        if len(value) > self.max_length:
+            raise _fail(
+                Reject.TOO_LARGE, path, f"{len(value)} characters, over the limit {self.max_length}"
+            )
+        if self.choices is not None:
+            try:
+                return self.choices(value)
+            except ValueError:
+                allowed = ", ".join(str(c.value) for c in self.choices)
+                raise _fail(Reject.BAD_VALUE, path, f"{_show(value)} is not one of {allowed}") from None
+        return str(value)
+
+    def check(self, value, path, dims):
+        if self.validator is not None:
+            try:
+                self.validator(value)
+            except KeyFormatError as error:
+                raise _fail(Reject.BAD_VALUE, path, str(error)) from None
+
+    def to_wire(self, value):
+        return value.value if isinstance(value, enum.Enum) else value
+
+    def describe(self):
+        if self.choices is not None:
+            return "str, one of " + ", ".join(f'"{c.value}"' for c in self.choices)
+        return f"str (<= {self.max_length} chars)"
+
+
+@dataclass(frozen=True)
+class Array(Spec):
+    """A float64 array of a given shape: ints are fixed sizes, ``"H"`` or ``"H+1"`` symbolic.
+
+    On the wire: a map ``{"dtype": "<f8", "shape": [...], "data": <raw bytes>}``,
+    little-endian, C order.
+    """
+
+    shape: tuple[int | str, ...]
+    dtypes: tuple[str, ...] = (FLOAT64,)
+
+    def __post_init__(self):
+        for dim in self.shape:
+            if isinstance(dim, str):
+                match = _DIM_PATTERN.fullmatch(dim)
+                if match is None or match.group(1) not in DIMENSIONS:
+                    raise ValueError(f"array dimension {dim!r} is not a declared symbol (+ offset)")
+
+    def coerce(self, value, path):
+        if (
+            isinstance(value, np.ndarray)
+            and value.dtype == np.dtype(FLOAT64)
+            and not value.flags.writeable
+            and value.flags.c_contiguous
+        ):
+            return value
+        try:
+            array = np.asarray(value)
+        except (ValueError, TypeError) as error:
+            raise _fail(Reject.WRONG_TYPE, path, f"not an array: {error}") from None
+        if array.dtype.kind not in "iuf":
+            raise _fail(Reject.BAD_DTYPE, path, f"dtype {array.dtype} is not a real number type")
+        array = np.array(array, dtype=FLOAT64, order="C", copy=True)
+        array.setflags(write=False)
+        return array
+
+    def check(self, value, path, dims):
+        if value.ndim != len(self.shape):
+            raise _fail(
+                Reject.SHAPE_MISMATCH, path, f"shape {list(value.shape)}, expected {self.describe_shape()}"
+            )
+        if value.size > MAX_ARRAY_ELEMENTS:
+            raise _fail(Reject.TOO_LARGE, path, f"{value.size} elements, over {MAX_ARRAY_ELEMENTS}")
+        for axis, (actual, dim) in enumerate(zip(value.shape, self.shape)):
+            where = f"{path}.shape[{axis}]"
+            if isinstance(dim, int):
+                if actual != dim:
+                    raise _fail(
+                        Reject.SHAPE_MISMATCH, path,
+                        f"shape {list(value.shape)}, expected {self.describe_shape()}",
+                    )
+                continue
+            match = _DIM_PATTERN.fullmatch(dim)
+            name, offset = match.group(1), int(match.group(2) or 0)
+            dims.bind(name, actual - offset, where)
+        if not np.isfinite(value).all():
+            raise _fail(Reject.NON_FINITE, path, "holds NaN or infinity")
+
+    def from_wire(self, raw, path):
+        if not isinstance(raw, dict):
+            raise _fail(Reject.WRONG_TYPE, path, f"expected an array map, got {_show(raw)}")
+        check_field_names(raw, ("dtype", "shape", "data"), path)
+        dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
+        if not isinstance(dtype, str):
+            raise _fail(Reject.WRONG_TYPE, f"{path}.dtype", f"expected a string, got {_show(dtype)}")
+        if dtype not in self.dtypes:
+            raise _fail(Reject.BAD_DTYPE, path, f"dtype {_show(dtype)} is not one of {self.dtypes}")
+        if not isinstance(shape, list) or not all(
+            type(n) is int and n >= 0 for n in shape
+        ):
+            raise _fail(
+                Reject.WRONG_TYPE, f"{path}.shape", f"expected a list of sizes, got {_show(shape)}"
+            )
+        if not isinstance(data, bytes):
+            raise _fail(Reject.WRONG_TYPE, f"{path}.data", f"expected bytes, got {_show(data)}")
+        count = math.prod(shape)
+        if count > MAX_ARRAY_ELEMENTS:
+            raise _fail(Reject.TOO_LARGE, path, f"{count} elements, over {MAX_ARRAY_ELEMENTS}")
+        itemsize = np.dtype(dtype).itemsize
+        if len(data) != count * itemsize:
+            raise _fail(
+                Reject.SHAPE_MISMATCH, path,
+                f"{len(data)} data bytes, shape {shape} needs {count * itemsize}",
+            )
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+    def to_wire(self, value):
+        return {"dtype": FLOAT64, "shape": list(value.shape), "data": value.astype(FLOAT64).tobytes()}
+
+    def describe_shape(self) -> str:
+        return "[" + ", ".join(str(d) for d in self.shape) + "]"
+
+    def describe(self):
+        return f"float64 {self.describe_shape()}"
+
+
+@dataclass(frozen=True)
+class FieldDoc:
+    """What the schema knows of one field: its spec, unit and meaning."""
+
+    spec: Spec
+    unit: str
+    doc: str
+
+
+def wire(spec: Spec, unit: str, doc: str) -> Any:
+    """Declare a dataclass field as a wire field (no default: every field is required)."""
+    return dataclasses.field(metadata={"wire": FieldDoc(spec, unit, doc)})
+
+
+def wire_fields(cls_or_instance: Any) -> tuple[tuple[str, FieldDoc], ...]:
+    """The wire fields of a declared dataclass, in declaration order."""
+    return tuple(
+        (f.name, f.metadata["wire"])
+        for f in dataclasses.fields(cls_or_instance)
+        if "wire" in f.metadata
+    )
+
+
+def normalise(instance: Any, prefix: str) -> None:
+    """Coerce and check every wire field of a frozen dataclass instance, in place.
+
+    Raises InvalidMessage naming the first field that breaks its spec.
+    """
+    dims = Dims()
+    for name, field_doc in wire_fields(instance):
+        path = f"{prefix}.{name}"
+        value = field_doc.spec.coerce(getattr(instance, name), path)
+        field_doc.spec.check(value, path, dims)
+        object.__setattr__(instance, name, value)
+
+
+def check_field_names(raw: dict, expected: tuple[str, ...], path: str) -> None:
+    """Refuse a map whose keys are not exactly ``expected`` (missing first, then unknown)."""
+    missing = [name for name in expected if name not in raw]
+    if missing:
+        raise _fail(Reject.MISSING_FIELD, path, f"missing {', '.join(missing)}")
+    unknown = [name for name in raw if name not in expected]
+    if unknown:
+        shown = ", ".join(_show(name, 40) for name in unknown[:5])
+        raise _fail(Reject.UNKNOWN_FIELD, path, f"unknown field(s) {shown}")

@@ -1,0 +1,205 @@
+"""Zenoh sessions: the shared command-line flags, the config they build, opening a session.
+
+Every process takes the same flags::
+
+    --mode peer|client  --listen ENDPOINT ...  --connect ENDPOINT ...
+    --zenoh-config FILE  --no-multicast-scouting
+
+The config is read from ``--zenoh-config``, else from the file named by the
+``ZENOH_CONFIG`` environment variable, else zenoh's defaults; the other flags then
+override what the file says. Open the session with ``with open_session(config) as
+session:`` so that it is always closed (an open session keeps Python from exiting).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from protocol.errors import ConfigError, SessionError
+from protocol.participant import Participant, Presence, Subscription
+
+ENV_CONFIG = "ZENOH_CONFIG"  # environment variable naming a zenoh config file
+MODES = ("peer", "client")
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[^\[\]:/?#]+):([0-9]+)")
+
+
+@dataclass(frozen=True)
+class ConnectionSettings:
+    """How a process joins the zenoh network (what the shared flags say)."""
+
+    mode: str | None = None
+    """"peer" or "client"; None keeps the file's (or zenoh's default, peer)."""
+    listen: tuple[str, ...] = ()
+    """Endpoints to listen on; empty keeps the file's."""
+    connect: tuple[str, ...] = ()
+    """Endpoints to connect to; empty keeps the file's."""
+    config_file: str | None = None
+    """A zenoh JSON5/JSON/YAML config file; None falls back to $ZENOH_CONFIG."""
+    multicast_scouting: bool = True
+    """False turns multicast scouting off (True keeps the file's setting)."""
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ConnectionSettings:
+        """The settings given by the flags of :func:`add_connection_arguments`."""
+        return cls(
+            mode=getattr(args, "mode", None),
+            listen=tuple(getattr(args, "listen", None) or ()),
+            connect=tuple(getattr(args, "connect", None) or ()),
+            config_file=getattr(args, "zenoh_config", None),
+            multicast_scouting=not getattr(args, "no_multicast_scouting", False),
+        )
+
+
+def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the shared zenoh flags to ``parser``."""
+    group = parser.add_argument_group("zenoh connection")
+    group.add_argument("--mode", choices=MODES, default=None, help="zenoh session mode")
+    group.add_argument(
+        "--listen", metavar="ENDPOINT", action="append", default=None,
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--connect", metavar="ENDPOINT", action="append", default=None,
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--zenoh-config", metavar="FILE", default=None,
+        help=f"zenoh config file (JSON5, JSON or YAML); default: ${ENV_CONFIG} if set",
+    )
+    group.add_argument(
+        "--no-multicast-scouting", action="store_true", default=False,
+        help="do not discover peers by multicast",
+    )
+
+
+def check_endpoint(endpoint: str, flag: str) -> str:
+    """Return ``endpoint`` if it reads as ``<protocol>/<address>``, else raise ConfigError.
+
+    For host:port protocols (tcp, udp, tls, quic, ws) the port must be 0..65535.
+    """
+    where = f"{flag} endpoint {endpoint!r}"
+    protocol, slash, rest = endpoint.partition("/")
+    if not slash or not protocol or not rest:
+        raise ConfigError(f"{where} is not of the form <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+    if protocol in _HOST_PORT_PROTOCOLS:
+        address = re.split(r"[?#]", rest, maxsplit=1)[0]
+        match = _HOST_PORT.fullmatch(address)
+        if match is None:
+            raise ConfigError(f"{where}: {address!r} is not <host>:<port>")
+        if not 0 <= int(match.group(2)) <= 65535:
+            raise ConfigError(f"{where}: port {match.group(2)} is not in 0..65535")
+    return endpoint
+
+
+def _insert(config: zenoh.Config, key: str, value: Any, what: str) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as error:
+        raise ConfigError(f"{what}: zenoh refused it: {error}") from error
+
+
+def _load_file(path: str, origin: str) -> zenoh.Config:
+    where = f"zenoh config file {path!r} (from {origin})"
+    if not Path(path).is_file():
+        raise ConfigError(f"{where} does not exist or is not a file")
+    try:
+        return zenoh.Config.from_file(path)
+    except zenoh.ZError as error:
+        raise ConfigError(f"{where} cannot be read: {error}") from error
+
+
+def zenoh_config(args: argparse.Namespace | ConnectionSettings) -> zenoh.Config:
+    """The zenoh config the flags (or settings) describe; raises ConfigError naming the culprit.
+
+    The file is ``--zenoh-config``, else ``$ZENOH_CONFIG``, else none (zenoh's defaults);
+    the flags given override it.
+    """
+    settings = args if isinstance(args, ConnectionSettings) else ConnectionSettings.from_args(args)
+    if settings.config_file:
+        config = _load_file(settings.config_file, "--zenoh-config")
+    elif os.environ.get(ENV_CONFIG):
+        config = _load_file(os.environ[ENV_CONFIG], f"${ENV_CONFIG}")
+    else:
+        config = zenoh.Config()
+    return apply_settings(config, settings)
+
+
+def apply_settings(config: zenoh.Config, settings: ConnectionSettings) -> zenoh.Config:
+    """Write the flags of ``settings`` over ``config`` (which is modified and returned)."""
+    if settings.mode is not None:
+        if settings.mode not in MODES:
+            raise ConfigError(f"--mode {settings.mode!r} is not one of {', '.join(MODES)}")
+        _insert(config, "mode", settings.mode, f"--mode {settings.mode!r}")
+    for flag, endpoints in (("--listen", settings.listen), ("--connect", settings.connect)):
+        if not endpoints:
+            continue
+        key = f"{flag[2:]}/endpoints"
+        for endpoint in endpoints:  # one by one first, so that a refusal names the endpoint
+            check_endpoint(endpoint, flag)
+            _insert(config, key, [endpoint], f"{flag} endpoint {endpoint!r}")
+        _insert(config, key, list(endpoints), f"{flag} {list(endpoints)}")
+    if not settings.multicast_scouting:
+        _insert(config, "scouting/multicast/enabled", False, "--no-multicast-scouting")
+    return config
+
+
+def _get(config: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(config.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def describe_config(config: zenoh.Config) -> str:
+    """``mode=peer listen=[...] connect=[...]``, for error messages and logs."""
+    mode = _get(config, "mode") or "peer"
+    listen, connect = _get(config, "listen/endpoints"), _get(config, "connect/endpoints")
+    if isinstance(listen, dict):  # zenoh's default: one list per mode
+        listen = listen.get(mode, listen)
+    if isinstance(connect, dict):
+        connect = connect.get(mode, connect)
+    return f"mode={mode} listen={listen} connect={connect}"
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """Open a zenoh session, raising SessionError that names the endpoints on failure.
+
+    Use it as a context manager: ``with open_session(config) as session: ...``.
+    """
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as error:
+        raise SessionError(f"could not open a zenoh session ({describe_config(config)}): {error}") from error
+
+
+def parse_connection(argv: Sequence[str] | None = None) -> ConnectionSettings:
+    """Parse only the shared flags (a convenience for small tools and tests)."""
+    parser = argparse.ArgumentParser(add_help=False)
+    add_connection_arguments(parser)
+    return ConnectionSettings.from_args(parser.parse_known_args(argv)[0])
+
+
+__all__ = [
+    "ENV_CONFIG",
+    "ConnectionSettings",
+    "Participant",
+    "Presence",
+    "Subscription",
+    "add_connection_arguments",
+    "apply_settings",
+    "check_endpoint",
+    "describe_config",
+    "open_session",
+    "parse_connection",
+    "zenoh_config",
+]

@@ -1,0 +1,227 @@
+"""Messages and liveliness between real zenoh sessions on loopback (no mocks).
+
+Each test opens its own sessions on free ports with multicast scouting off, so tests
+do not hear each other. Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import pytest
+
+from protocol import keys
+from protocol.codec import encode, message_key
+from protocol.errors import InvalidMessage, ReceiveTimeout, Reject
+from protocol.loopback import free_tcp_port, loopback_config, loopback_sessions
+from protocol.messages import (
+    AsvPrediction,
+    Kind,
+    Message,
+    PlantState,
+    StepControl,
+    kind_info,
+    replace,
+)
+from protocol.participant import Participant
+from protocol.samples import SENDERS, sample_payloads
+from protocol.session import open_session
+
+RUN = "zenoh-test"
+TIMEOUT = 5.0  # s, the bound of every wait (they take milliseconds when things work)
+
+
+@pytest.fixture
+def sessions():
+    with loopback_sessions(2) as pair:
+        yield pair
+
+
+def participant(session, sender: str) -> Participant:
+    role, index = keys.parse_sender(sender)
+    return Participant(session, RUN, role, index)
+
+
+def test_every_kind_crosses_between_two_sessions_unchanged(sessions):
+    near, far = sessions
+    payloads = sample_payloads()
+    with Participant(near, RUN, "monitor", 1) as monitor:
+        everything = monitor.subscribe(keys.run_selector(RUN))
+        senders = {name: participant(far, name) for name in set(SENDERS.values())}
+        sent = {}
+        for kind, payload in payloads.items():
+            me = senders[SENDERS[kind]]
+            me.wait_matching(type(payload), TIMEOUT)
+            sent[kind] = me.publish(payload, step=4, iteration=2)
+        received = {}
+        while len(received) < len(sent):
+            message = everything.receive(TIMEOUT)
+            received[message.kind] = message
+        for kind in Kind:
+            assert received[kind] == sent[kind], kind
+            assert received[kind].header.sender == SENDERS[kind]
+        assert everything.inbox.stats().dropped == 0
+        for me in senders.values():
+            me.close()
+
+
+def test_spoofed_garbage_and_repeated_messages_are_dropped_over_the_wire(sessions):
+    near, far = sessions
+    prediction = sample_payloads()[Kind.ASV_PREDICTION]  # asv 2
+    with Participant(near, RUN, "coordinator") as coordinator, \
+            Participant(far, RUN, "agent", 2) as agent:
+        predictions = coordinator.subscribe(keys.prediction_selector(RUN))
+        agent.wait_matching(AsvPrediction, TIMEOUT)
+        genuine = agent.publish(prediction, step=1, iteration=1)
+        assert predictions.receive(TIMEOUT) == genuine
+        # agent/2 pretending to be agent/1, bytes that are not msgpack, and a replay:
+        far.put(keys.agent_prediction_key(RUN, 1), encode(replace(genuine, seq=genuine.header.seq + 1)))
+        far.put(keys.agent_prediction_key(RUN, 2), b"\xc1\x00garbage")
+        far.put(keys.agent_prediction_key(RUN, 2), encode(genuine))
+        later = agent.publish(prediction, step=1, iteration=2)  # and the real next one
+        assert predictions.receive(TIMEOUT) == later
+        stats = predictions.inbox.stats()
+        assert stats.accepted == 2
+        assert stats.by_reason == {
+            Reject.SENDER_MISMATCH: 1, Reject.NOT_MSGPACK: 1, Reject.STALE: 1,
+        }
+        assert stats.by_key[keys.agent_prediction_key(RUN, 1)] == {Reject.SENDER_MISMATCH: 1}
+
+
+def test_seq_increases_with_every_message_of_a_sender(sessions):
+    near, _ = sessions
+    with Participant(near, RUN, "coordinator", first_seq=0) as coordinator:
+        sent = [
+            coordinator.publish(StepControl(action=action), step=3, iteration=s)
+            for s, action in enumerate(("begin", "iterate", "end"))
+        ]
+    assert [m.header.seq for m in sent] == [0, 1, 2]
+    assert [m.payload.action for m in sent] == ["begin", "iterate", "end"]
+
+
+def test_a_role_cannot_publish_another_roles_kind(sessions):
+    near, _ = sessions
+    state = sample_payloads()[Kind.PLANT_STATE]
+    with Participant(near, RUN, "agent", 1) as agent:
+        with pytest.raises(InvalidMessage) as caught:
+            agent.publish(state, step=0)
+    assert caught.value.reason is Reject.KIND_MISMATCH
+
+
+def test_liveliness_join_and_leave_are_seen_with_the_participants_key(sessions):
+    near, far = sessions
+    changes: queue.Queue[tuple[str, bool]] = queue.Queue()
+    with Participant(near, RUN, "coordinator") as coordinator:
+        coordinator.declare_alive()
+        presence = coordinator.watch(lambda key, alive: changes.put((key, alive)))
+        assert changes.get(timeout=TIMEOUT) == (keys.alive_key(RUN, "coordinator"), True)
+        agent = Participant(far, RUN, "agent", 3)
+        assert agent.declare_alive() == keys.alive_key(RUN, "agent", 3)
+        assert changes.get(timeout=TIMEOUT) == (keys.alive_key(RUN, "agent", 3), True)
+        presence.wait_for(["agent/3", "coordinator"], TIMEOUT)
+        assert presence.alive() == {"agent/3", "coordinator"}
+        agent.close()
+        assert changes.get(timeout=TIMEOUT) == (keys.alive_key(RUN, "agent", 3), False)
+        presence.wait_for(["agent/3"], TIMEOUT, alive=False)
+        assert presence.alive() == {"coordinator"}
+
+
+def test_a_participant_whose_session_closes_is_seen_leaving():
+    # As when a process exits without undeclaring anything: only its session closes.
+    near_port, far_port = free_tcp_port(), free_tcp_port()
+    with open_session(loopback_config(near_port)) as near:
+        with Participant(near, RUN, "monitor", 1) as monitor:
+            presence = monitor.watch()
+            with open_session(loopback_config(far_port, [near_port])) as far:
+                agent = Participant(far, RUN, "agent", 7)  # keep it: a dropped token is undeclared
+                agent.declare_alive()
+                presence.wait_for(["agent/7"], TIMEOUT)
+            presence.wait_for(["agent/7"], TIMEOUT, alive=False)
+            with pytest.raises(ReceiveTimeout, match="agent/7 not alive .* within 0.050 s"):
+                presence.wait_for(["agent/7"], 0.05)
+
+
+def test_receive_times_out_with_a_message_naming_the_selector(sessions):
+    near, _ = sessions
+    with Participant(near, RUN, "plant") as plant:
+        commands = plant.subscribe(keys.agent_command_selector(RUN))
+        with pytest.raises(ReceiveTimeout, match="agent/\\*/command within 0.050 s"):
+            commands.receive(0.05)
+
+
+def test_a_full_queue_drops_the_oldest_and_counts_it(sessions):
+    near, far = sessions
+    with Participant(near, RUN, "agent", 1) as agent, \
+            Participant(far, RUN, "coordinator") as coordinator:
+        controls = agent.subscribe(keys.coordinator_control_key(RUN), capacity=2)
+        coordinator.wait_matching(StepControl, TIMEOUT)
+        for s in range(5):
+            coordinator.publish(StepControl(action="iterate"), step=0, iteration=s)
+        deadline = time.monotonic() + TIMEOUT
+        while controls.inbox.accepted < 5 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert [m.header.iteration for m in controls.drain()] == [3, 4]
+        assert controls.inbox.stats().by_reason == {Reject.OVERFLOW: 3}
+
+
+def test_callbacks_receive_messages_and_a_failing_callback_does_not_stop_delivery(sessions):
+    near, far = sessions
+    seen: queue.Queue[int] = queue.Queue()
+
+    def on_state(message: Message) -> None:
+        seen.put(message.header.step)
+        if message.header.step == 0:
+            raise RuntimeError("a bug in the receiving process")
+
+    with Participant(near, RUN, "coordinator") as coordinator, \
+            Participant(far, RUN, "plant") as plant:
+        coordinator.subscribe(keys.plant_state_key(RUN), on_state)
+        plant.wait_matching(PlantState, TIMEOUT)
+        state = sample_payloads()[Kind.PLANT_STATE]
+        for step in range(3):
+            plant.publish(state, step=step)
+        assert [seen.get(timeout=TIMEOUT) for _ in range(3)] == [0, 1, 2]
+
+
+def test_publishers_are_declared_once_per_key(sessions):
+    near, _ = sessions
+    with Participant(near, RUN, "agent", 4) as agent:
+        command = sample_payloads()[Kind.ASV_COMMAND]
+        command = type(command)(asv=4, tau=command.tau, tow=command.tow)
+        for step in range(3):
+            agent.publish(command, step=step)
+        agent.heartbeat("running")
+        assert sorted(agent._publishers) == [
+            keys.agent_command_key(RUN, 4), keys.heartbeat_key(RUN, "agent", 4),
+        ]
+        assert message_key(agent.heartbeat("stopping")) == keys.heartbeat_key(RUN, "agent", 4)
+        assert kind_info(Kind.HEARTBEAT).topic == "heartbeat"
+
+
+def test_publishing_from_several_threads_keeps_seq_unique(sessions):
+    near, far = sessions
+    with Participant(near, RUN, "monitor", 2) as monitor, \
+            Participant(far, RUN, "coordinator") as coordinator:
+        controls = monitor.subscribe(keys.coordinator_control_key(RUN), capacity=1000)
+        coordinator.wait_matching(StepControl, TIMEOUT)
+        sent: list[Message] = []
+        lock = threading.Lock()
+
+        def burst() -> None:
+            for s in range(50):
+                message = coordinator.publish(StepControl(action="iterate"), step=1, iteration=s)
+                with lock:
+                    sent.append(message)
+
+        workers = [threading.Thread(target=burst) for _ in range(4)]
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            worker.join(TIMEOUT)
+        received = [controls.receive(TIMEOUT) for _ in range(len(sent))]
+        assert len({m.header.seq for m in sent}) == 200
+        # put in seq order under the lock, so zenoh delivers them in seq order: none stale
+        assert [m.header.seq for m in received] == sorted(m.header.seq for m in sent)
+        assert controls.inbox.stats().dropped == 0
