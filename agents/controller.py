@@ -41,6 +41,7 @@ class AsvSettings:
     formation_tolerance: tuple[float, float] = (0.01, 0.01)  # m, eps_con (surge, sway axes of the object)
     separation_distance: float = 1.255 / 2  # m, d_ij,safe: centre to centre
     obstacle_reach: float = 25.0  # m: half-planes only where the prediction comes this close to a disc
+    clearance_margin: float = 0.1  # m added to the safety distance in the plan, for the linearisation's error
     slack: SlackPenalty = field(default_factory=SlackPenalty)
 
     def weights(self) -> np.ndarray:
@@ -104,13 +105,13 @@ class AsvController:
         tau_max = np.asarray(lim.force_max) - tow
         tau_min = np.minimum(tau_min, tau_max)
         halfplanes = [
-            static_halfplanes(predicted_xy, obstacles.encounters, lim.safety_distance, s.obstacle_reach, penalty=s.slack),
+            static_halfplanes(predicted_xy, obstacles.encounters, lim.safety_distance + s.clearance_margin, s.obstacle_reach, penalty=s.slack),
             moving_halfplanes(
                 predicted_xy,
                 obstacles.moving_centres,
                 obstacles.moving_velocities,
                 obstacles.moving_radii,
-                lim.safety_distance,
+                lim.safety_distance + s.clearance_margin,
                 s.obstacle_reach,
                 penalty=s.slack,
             ),

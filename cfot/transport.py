@@ -146,7 +146,10 @@ def initial_states(transport: Transport) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run(transport: Transport, progress: Callable[[int, float], None] | None = None) -> dict[str, np.ndarray]:
-    """Run the scenario to the goal (or the time limit); return results.npz's arrays."""
+    """Run the scenario to the goal (or the time limit); return results.npz's arrays.
+
+    ``progress(k, fraction)`` is called after every step with the fraction of the reference done.
+    """
     cfg = transport.config
     sc = cfg.scenario
     dt, H = sc.dt, cfg.asv.horizon
@@ -209,7 +212,7 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
         obj_log.append(obj.copy())
         asv_log.append(asvs.copy())
         if progress is not None:
-            progress(k, float(np.hypot(*(obj[:2] - goal))))
+            progress(k, coord.clock.index / max(len(transport.reference.t) - 1, 1))
         at_end = coord.clock.index >= len(transport.reference.t) - 1
         if at_end and np.hypot(*(obj[:2] - goal)) <= cfg.run.goal_tolerance and np.hypot(obj[3], obj[4]) <= cfg.run.goal_speed:
             reached = True

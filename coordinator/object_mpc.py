@@ -17,10 +17,10 @@ import numpy as np
 
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import Encounter, moving_halfplanes, static_halfplanes
-from cfot.optim.mpc import ConsensusTerm, HorizonQP, Plan, SlackPenalty, build_horizon_qp
+from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
 from plant.discrete import DiscreteModel, Linearisation
 from plant.reference import Reference
-from plant.vessel import OBJECT_LIMITS, VesselLimits
+from plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,7 @@ class ObjectSettings:
     input_scale: float = 1.0  # input weight = input_scale / (force range / 2)^2, relative to feed-forward
     lead: int = 3  # steps the reference may run ahead of the point nearest the object
     obstacle_reach: float = 25.0  # m
+    clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
     slack: SlackPenalty = field(default_factory=SlackPenalty)
 
     def weights(self) -> np.ndarray:
@@ -97,7 +98,9 @@ class ObjectController:
         settings: ObjectSettings = ObjectSettings(),
         admm: AdmmSettings = AdmmSettings(),
         limits: VesselLimits = OBJECT_LIMITS,
+        asv_safety: float = ASV_LIMITS.safety_distance,
     ) -> None:
+        self.asv_safety = asv_safety
         self.model = model
         self.settings = settings
         self.limits = limits
@@ -136,13 +139,30 @@ class ObjectController:
     ) -> Linearisation:
         """Build this step's QP. ``offsets`` [H, N, 2] place the ASVs for h_i."""
         H, s, lim = self.horizon, self.settings, self.limits
+        asv_safety = self.asv_safety
         lin = self.model.linearise(np.asarray(state, float), seed_inputs)
         xy = lin.states[1:, :2] if predicted_xy is None else predicted_xy
-        halfplanes = [
-            static_halfplanes(xy, encounters, lim.safety_distance, s.obstacle_reach, penalty=s.slack),
-            moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance, s.obstacle_reach, penalty=s.slack),
-        ]
         yaw = lin.states[1:, 2]
+        margin = s.clearance_margin
+        halfplanes = [
+            static_halfplanes(xy, encounters, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
+            moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
+        ]
+        # The formation points too: rows on the pose through h_i(eta) ~ G eta + c.
+        formation_rows = []
+        for i in range(offsets.shape[1]):
+            G, c = formation_linearisation(yaw, offsets[:, i])
+            point = formation_poses(np.column_stack([xy, yaw]), offsets[:, i : i + 1])[0, :, :2]
+            for hp in (
+                static_halfplanes(point, encounters, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
+                moving_halfplanes(point, moving_centres, moving_velocities, moving_radii, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
+            ):
+                if hp.step.shape[0]:
+                    Gs = G[hp.step, :2, :]  # [r, 2, 3]
+                    normal = np.einsum("ri,rij->rj", hp.normal, Gs)
+                    bound = hp.bound - np.einsum("ri,ri->r", hp.normal, c[hp.step, :2])
+                    formation_rows.append(HalfPlanes(hp.step, normal, bound))
+        halfplanes.append(HalfPlanes.join(formation_rows, s.slack))
         consensus = []
         for i in range(offsets.shape[1]):
             G, c = formation_linearisation(yaw, offsets[:, i])

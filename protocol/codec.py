@@ -77,7 +77,8 @@ def _check_header(header: Header, parts: KeyParts) -> None:
         )
     if header.sender != parts.sender:
         raise InvalidMessage(
-            Reject.SENDER_MISMATCH, f"header.sender is {header.sender!r}, the key belongs to {parts.sender!r}"
+            Reject.SENDER_MISMATCH,
+            f"header.sender is {header.sender!r}, the key belongs to {parts.sender!r}",
         )
     expected = kind_on_topic(parts.role, parts.topic)
     if header.kind is not expected:
@@ -94,7 +95,9 @@ def encode(message: Message, key: str | None = None) -> bytes:
     Raises InvalidMessage if the message does not fit the key or the size limit.
     """
     if not isinstance(message, Message):
-        raise InvalidMessage(Reject.WRONG_TYPE, f"encode takes a Message, not {type(message).__name__}")
+        raise InvalidMessage(
+            Reject.WRONG_TYPE, f"encode takes a Message, not {type(message).__name__}"
+        )
     if key is not None:
         check_key(message, key)
     data = msgpack.packb(to_wire(message), use_bin_type=True)
@@ -171,7 +174,9 @@ def _decode(payload: Any, key: str | None) -> Message:
         _check_header(header, parts)
     payload_raw = raw[PAYLOAD]
     if not isinstance(payload_raw, dict):
-        raise _reject(Reject.NOT_A_MAP, f"payload is of type {type(payload_raw).__name__}, not a map")
+        raise _reject(
+            Reject.NOT_A_MAP, f"payload is of type {type(payload_raw).__name__}, not a map"
+        )
     info = kind_info(Kind(header.kind))
     fields = wire_fields(info.payload_type)
     check_field_names(payload_raw, tuple(name for name, _ in fields), "payload")

@@ -50,7 +50,8 @@ def render() -> str:
     """The generated Markdown block (without the markers)."""
     out = [f"Schema version **{SCHEMA_VERSION}**.", "", "### Header (every message)", ""]
     out += _field_table(Header)
-    out += ["", "### Dimensions", "", "| symbol | meaning | min | max |", "| --- | --- | --- | --- |"]
+    out += ["", "### Dimensions", "", "| symbol | meaning | min | max |"]
+    out += ["| --- | --- | --- | --- |"]
     out += [f"| `{d.name}` | {d.doc} | {d.minimum} | {d.maximum} |" for d in DIMENSIONS.values()]
     out += ["", "### Kinds", "", "| kind | name | key | publishers | listeners |"]
     out += ["| --- | --- | --- | --- | --- |"]

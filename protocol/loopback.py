@@ -39,7 +39,7 @@ def loopback_settings(listen_port: int, connect_ports: Sequence[int] = ()) -> Co
 
 
 def loopback_config(listen_port: int, connect_ports: Sequence[int] = ()) -> zenoh.Config:
-    """The zenoh config of :func:`loopback_settings`, from zenoh's defaults ($ZENOH_CONFIG ignored)."""
+    """The config of :func:`loopback_settings` over zenoh's defaults ($ZENOH_CONFIG ignored)."""
     return apply_settings(zenoh.Config(), loopback_settings(listen_port, connect_ports))
 
 

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from protocol.errors import InvalidMessage, Reject
-from protocol.keys import MAX_ASVS, ROLES, check_run_id, parse_sender
+from protocol.keys import MAX_ASVS, ROLES, TOPICS, check_run_id, parse_sender
 from protocol.schema import (
     SCHEMA_VERSION,
     Array,
@@ -57,9 +57,6 @@ class Role(enum.StrEnum):
     COORDINATOR = "coordinator"
     AGENT = "agent"
     MONITOR = "monitor"
-
-
-assert tuple(Role) == ROLES
 
 
 class Action(enum.StrEnum):
@@ -102,6 +99,11 @@ def message_kind(
     def register(cls: type[Payload]) -> type[Payload]:
         if kind in _KINDS:
             raise ValueError(f"kind {kind!r} is declared twice")
+        for role in publishers:
+            if topic not in TOPICS[role]:
+                raise ValueError(f"{kind!r}: role {role!r} has no topic {topic!r} in keys.TOPICS")
+            if kind_on_topic(role, topic) is not None:
+                raise ValueError(f"{kind!r}: {role!r} already publishes a kind on {topic!r}")
         cls.KIND = kind
         _KINDS[kind] = KindInfo(kind, cls, topic, publishers, listeners, index_fields, role_fields)
         return cls
@@ -174,7 +176,9 @@ class Header:
     step: int = wire(Int(), "steps", "time step k")
     iteration: int = wire(Int(), "", "ADMM iteration s (0 where not applicable)")
     seq: int = wire(Int(), "", "per-sender sequence number, strictly increasing")
-    sent_at: float = wire(Float(minimum=0.0), "s", "sender's wall clock at sending, since the epoch")
+    sent_at: float = wire(
+        Float(minimum=0.0), "s", "sender's wall clock at sending, since the epoch"
+    )
 
     def __post_init__(self) -> None:
         normalise(self, "header")
@@ -201,17 +205,14 @@ class Message:
             raise InvalidMessage(
                 Reject.KIND_MISMATCH, f"{self.header.sender} does not publish {info.kind.name}"
             )
-        for name in info.index_fields:
-            if getattr(self.payload, name) != index:
+        expected = {name: index for name in info.index_fields}
+        expected |= {name: role for name in info.role_fields}
+        for name, value in expected.items():
+            found = getattr(self.payload, name)
+            if found != value:
                 raise InvalidMessage(
                     Reject.SENDER_MISMATCH,
-                    f"payload.{name} is {getattr(self.payload, name)}, sender is {self.header.sender}",
-                )
-        for name in info.role_fields:
-            if getattr(self.payload, name) != role:
-                raise InvalidMessage(
-                    Reject.SENDER_MISMATCH,
-                    f"payload.{name} is {getattr(self.payload, name)}, sender is {self.header.sender}",
+                    f"payload.{name} is {found}, sender is {self.header.sender}",
                 )
 
     @classmethod
@@ -248,9 +249,6 @@ class Message:
 # The kinds. Adding one: a dataclass below, a Kind number, a topic in keys.TOPICS,
 # a row in README.md (the tests check the README lists every field), a schema bump.
 # ---------------------------------------------------------------------------------------
-
-_EVERYONE = ("plant", "coordinator", "agent", "monitor")
-
 
 @message_kind(
     Kind.PLANT_STATE, topic="state", publishers=("plant",),
@@ -335,7 +333,9 @@ class AsvCommand(Payload):
     """ASV i's actuation over step k."""
 
     asv: int = wire(Int(1, MAX_ASVS), "", "i, the ASV's index; equals the sender's index")
-    tau: np.ndarray = wire(Array((3,)), FORCE_UNITS, "own-motion input applied over step k, body frame")
+    tau: np.ndarray = wire(
+        Array((3,)), FORCE_UNITS, "own-motion input applied over step k, body frame"
+    )
     tow: np.ndarray = wire(Array((3,)), FORCE_UNITS, "tow force delivered, ASV body frame")
 
 
@@ -370,7 +370,7 @@ class StepControl(Payload):
 
 
 @message_kind(
-    Kind.HEARTBEAT, topic="heartbeat", publishers=_EVERYONE, listeners=("monitor",),
+    Kind.HEARTBEAT, topic="heartbeat", publishers=ROLES, listeners=("monitor",),
     role_fields=("role",),
 )
 @dataclass(frozen=True, eq=False)
@@ -391,6 +391,6 @@ def header_fields() -> tuple[tuple[str, Spec], ...]:
     return tuple((name, doc.spec) for name, doc in wire_fields(Header))
 
 
-def replace(message: Message, **header_changes: Any) -> Message:
+def with_header(message: Message, **header_changes: Any) -> Message:
     """A copy of ``message`` with some header fields changed (checked again)."""
     return Message(dataclasses.replace(message.header, **header_changes), message.payload)

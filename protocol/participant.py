@@ -301,7 +301,9 @@ class Participant:
                 try:
                     self._token = self.session.liveliness().declare_token(key)
                 except zenoh.ZError as error:
-                    raise SessionError(f"could not declare liveliness token {key!r}: {error}") from error
+                    raise SessionError(
+                        f"could not declare liveliness token {key!r}: {error}"
+                    ) from error
         return key
 
     def watch(self, on_change: Callable[[str, bool], None] | None = None) -> Presence:

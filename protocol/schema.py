@@ -243,7 +243,8 @@ class Str(Spec):
                 return self.choices(value)
             except ValueError:
                 allowed = ", ".join(str(c.value) for c in self.choices)
-                raise _fail(Reject.BAD_VALUE, path, f"{_show(value)} is not one of {allowed}") from None
+                detail = f"{_show(value)} is not one of {allowed}"
+                raise _fail(Reject.BAD_VALUE, path, detail) from None
         return str(value)
 
     def check(self, value, path, dims):
@@ -299,20 +300,16 @@ class Array(Spec):
         return array
 
     def check(self, value, path, dims):
+        wrong_shape = f"shape {list(value.shape)}, expected {self.describe_shape()}"
         if value.ndim != len(self.shape):
-            raise _fail(
-                Reject.SHAPE_MISMATCH, path, f"shape {list(value.shape)}, expected {self.describe_shape()}"
-            )
+            raise _fail(Reject.SHAPE_MISMATCH, path, wrong_shape)
         if value.size > MAX_ARRAY_ELEMENTS:
             raise _fail(Reject.TOO_LARGE, path, f"{value.size} elements, over {MAX_ARRAY_ELEMENTS}")
         for axis, (actual, dim) in enumerate(zip(value.shape, self.shape)):
             where = f"{path}.shape[{axis}]"
             if isinstance(dim, int):
                 if actual != dim:
-                    raise _fail(
-                        Reject.SHAPE_MISMATCH, path,
-                        f"shape {list(value.shape)}, expected {self.describe_shape()}",
-                    )
+                    raise _fail(Reject.SHAPE_MISMATCH, path, wrong_shape)
                 continue
             match = _DIM_PATTERN.fullmatch(dim)
             name, offset = match.group(1), int(match.group(2) or 0)
@@ -326,7 +323,9 @@ class Array(Spec):
         check_field_names(raw, ("dtype", "shape", "data"), path)
         dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
         if not isinstance(dtype, str):
-            raise _fail(Reject.WRONG_TYPE, f"{path}.dtype", f"expected a string, got {_show(dtype)}")
+            raise _fail(
+                Reject.WRONG_TYPE, f"{path}.dtype", f"expected a string, got {_show(dtype)}"
+            )
         if dtype not in self.dtypes:
             raise _fail(Reject.BAD_DTYPE, path, f"dtype {_show(dtype)} is not one of {self.dtypes}")
         if not isinstance(shape, list) or not all(
@@ -349,7 +348,8 @@ class Array(Spec):
         return np.frombuffer(data, dtype=dtype).reshape(shape)
 
     def to_wire(self, value):
-        return {"dtype": FLOAT64, "shape": list(value.shape), "data": value.astype(FLOAT64).tobytes()}
+        data = value.astype(FLOAT64).tobytes()
+        return {"dtype": FLOAT64, "shape": list(value.shape), "data": data}
 
     def describe_shape(self) -> str:
         return "[" + ", ".join(str(d) for d in self.shape) + "]"

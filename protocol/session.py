@@ -90,7 +90,9 @@ def check_endpoint(endpoint: str, flag: str) -> str:
     where = f"{flag} endpoint {endpoint!r}"
     protocol, slash, rest = endpoint.partition("/")
     if not slash or not protocol or not rest:
-        raise ConfigError(f"{where} is not of the form <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+        raise ConfigError(
+            f"{where} is not of the form <protocol>/<address>, e.g. tcp/127.0.0.1:7447"
+        )
     if protocol in _HOST_PORT_PROTOCOLS:
         address = re.split(r"[?#]", rest, maxsplit=1)[0]
         match = _HOST_PORT.fullmatch(address)
@@ -179,7 +181,9 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(config)
     except zenoh.ZError as error:
-        raise SessionError(f"could not open a zenoh session ({describe_config(config)}): {error}") from error
+        raise SessionError(
+            f"could not open a zenoh session ({describe_config(config)}): {error}"
+        ) from error
 
 
 def parse_connection(argv: Sequence[str] | None = None) -> ConnectionSettings:

@@ -16,7 +16,7 @@ from protocol.messages import (
     Message,
     PlantState,
     all_kinds,
-    replace,
+    with_header,
 )
 from protocol.samples import SampleSizes, sample_messages, sample_payloads
 from protocol.schema import DIMENSIONS, SCHEMA_VERSION
@@ -133,5 +133,5 @@ def test_encode_refuses_a_message_on_another_participants_key():
 
 def test_a_role_cannot_be_the_sender_of_another_roles_kind():
     with pytest.raises(InvalidMessage) as caught:
-        replace(MESSAGES[Kind.PLANT_STATE], sender="agent/1")
+        with_header(MESSAGES[Kind.PLANT_STATE], sender="agent/1")
     assert caught.value.reason is Reject.KIND_MISMATCH

@@ -13,7 +13,7 @@ import protocol.inbox as inbox_module
 from protocol.codec import encode, message_key, to_wire
 from protocol.errors import Reject
 from protocol.inbox import Inbox
-from protocol.messages import Kind, replace
+from protocol.messages import Kind, with_header
 from protocol.samples import sample_messages
 
 MESSAGES = sample_messages()
@@ -22,7 +22,7 @@ KEY = message_key(PREDICTION)
 
 
 def with_seq(message, seq):
-    return encode(replace(message, seq=seq))
+    return encode(with_header(message, seq=seq))
 
 
 class FakeClock:
@@ -55,7 +55,7 @@ def test_duplicate_and_out_of_order_messages_are_stale():
 def test_seq_is_tracked_per_sender_and_kind_and_run():
     inbox = Inbox()
     heartbeat = MESSAGES[Kind.HEARTBEAT]  # also from agent/2
-    other_run = replace(PREDICTION, run="run-2")
+    other_run = with_header(PREDICTION, run="run-2")
     assert inbox.accept(KEY, with_seq(PREDICTION, 50)) is not None
     # A lower seq of another kind from the same sender is not stale: zenoh may deliver
     # a sender's keys out of order relative to each other.

@@ -140,3 +140,10 @@ def test_senders_parse_and_refuse():
     for bad in ("agent", "agent/", "agent/0", "agent/017", "plant/1", "Plant", "agent/1/x", ""):
         with pytest.raises(KeyFormatError):
             parse_sender(bad)
+
+
+def test_the_role_enum_and_the_key_roles_agree():
+    from protocol.messages import Role
+
+    assert tuple(r.value for r in Role) == keys.ROLES
+    assert set(keys.TOPICS) == set(keys.ROLES)

@@ -23,7 +23,7 @@ from protocol.messages import (
     PlantState,
     StepControl,
     kind_info,
-    replace,
+    with_header,
 )
 from protocol.participant import Participant
 from protocol.samples import SENDERS, sample_payloads
@@ -77,7 +77,8 @@ def test_spoofed_garbage_and_repeated_messages_are_dropped_over_the_wire(session
         genuine = agent.publish(prediction, step=1, iteration=1)
         assert predictions.receive(TIMEOUT) == genuine
         # agent/2 pretending to be agent/1, bytes that are not msgpack, and a replay:
-        far.put(keys.agent_prediction_key(RUN, 1), encode(replace(genuine, seq=genuine.header.seq + 1)))
+        spoofed = with_header(genuine, seq=genuine.header.seq + 1)
+        far.put(keys.agent_prediction_key(RUN, 1), encode(spoofed))
         far.put(keys.agent_prediction_key(RUN, 2), b"\xc1\x00garbage")
         far.put(keys.agent_prediction_key(RUN, 2), encode(genuine))
         later = agent.publish(prediction, step=1, iteration=2)  # and the real next one

@@ -54,16 +54,32 @@ class ConsensusTerm:
 
 @dataclass
 class HalfPlanes:
-    """Rows n' P(l) >= b on predicted positions P(l) (l = 1..H), softened by one slack."""
+    """Rows n' P(l) >= b on predicted positions P(l) (l = 1..H), softened by one slack.
+
+    A normal of three entries acts on the pose [north, east, yaw] instead: that is how
+    the object's QP keeps its ASVs' formation points off an obstacle.
+    """
 
     step: np.ndarray  # [r] int, l - 1
-    normal: np.ndarray  # [r, 2]
+    normal: np.ndarray  # [r, 2] or [r, 3]
     bound: np.ndarray  # [r]
     penalty: SlackPenalty = field(default_factory=SlackPenalty)
 
     @staticmethod
     def empty() -> "HalfPlanes":
         return HalfPlanes(np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros(0))
+
+    @staticmethod
+    def join(parts: list["HalfPlanes"], penalty: SlackPenalty) -> "HalfPlanes":
+        """One slack group of several sets of rows (position rows are widened to pose rows)."""
+        parts = [p for p in parts if p.step.shape[0]]
+        if not parts:
+            hp = HalfPlanes.empty()
+            hp.penalty = penalty
+            return hp
+        width = max(p.normal.shape[1] for p in parts)
+        normals = [np.hstack([p.normal, np.zeros((p.normal.shape[0], width - p.normal.shape[1]))]) for p in parts]
+        return HalfPlanes(np.concatenate([p.step for p in parts]), np.vstack(normals), np.concatenate([p.bound for p in parts]), penalty)
 
 
 @dataclass
@@ -231,8 +247,9 @@ def build_horizon_qp(
     for g, hp in enumerate(halfplanes, start=1):
         r = hp.step.shape[0]
         if r:
-            A = np.einsum("ri,rik->rk", hp.normal, S_pos[hp.step])
-            b = hp.bound - np.einsum("ri,ri->r", hp.normal, seed[hp.step, :2])
+            d = hp.normal.shape[1]
+            A = np.einsum("ri,rik->rk", hp.normal, S[hp.step, :d, :])
+            b = hp.bound - np.einsum("ri,ri->r", hp.normal, seed[hp.step, :d])
             rows_C.append(np.hstack([A, slack_column(g, np.ones(r))]))
             rows_l.append(b)
             rows_u.append(np.full(r, INF))
