@@ -282,7 +282,7 @@ class TowlineAllocation:
         The towline configuration's reach is not convex; this box is checked against
         the nonlinear allocation in the tests (every vertex met to 1e-6 N).
         """
-        t = self.terms(np.tile(self.f_hat, (1, 1)))
+        t = self.terms(np.tile(self.f_hat, (self.horizon, 1)))
         # Gamma at the nominal geometry (the ASVs where the lines have the nominal span).
         geometry = self.geometry
         offsets = t["offsets"][0].reshape(3, 2)

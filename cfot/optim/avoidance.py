@@ -86,8 +86,8 @@ def static_halfplanes(
     encounters: list[Encounter],
     safety: float,
     reach: float = 25.0,
-    cone: float = 10.0,
-    flat: float = 3.0,
+    cone: float = 13.0,
+    flat: float = 2.0,
     penalty: SlackPenalty = SlackPenalty(),
 ) -> HalfPlanes:
     """Half-planes keeping predicted positions [H, 2] ``safety`` m off each obstacle's edge.
