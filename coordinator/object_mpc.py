@@ -34,6 +34,7 @@ class ObjectSettings:
     lead: int = 3  # steps the reference may run ahead of the point nearest the object
     obstacle_reach: float = 25.0  # m
     clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
+    velocity_margin: float = 0.01  # m/s kept inside the ASVs' velocity limits at their formation points
     slack: SlackPenalty = field(default_factory=SlackPenalty)
 
     def weights(self) -> np.ndarray:
@@ -98,9 +99,10 @@ class ObjectController:
         settings: ObjectSettings = ObjectSettings(),
         admm: AdmmSettings = AdmmSettings(),
         limits: VesselLimits = OBJECT_LIMITS,
-        asv_safety: float = ASV_LIMITS.safety_distance,
+        asv_limits: VesselLimits = ASV_LIMITS,
     ) -> None:
-        self.asv_safety = asv_safety
+        self.asv_limits = asv_limits
+        self.asv_safety = asv_limits.safety_distance
         self.model = model
         self.settings = settings
         self.limits = limits
@@ -163,6 +165,7 @@ class ObjectController:
                     bound = hp.bound - np.einsum("ri,ri->r", hp.normal, c[hp.step, :2])
                     formation_rows.append(HalfPlanes(hp.step, normal, bound))
         halfplanes.append(HalfPlanes.join(formation_rows, s.slack))
+        halfplanes.append(self._formation_velocity_rows(offsets))
         consensus = []
         for i in range(offsets.shape[1]):
             G, c = formation_linearisation(yaw, offsets[:, i])
@@ -185,6 +188,31 @@ class ObjectController:
         self._qp.warm = warm
         self.lin = lin
         return lin
+
+    def _formation_velocity_rows(self, offsets: np.ndarray) -> HalfPlanes:
+        """Keep the ASVs' formation points within the ASVs' surge and sway limits.
+
+        An ASV at body offset o moves with nu_i = [u - r o_y, v + r o_x, r]: when the
+        object turns slowly, an ASV abeam on the inside of the turn would have to go
+        astern, which it cannot (u_min = 0, Table 2). Rows on the object's state:
+        u - r o_y >= u_min + margin, and v + r o_x within the sway limits.
+        """
+        H = self.horizon
+        lo = np.asarray(self.asv_limits.velocity_min)
+        hi = np.asarray(self.asv_limits.velocity_max)
+        margin = self.settings.velocity_margin
+        steps, normals, bounds = [], [], []
+        for i in range(offsets.shape[1]):
+            ox, oy = offsets[:, i, 0], offsets[:, i, 1]
+            zero = np.zeros(H)
+            one = np.ones(H)
+            surge = np.stack([zero, zero, zero, one, zero, -oy], axis=1)
+            sway = np.stack([zero, zero, zero, zero, one, ox], axis=1)
+            for normal, bound in ((surge, lo[0] + margin), (sway, lo[1] + margin), (-sway, -hi[1] + margin)):
+                steps.append(np.arange(H))
+                normals.append(normal)
+                bounds.append(np.full(H, bound))
+        return HalfPlanes(np.concatenate(steps), np.vstack(normals), np.concatenate(bounds), self.settings.slack)
 
     def solve(self, targets: np.ndarray) -> Plan:
         """The object's plan given each ASV's eta_i + u_i [N, H, 3]."""

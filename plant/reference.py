@@ -58,7 +58,7 @@ class ReferenceSettings:
     """Bound on the reference yaw rate |r|; the speed drops to max_yaw_rate / |curvature|."""
     max_acceleration: float = 0.02  # m/s^2
     """Bound on the along-path acceleration (starting from rest, out of corners)."""
-    max_deceleration: float = 0.02  # m/s^2
+    max_deceleration: float = 0.01  # m/s^2
     """Bound on the along-path deceleration (into corners, stopping at the end)."""
     resolution: float = 0.01  # m
     """Arc-length step of the dense geometric path."""
