@@ -1,0 +1,143 @@
+"""The Rotterdam run's physical claims (issue: "The transport system in one process").
+
+Each configuration is run once per test session (about 5-10 s each) and every claim is
+checked on the recorded results.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cfot.summary import body_offsets, clearances, hull_gap, summarise
+from cfot.transport import build, config_from_scenario, run
+from plant.reference import cross_track_error
+from plant.scenario import load_scenario
+from plant.vessel import ASV_LIMITS, OBJECT_LIMITS, wrap_angle
+
+pytestmark = pytest.mark.slow
+
+SCENARIO = load_scenario("rotterdam")
+WAYPOINTS = SCENARIO.waypoints_array()
+TOL = 1e-6  # numerical slack on limits that the plant's states meet to rounding
+
+
+@pytest.fixture(scope="module", params=["constant", "towline"])
+def outcome(request):
+    transport = build(config_from_scenario(SCENARIO, configuration=request.param))
+    results = run(transport)
+    return request.param, transport, results
+
+
+def test_the_object_reaches_the_last_waypoint(outcome):
+    """The run ends with the object within 0.5 m of the last waypoint, at rest."""
+    _, _, r = outcome
+    assert bool(r["reached_goal"])
+    assert np.hypot(*(r["object_state"][-1, :2] - WAYPOINTS[-1])) < 0.5
+
+
+def test_every_clearance_holds_at_every_step(outcome):
+    """Object 2.51 m and ASVs 0.6275 m from every obstacle's edge; ASVs 0.6275 m apart."""
+    _, _, r = outcome
+    c = clearances(r)
+    assert c["object_static"] >= OBJECT_LIMITS.safety_distance
+    assert c["object_moving"] >= OBJECT_LIMITS.safety_distance
+    assert c["asv_static"] >= ASV_LIMITS.safety_distance
+    assert c["asv_moving"] >= ASV_LIMITS.safety_distance
+    summary = summarise(r, WAYPOINTS)
+    assert summary["asv_separation_min_m"] >= ASV_LIMITS.safety_distance
+
+
+def test_the_transport_gives_way_to_the_agv(outcome):
+    """The AGV crosses the path ahead: the object waits (slows below half the reference speed) near the crossing."""
+    _, _, r = outcome
+    track = r["moving_obstacles"][0]
+    d = np.hypot(*(r["object_state"][:, :2] - track).T)
+    near = d < 6.0
+    assert near.any()
+    assert r["object_state"][near, 3].min() < 0.25
+
+
+def test_median_cross_track_error_is_small(outcome):
+    _, _, r = outcome
+    assert np.median(cross_track_error(r["object_state"][:, :2], WAYPOINTS)) < 0.2
+
+
+def test_asv_thrust_velocities_and_tensions_within_table_2(outcome):
+    _, _, r = outcome
+    thrust = r["asv_tau"] + r["asv_tow"]
+    assert np.all(np.abs(thrust) <= np.asarray(ASV_LIMITS.force_max) + TOL)
+    nu = r["asv_state"][:, :, 3:]
+    assert np.all(nu >= np.asarray(ASV_LIMITS.velocity_min) - TOL)
+    assert np.all(nu <= np.asarray(ASV_LIMITS.velocity_max) + TOL)
+    obj = r["object_state"][:, 3:]
+    assert np.all(obj >= np.asarray(OBJECT_LIMITS.velocity_min) - TOL)
+    assert np.all(obj <= np.asarray(OBJECT_LIMITS.velocity_max) + TOL)
+    assert np.all(r["towline_tension"] >= -TOL)
+    assert np.all(r["towline_tension"] <= 20.0 + TOL)
+
+
+def test_object_force_within_what_the_towlines_deliver(outcome):
+    """The force the object receives (Gamma F) stays in the box derived from the towlines.
+
+    The towline allocation meets Gamma F = tau* through a penalty of weight 1e6, to a
+    few micronewtons: 1e-4 N of slack, not more.
+    """
+    _, transport, r = outcome
+    lo, hi = transport.force_limits
+    assert np.all(r["object_tau"] >= lo - 1e-4)
+    assert np.all(r["object_tau"] <= hi + 1e-4)
+
+
+def test_no_asv_touches_the_hull(outcome):
+    _, _, r = outcome
+    assert hull_gap(r) > 0.0
+
+
+def test_formation_and_iterations(outcome):
+    """Constant: every ASV within 2 eps_con of its offset, median <= 3 iterations; towline: spans and angles in range."""
+    config, transport, r = outcome
+    if config == "constant":
+        error = np.hypot(*(body_offsets(r["object_state"], r["asv_state"]) - r["formation_offset"]).transpose(2, 0, 1))
+        assert error[:, 1:].max() <= 2 * 0.01
+        assert np.median(r["admm_iterations"]) <= 3
+    else:
+        side = r["towline_span"][:, :4]
+        assert side.min() >= 0.74 - 1e-6 and side.max() <= 0.77 + 1e-6
+        angle = np.degrees(r["towline_angle"][:, :4])
+        assert angle.min() >= 20.0 - 1e-6 and angle.max() <= 30.0 + 1e-6
+
+
+def test_recorded_states_follow_the_plant_model(outcome):
+    """Integrating the ideal plant's model from the recorded state and input gives the next recorded state."""
+    _, transport, r = outcome
+    K = r["admm_iterations"].shape[0]
+    for k in range(0, K, 7):
+        nxt = transport.object_model.step(r["object_state"][k], r["object_tau"][k])
+        np.testing.assert_allclose(nxt, r["object_state"][k + 1], atol=1e-9)
+        for i in range(r["asv_state"].shape[0]):
+            nxt = transport.asv_model.step(r["asv_state"][i, k], r["asv_tau"][i, k])
+            np.testing.assert_allclose(nxt, r["asv_state"][i, k + 1], atol=1e-9)
+
+
+def test_tow_forces_add_up_to_the_force_on_the_object(outcome):
+    """Through massless lines, the ASVs' tow forces (rotated to NED) sum to the object's force (in NED)."""
+    _, _, r = outcome
+    K = r["admm_iterations"].shape[0]
+    for k in range(K):
+        total = np.zeros(2)
+        for i in range(r["asv_state"].shape[0]):
+            yaw = r["asv_state"][i, k, 2]
+            c, s = np.cos(yaw), np.sin(yaw)
+            fx, fy = r["asv_tow"][i, k, :2]
+            total += [c * fx - s * fy, s * fx + c * fy]
+        yaw = r["object_state"][k, 2]
+        c, s = np.cos(yaw), np.sin(yaw)
+        fx, fy = r["object_tau"][k, :2]
+        np.testing.assert_allclose(total, [c * fx - s * fy, s * fx + c * fy], atol=1e-6)
+
+
+def test_heading_of_the_asvs_follows_the_object(outcome):
+    _, _, r = outcome
+    diff = wrap_angle(r["asv_state"][:, :, 2] - r["object_state"][None, :, 2])
+    assert np.degrees(np.abs(diff)).max() < 10.0
