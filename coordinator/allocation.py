@@ -48,7 +48,7 @@ class AllocationSettings:
     surge_range: tuple[float, float] = (-3.0, 6.0)  # N, the object's surge force range: drag at 0.5 m/s is 2 N, accelerating at 0.02 m/s^2 4 N more
     moment_per_sway: float = 1.0  # m: the force box's moment half-range per N of sway half-range
     envelope_margin: float = 0.95  # the box is shrunk by this factor
-    sqp_iterations: int = 6
+    sqp_iterations: int = 10
     trust_region: float = 3.0  # N, largest tension change of one SQP iteration
     equality_weight: float = 1e6  # penalty on |Gamma F - tau*|^2 (keeps every QP feasible)
 
@@ -234,29 +234,38 @@ class TowlineAllocation:
         for _ in range(s.sqp_iterations):
             t = self.terms(F)
             # QP in dF (block diagonal over the horizon):
-            #   min 1/2 |F + dF - F_hat|^2 + mu/2 |force + J dF - tau|^2
+            #   min 1/2 |F + dF - F_hat|^2  s.t.  force + J dF = tau, linearised angle and tow rows,
+            # inside a trust region; where that is infeasible, the equality becomes a penalty
+            # mu/2 |force + J dF - tau|^2 (every QP then has a solution).
             J = t["J_force"]  # [H, 3, 5]
             r = tau - t["force"]  # [H, 3]
-            blocks_P = np.eye(M)[None] + mu * np.einsum("hai,haj->hij", J, J)
-            blocks_q = (F - self.f_hat) - mu * np.einsum("hai,ha->hi", J, r)
-            P = _block_diag(blocks_P)
-            q = blocks_q.ravel()
-            C = np.vstack([_block_diag(t["J_angle"]), _block_diag(t["J_tow"])])
+            C_rows = np.vstack([_block_diag(t["J_angle"]), _block_diag(t["J_tow"])])
             l = np.concatenate([(s.angle_min - t["angle"]).ravel(), (-lim[None] - t["tow"]).ravel()])
             u = np.concatenate([(s.angle_max - t["angle"]).ravel(), (lim[None] - t["tow"]).ravel()])
-            lb = np.maximum(self.lower[None] - F, -s.trust_region).ravel()
-            ub = np.minimum(self.upper[None] - F, s.trust_region).ravel()
             # A linearised angle or tow row may not fit the trust region: relax it there.
             l = np.minimum(l, 0.0)
             u = np.maximum(u, 0.0)
+            lb = np.maximum(self.lower[None] - F, -s.trust_region).ravel()
+            ub = np.minimum(self.upper[None] - F, s.trust_region).ravel()
+            q0 = (F - self.f_hat).ravel()
+            J_all = _block_diag(J)
             try:
-                sol = solve(QP(P, q, C, l, u, lb, ub), warm=self._warm)
+                sol = solve(
+                    QP(np.eye(H * M), q0, np.vstack([J_all, C_rows]), np.concatenate([r.ravel(), l]), np.concatenate([r.ravel(), u]), lb, ub),
+                    warm=self._warm,
+                )
+                self._warm = sol
             except SolverError:
-                sol = solve(QP(P, q, np.zeros((0, H * M)), np.zeros(0), np.zeros(0), lb, ub))
-            self._warm = sol
+                self._warm = None
+                P = _block_diag(np.eye(M)[None] + mu * np.einsum("hai,haj->hij", J, J))
+                q = q0 - mu * np.einsum("hai,ha->hi", J, r).ravel()
+                try:
+                    sol = solve(QP(P, q, C_rows, l, u, lb, ub))
+                except SolverError:
+                    sol = solve(QP(P, q, np.zeros((0, H * M)), np.zeros(0), np.zeros(0), lb, ub))
             dF = sol.x.reshape(H, M)
             F = np.clip(F + dF, self.lower, self.upper)
-            if np.abs(dF).max() < 1e-6:
+            if np.abs(dF).max() < 1e-7:
                 break
         self._F = F
         t = self.terms(F)
