@@ -75,7 +75,9 @@ class CoupledPlant:
         d = asv_states[g.line_asv, :2] - ties_ned
         span = np.hypot(d[:, 0], d[:, 1])
         e = d / np.maximum(span, 1e-9)[:, None]
-        tension = np.array([line.tension(float(D)) for line, D in zip(self.lines, span)])
+        tension = np.empty(span.shape[0])
+        tension[:4] = self.lines[0].tension(span[:4])
+        tension[4] = self.lines[4].tension(float(span[4]))
         f_ned = tension[:, None] * e  # on the object at each tie
         f_body = f_ned @ R  # R' f
         moment = g.ties[:, 0] * f_body[:, 1] - g.ties[:, 1] * f_body[:, 0]

@@ -1,7 +1,8 @@
-"""The Rotterdam run's physical claims (issue: "The transport system in one process").
+"""The physical claims of whole runs (issue: "The transport system in one process").
 
-Each configuration is run once per test session (about 5-10 s each) and every claim is
-checked on the recorded results.
+Rotterdam and a second scenario file (other waypoints, obstacle and speed, no moving
+obstacle), each in both configurations, are run once per test session (3-10 s each)
+and every claim is checked on the recorded results.
 """
 
 from __future__ import annotations
@@ -14,43 +15,52 @@ from cfot.transport import build, config_from_scenario, run
 from plant.reference import cross_track_error
 from plant.scenario import load_scenario
 from plant.vessel import ASV_LIMITS, OBJECT_LIMITS, wrap_angle
+from pathlib import Path
 
 pytestmark = pytest.mark.slow
 
-SCENARIO = load_scenario("rotterdam")
-WAYPOINTS = SCENARIO.waypoints_array()
+HERE = Path(__file__).parent / "scenarios"
 TOL = 1e-6  # numerical slack on limits that the plant's states meet to rounding
+CASES = [("rotterdam", "constant"), ("rotterdam", "towline"), (str(HERE / "channel.toml"), "constant"), (str(HERE / "channel.toml"), "towline")]
 
 
-@pytest.fixture(scope="module", params=["constant", "towline"])
+@pytest.fixture(scope="module", params=CASES, ids=lambda case: f"{Path(case[0]).stem}-{case[1]}")
 def outcome(request):
-    transport = build(config_from_scenario(SCENARIO, configuration=request.param))
+    name, configuration = request.param
+    scenario = load_scenario(name)
+    transport = build(config_from_scenario(scenario, configuration=configuration))
     results = run(transport)
-    return request.param, transport, results
+    return configuration, transport, results
+
+
+def waypoints(transport):
+    return transport.config.scenario.waypoints_array()
 
 
 def test_the_object_reaches_the_last_waypoint(outcome):
     """The run ends with the object within 0.5 m of the last waypoint, at rest."""
-    _, _, r = outcome
+    _, transport, r = outcome
     assert bool(r["reached_goal"])
-    assert np.hypot(*(r["object_state"][-1, :2] - WAYPOINTS[-1])) < 0.5
+    assert np.hypot(*(r["object_state"][-1, :2] - waypoints(transport)[-1])) < 0.5
 
 
 def test_every_clearance_holds_at_every_step(outcome):
     """Object 2.51 m and ASVs 0.6275 m from every obstacle's edge; ASVs 0.6275 m apart."""
-    _, _, r = outcome
+    _, transport, r = outcome
     c = clearances(r)
-    assert c["object_static"] >= OBJECT_LIMITS.safety_distance
-    assert c["object_moving"] >= OBJECT_LIMITS.safety_distance
-    assert c["asv_static"] >= ASV_LIMITS.safety_distance
-    assert c["asv_moving"] >= ASV_LIMITS.safety_distance
-    summary = summarise(r, WAYPOINTS)
+    for who, limit in (("object", OBJECT_LIMITS.safety_distance), ("asv", ASV_LIMITS.safety_distance)):
+        for kind in ("static", "moving"):
+            value = c[f"{who}_{kind}"]
+            assert value is None or value >= limit, f"{who} came {value:.3f} m from a {kind} obstacle's edge"
+    summary = summarise(r, waypoints(transport))
     assert summary["asv_separation_min_m"] >= ASV_LIMITS.safety_distance
 
 
 def test_the_transport_gives_way_to_the_agv(outcome):
     """The AGV crosses the path ahead: the object waits (slows below half the reference speed) near the crossing."""
-    _, _, r = outcome
+    _, transport, r = outcome
+    if not transport.config.scenario.moving_obstacles:
+        pytest.skip("this scenario has no moving obstacle")
     track = r["moving_obstacles"][0]
     d = np.hypot(*(r["object_state"][:, :2] - track).T)
     near = d < 6.0
@@ -59,8 +69,8 @@ def test_the_transport_gives_way_to_the_agv(outcome):
 
 
 def test_median_cross_track_error_is_small(outcome):
-    _, _, r = outcome
-    assert np.median(cross_track_error(r["object_state"][:, :2], WAYPOINTS)) < 0.2
+    _, transport, r = outcome
+    assert np.median(cross_track_error(r["object_state"][:, :2], waypoints(transport))) < 0.2
 
 
 def test_asv_thrust_velocities_and_tensions_within_table_2(outcome):
@@ -141,3 +151,15 @@ def test_heading_of_the_asvs_follows_the_object(outcome):
     _, _, r = outcome
     diff = wrap_angle(r["asv_state"][:, :, 2] - r["object_state"][None, :, 2])
     assert np.degrees(np.abs(diff)).max() < 10.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect: an anchored vessel 13 m past a corner makes the transport stop dead before it; "
+    "the trapezoid half-planes are laid out along the leg after the corner, and the object, still turning, "
+    "cannot reach the side they ask for without first going back (a convexification deadlock)",
+)
+def test_an_obstacle_just_past_a_corner_is_passed():
+    scenario = load_scenario(str(HERE / "corner_obstacle.toml"))
+    results = run(build(config_from_scenario(scenario)))
+    assert bool(results["reached_goal"])
