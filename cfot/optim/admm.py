@@ -34,7 +34,9 @@ class AdmmSettings:
     def __post_init__(self) -> None:
         if not (self.eps_abs > 0 and self.eps_rel >= 0):
             raise ValueError("AdmmSettings: eps_abs must be positive and eps_rel non-negative")
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+        if len(self.rho) != 3 or not all(np.isfinite(r) and r > 0 for r in self.rho):
+            raise ValueError(f"AdmmSettings.rho must be three positive numbers, got {self.rho!r}")
+        if isinstance(self.max_iterations, bool) or not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"AdmmSettings.max_iterations must be a positive integer, got {self.max_iterations!r}")
         if not 0.0 <= self.dual_decay <= 1.0:
             raise ValueError(f"AdmmSettings.dual_decay must be in [0, 1], got {self.dual_decay!r}")
