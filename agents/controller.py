@@ -84,6 +84,11 @@ class AsvController:
     def horizon(self) -> int:
         return self.settings.horizon
 
+    @property
+    def prediction(self) -> Plan | None:
+        """The plan this ASV broadcasts last (after ``command``: the one it applies)."""
+        return self._prediction
+
     def begin(
         self,
         state: np.ndarray,

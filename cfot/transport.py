@@ -188,7 +188,7 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
         tau = np.array([c[0] for c in commands])
         tow = np.array([c[1] for c in commands])
         for i, asv in enumerate(transport.asvs):
-            p = asv._prediction.states[:, :2]
+            p = asv.prediction.states[:, :2]
             others_prev[i] = np.vstack([p[2:], p[-1:]])
         if record.iterations > hardest[1]:
             hardest = (k, record.iterations, record.residuals)

@@ -134,6 +134,9 @@ class ConstantAllocation:
             residual=float(np.abs(force - tau).max()),
         )
 
+    def shift(self) -> None:
+        """Nothing to carry to the next step: the geometry is fixed (the QP warm start stays)."""
+
     def envelope(self) -> tuple[np.ndarray, np.ndarray]:
         """The object's force limits: a box inside {Gamma F} that the allocation can always meet."""
         s = self.settings

@@ -138,8 +138,7 @@ class Coordinator:
         assert self._plan is not None and self._alloc is not None
         alloc = self._alloc
         self._inputs = self._plan.inputs.copy()
-        if hasattr(self.allocation, "shift"):
-            self.allocation.shift()
+        self.allocation.shift()
         record = StepRecord(
             object_force=alloc.force[0].copy(),
             tension=alloc.tension[0].copy(),

@@ -18,8 +18,7 @@ import numpy as np
 from plant.compiled import compiled
 from plant.vessel import Hull
 
-#: RK4 sub-steps per sample: 10 sub-steps of 0.1 s at Ts = 1 s keep the local error
-#: of the fastest mode (sway-yaw, |lambda| < 3 /s) far below the millimetre.
+#: RK4 sub-steps per sample: 10 sub-steps of 0.1 s at Ts = 1 s.
 DEFAULT_SUBSTEPS = 10
 
 

@@ -245,7 +245,7 @@ def rotation(yaw: float) -> np.ndarray:
 
 def wrap_angle(angle):
     """Map angles to (-pi, pi]."""
-    return np.mod(np.asarray(angle) + np.pi, 2.0 * np.pi) - np.pi
+    return np.pi - np.mod(np.pi - np.asarray(angle), 2.0 * np.pi)
 
 
 @dataclass(frozen=True)

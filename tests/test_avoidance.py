@@ -123,15 +123,6 @@ def test_static_rows_only_near_the_obstacle():
     assert static_halfplanes(predicted, [], safety=1.0).step.shape == (0,)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "static_halfplanes' ramp rows cut into the disc when clearance > flat / tan(cone / 2) (17.6 m at the defaults "
-        "flat = 2 m, cone = 13 deg): a ramp row's bound exceeds the disc's support n'c + clearance only by "
-        "flat sin(cone) - clearance (1 - cos(cone)), which turns negative; the docstring says the trapezoid holds "
-        "the whole disc out, without that condition (cfot/optim/avoidance.py, static_halfplanes)"
-    ),
-)
 def test_static_ramp_rows_keep_a_large_disc_out():
     """A large clearance (radius 30 m + safety 10 m), default cone and flat: the ramp rows before and after the
     obstacle still exclude the disc."""

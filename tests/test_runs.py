@@ -57,15 +57,19 @@ def test_every_clearance_holds_at_every_step(outcome):
 
 
 def test_the_transport_gives_way_to_the_agv(outcome):
-    """The AGV crosses the path ahead: the object waits (slows below half the reference speed) near the crossing."""
+    """The AGV has right of way: at their closest approach the object is astern of it, never ahead of its bow."""
     _, transport, r = outcome
     if not transport.config.scenario.moving_obstacles:
         pytest.skip("this scenario has no moving obstacle")
+    agv = transport.config.scenario.moving_obstacles[0]
     track = r["moving_obstacles"][0]
-    d = np.hypot(*(r["object_state"][:, :2] - track).T)
-    near = d < 6.0
-    assert near.any()
-    assert r["object_state"][near, 3].min() < 0.25
+    moving = (r["t"] >= agv.depart) & (r["t"] < agv.arrival)
+    rel = r["object_state"][:, :2] - track
+    d = np.hypot(*rel.T)
+    k = int(np.argmin(np.where(moving, d, np.inf)))
+    heading = (np.asarray(agv.end) - np.asarray(agv.start)) / np.hypot(*(np.asarray(agv.end) - np.asarray(agv.start)))
+    assert d[k] < 6.0, "the transport never met the AGV"
+    assert rel[k] @ heading < 0.0, "the object passed ahead of the AGV"
 
 
 def test_median_cross_track_error_is_small(outcome):

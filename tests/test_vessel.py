@@ -258,13 +258,6 @@ def test_wrap_angle_keeps_the_direction():
     np.testing.assert_allclose(wrap_angle(np.array([0.1, -0.1, 3.0])), [0.1, -0.1, 3.0], atol=1e-15)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "plant/vessel.py wrap_angle is documented to map to (-pi, pi] but computes mod(a + pi, 2 pi) - pi, "
-        "which is [-pi, pi): wrap_angle(pi) = -pi"
-    ),
-)
 def test_wrap_angle_interval_is_the_documented_one():
     """wrap_angle maps to (-pi, pi] as documented: pi stays pi."""
     assert wrap_angle(math.pi) == pytest.approx(math.pi)

@@ -95,8 +95,9 @@ def static_halfplanes(
     In the frame of the encounter (L along the path towards the obstacle, y to the
     chosen side) the rows ask y >= clearance while |L| <= ``flat`` and a ramp of
     ``cone`` degrees before and after it: a trapezoid that holds the whole disc out
-    (at |L| <= flat the offset is the full clearance; beyond, the ramp stays above
-    the disc), which the vessels can follow with gentle heading changes. A separating
+    (at |L| <= flat the offset is the full clearance; beyond, no row asks less than
+    the disc's support along its normal), which the vessels can follow with gentle
+    heading changes. A separating
     tangent that follows the disc round would ask for the turn of a circle of radius
     ``clearance`` at the apex, which the directionally unstable object cannot make.
     """
@@ -115,9 +116,12 @@ def static_halfplanes(
         sign = np.where(L > flat, 1.0, np.where(L < -flat, -1.0, 0.0))
         n = np.sin(slope) * sign[:, None] * back + np.cos(slope * np.abs(sign))[:, None] * side
         anchor = enc.centre + sign[:, None] * flat * back + clearance * side  # the trapezoid's corner
+        # A ramp through the corner clears the disc by flat sin(cone) - clearance (1 - cos(cone)),
+        # negative for a disc wider than flat / tan(cone / 2): never ask less than the disc's support.
+        bound = np.maximum(np.einsum("ij,ij->i", n, anchor), n @ enc.centre + clearance)
         steps.append(near)
         normals.append(n)
-        bounds.append(np.einsum("ij,ij->i", n, anchor))
+        bounds.append(bound)
     return _rows(steps, normals, bounds, penalty)
 
 

@@ -6,7 +6,7 @@
 Infinite bounds are written ``±inf``. The hot path solves with DAQP (a dual active-set
 solver, warm-started from the previous active set), which on the controllers' QPs of
 30-60 variables and 100-200 rows takes tens of microseconds where a freshly built
-proxsuite solver takes milliseconds (``benchmarks/bench_qp.py``). Any solver that
+proxsuite solver takes milliseconds (``python benchmarks/bench_qp.py``). Any solver that
 qpsolvers knows can be named instead, so tests can run the same case on every solver.
 """
 
