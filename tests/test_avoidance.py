@@ -83,9 +83,16 @@ def test_static_rows_keep_the_disc_out(obstacle_east, safety):
     hp = static_halfplanes(predicted, encounters, safety)
     rows_keep_disc_out(hp, centre, 0.6 + safety)
     np.testing.assert_allclose(np.hypot(hp.normal[:, 0], hp.normal[:, 1]), 1.0, rtol=1e-14)
-    # Every row pushes towards the chosen side.
-    side = encounters[0].side * starboard_of(encounters[0].tangent)
-    assert np.all(hp.normal @ side > 0.9)
+    # Every row on the trapezoid pushes towards the chosen side; beyond the ramps' ends the rows are the
+    # separating tangents, pointing from the centre to the predicted position.
+    enc = encounters[0]
+    side = enc.side * starboard_of(enc.tangent)
+    L = (predicted[hp.step] - centre) @ -enc.tangent
+    on_ramp = np.abs(L) <= 2.0 + (0.6 + safety) / math.tan(math.radians(13.0))
+    assert on_ramp.any()
+    assert np.all(hp.normal[on_ramp] @ side > 0.9)
+    toward = predicted[hp.step[~on_ramp]] - centre
+    np.testing.assert_allclose(hp.normal[~on_ramp], toward / np.hypot(*toward.T)[:, None], atol=1e-12)
 
 
 def test_static_rows_form_the_trapezoid():

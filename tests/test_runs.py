@@ -157,13 +157,18 @@ def test_heading_of_the_asvs_follows_the_object(outcome):
     assert np.degrees(np.abs(diff)).max() < 10.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: an anchored vessel 13 m past a corner makes the transport stop dead before it; "
-    "the trapezoid half-planes are laid out along the leg after the corner, and the object, still turning, "
-    "cannot reach the side they ask for without first going back (a convexification deadlock)",
-)
 def test_an_obstacle_just_past_a_corner_is_passed():
+    """An anchored vessel 13 m past a corner, another mid-leg: the transport reaches the goal, clear of both.
+
+    (This scenario once deadlocked: the object came wide out of the corner into the next
+    obstacle's ramp rows and stopped dead; see cfot.optim.avoidance.static_halfplanes.)
+    """
     scenario = load_scenario(str(HERE / "corner_obstacle.toml"))
     results = run(build(config_from_scenario(scenario)))
     assert bool(results["reached_goal"])
+    assert np.hypot(*(results["object_state"][-1, :2] - scenario.waypoints_array()[-1])) < 0.5
+    c = clearances(results)
+    assert c["object_static"] >= OBJECT_LIMITS.safety_distance
+    assert c["asv_static"] >= ASV_LIMITS.safety_distance
+    error = np.hypot(*(body_offsets(results["object_state"], results["asv_state"]) - results["formation_offset"]).transpose(2, 0, 1))
+    assert error[:, 1:].max() <= 2 * 0.01

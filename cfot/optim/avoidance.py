@@ -100,6 +100,11 @@ def static_halfplanes(
     heading changes. A separating
     tangent that follows the disc round would ask for the turn of a circle of radius
     ``clearance`` at the apex, which the directionally unstable object cannot make.
+
+    Beyond the ramps' ends (|L| > flat + clearance / tan(cone)) a ramp row would only
+    fence off the far side of the path: after a corner it squeezed the vessel between
+    an obstacle passed on one side and the next one to be passed on the other, and
+    the object stopped dead. There the rows are the separating tangents instead.
     """
     steps, normals, bounds = [], [], []
     slope = np.deg2rad(cone)
@@ -113,15 +118,18 @@ def static_halfplanes(
         back = -enc.tangent
         side = enc.side * starboard_of(enc.tangent)
         L = rel[near] @ back  # > 0 before the obstacle
+        on_ramp = np.abs(L) <= flat + clearance / np.tan(slope)
+        tangent = rel[near] / np.maximum(dist[near], 1e-9)[:, None]
         sign = np.where(L > flat, 1.0, np.where(L < -flat, -1.0, 0.0))
         n = np.sin(slope) * sign[:, None] * back + np.cos(slope * np.abs(sign))[:, None] * side
         anchor = enc.centre + sign[:, None] * flat * back + clearance * side  # the trapezoid's corner
         # A ramp through the corner clears the disc by flat sin(cone) - clearance (1 - cos(cone)),
         # negative for a disc wider than flat / tan(cone / 2): never ask less than the disc's support.
-        bound = np.maximum(np.einsum("ij,ij->i", n, anchor), n @ enc.centre + clearance)
+        ramp_bound = np.maximum(np.einsum("ij,ij->i", n, anchor), n @ enc.centre + clearance)
+        n = np.where(on_ramp[:, None], n, tangent)
         steps.append(near)
         normals.append(n)
-        bounds.append(bound)
+        bounds.append(np.where(on_ramp, ramp_bound, tangent @ enc.centre + clearance))
     return _rows(steps, normals, bounds, penalty)
 
 
