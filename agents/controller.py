@@ -141,8 +141,9 @@ class AsvController:
             velocity_lower=np.asarray(lim.velocity_min),
             velocity_upper=np.asarray(lim.velocity_max),
             velocity_penalty=s.slack,
-            # J_i tracks the coordinator's latest expected pose; the ADMM term pulls to it less the dual.
-            consensus=[ConsensusTerm(eye, np.zeros((H, 3)), self.Q), ConsensusTerm(eye, np.zeros((H, 3)), self.rho)],
+            # J_i tracks the coordinator's latest expected pose z (weight Q), the ADMM term pulls to
+            # z - u (weight rho): one term of weight Q + rho towards their weighted mean (see _target).
+            consensus=[ConsensusTerm(eye, np.zeros((H, 3)), self.Q + self.rho)],
             halfplanes=halfplanes,
             boxes=[box],
         )
@@ -150,7 +151,7 @@ class AsvController:
         self._origin = state[:3].copy()
         self._dual = self.admm.dual_decay * shifted(self._dual)
         self._word = word
-        self._prediction = self._qp.solve([word.expected, word.expected - self._dual])
+        self._prediction = self._qp.solve([self._target(word)])
         return AsvReply(self._prediction, self._dual.copy(), None)
 
     def respond(self, word: CoordinatorWord) -> AsvReply:
@@ -162,7 +163,7 @@ class AsvController:
         self._applied = self._prediction
         self._word = word
         self._qp.set_box_centres([word.expected[:, :2]])
-        self._prediction = self._qp.solve([word.expected, word.expected - self._dual])
+        self._prediction = self._qp.solve([self._target(word)])
         return AsvReply(self._prediction, self._dual.copy(), res)
 
     def command(self, word: CoordinatorWord) -> tuple[np.ndarray, np.ndarray]:
@@ -182,6 +183,10 @@ class AsvController:
         tau = np.clip(plan.first_input, np.minimum(lo, hi), hi)
         self._applied = None
         return tau, tow.copy()
+
+    def _target(self, word: CoordinatorWord) -> np.ndarray:
+        """|eta - z|_Q^2 + |eta - z + u|_rho^2 = |eta - (z - rho u / (Q + rho))|_(Q + rho)^2 + const."""
+        return word.expected - self._dual * (self.rho / (self.Q + self.rho))
 
     def _feed_forward(self, word: CoordinatorWord) -> tuple[np.ndarray, np.ndarray]:
         """tau_ff(l), l = 0..H-1, and nu(l), l = 1..H, of moving with the object's plan at the formation point."""

@@ -201,9 +201,10 @@ def build_horizon_qp(
     e0 = seed - reference_state
     e0[:, 2] = wrap_angle(e0[:, 2])
     Q = np.asarray(tracking_weight, float)
-    SQ = S * Q[None, :, None]
-    P[:n_u, :n_u] += np.einsum("hik,hij->kj", S, SQ)
-    q[:n_u] += np.einsum("hik,hi->k", SQ, e0)
+    S_flat = S.reshape(6 * H, n_u)
+    SQ = S_flat * np.tile(Q, H)[:, None]
+    P[:n_u, :n_u] += S_flat.T @ SQ
+    q[:n_u] += SQ.T @ e0.ravel()
 
     # Input: 1/2 |tau_seed + delta - tau_ff|_R^2.
     R = np.tile(np.asarray(input_weight, float), H)
@@ -214,13 +215,12 @@ def build_horizon_qp(
     maps = []
     for term in consensus:
         _check("consensus.G", term.G, (H, 3, 3))
-        M = np.einsum("hij,hjk->hik", term.G, S_pose)  # [H, 3, n_u]
-        W = np.asarray(term.weight, float)
-        MW = M * W[None, :, None]
-        P[:n_u, :n_u] += np.einsum("hik,hij->kj", M, MW)
+        M = np.matmul(term.G, S_pose).reshape(3 * H, n_u)  # [3H, n_u]
+        MW = M * np.tile(np.asarray(term.weight, float), H)[:, None]
+        P[:n_u, :n_u] += M.T @ MW
         base = np.einsum("hij,hj->hi", term.G, seed[:, :3]) + term.c
         MtW = np.zeros((n, 3 * H))
-        MtW[:n_u] = MW.transpose(2, 0, 1).reshape(n_u, 3 * H)
+        MtW[:n_u] = MW.T
         maps.append((MtW, base))
 
     rows_C, rows_l, rows_u = [], [], []
