@@ -13,32 +13,23 @@ from typing import Callable
 import numpy as np
 
 from agents.controller import AsvController, AsvSettings
+from agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
-from cfot.optim.avoidance import forecast, plan_encounters
-from coordinator.allocation import AllocationSettings, ConstantAllocation, TowlineAllocation
+from cfot.optim.avoidance import forecast
+from cfot.settings import RunSettings, World, check_tables, settings, world
+from cfot.settings import initial_states as start_states
+from coordinator.allocation import AllocationSettings
 from coordinator.negotiation import Coordinator
-from coordinator.object_mpc import ObjectController, ObjectSettings
+from coordinator.object_mpc import ObjectSettings
+from coordinator.setup import build_coordinator
 from plant.catenary import MODEL_SCALE, Catenary
 from plant.discrete import DiscreteModel
 from plant.formation import TowGeometry
-from plant.reference import Reference, ReferenceSettings, make_reference
-from plant.scenario import Scenario, ScenarioError, override
+from plant.reference import Reference, ReferenceSettings
+from plant.scenario import Scenario, ScenarioError
 from plant.simulator import PLANT_KINDS, CoupledPlant, IdealPlant
-from plant.vessel import ASV_LIMITS, CYBERSHIP_II, DAMPING_KINDS, OBJECT_LIMITS, Hull, froude_scaled
 
 CONFIGURATIONS = ("constant", "towline")
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    """How a run starts and ends."""
-
-    goal_tolerance: float = 0.5  # m: the run ends when the object is this close to the last waypoint, at rest
-    goal_speed: float = 0.05  # m/s: "at rest"
-    extra_time: float = 200.0  # s beyond the reference's duration before the run fails
-    object_scale: float = 2.0  # the object is CyberShip II Froude-scaled by this length factor
-    damping: str = "linear"  # "linear" (the paper's) or "nonlinear" (Skjetne et al. 2004)
-    coupled_substeps: int = 200  # RK4 sub-steps per sample of the coupled plant
 
 
 @dataclass(frozen=True)
@@ -58,22 +49,15 @@ class TransportConfig:
             raise ValueError(f"configuration must be one of {CONFIGURATIONS}, got {self.configuration!r}")
         if self.plant not in PLANT_KINDS:
             raise ValueError(f"plant must be one of {PLANT_KINDS}, got {self.plant!r}")
-        if self.run.damping not in DAMPING_KINDS:
-            raise ValueError(f"run.damping must be one of {DAMPING_KINDS}, got {self.run.damping!r}")
-
-
-#: The optional tables a scenario file may hold, and the settings each overrides.
-TABLES = ("run", "asv", "object", "admm", "allocation", "reference")
+        if self.object.horizon != self.asv.horizon:
+            raise ValueError(f"the object's horizon ({self.object.horizon}) must equal the ASVs' ({self.asv.horizon})")
 
 
 def config_from_scenario(scenario: Scenario, **choices) -> TransportConfig:
     """A TransportConfig from a scenario's optional tables (refusing unknown ones)."""
+    check_tables(scenario)
     base = TransportConfig(scenario=scenario, **choices)
-    updates = {}
-    for name, table in scenario.tables.items():
-        if name not in TABLES:
-            raise ScenarioError(f"{scenario.source}: [{name}]: unknown table; valid tables are {', '.join(TABLES)}")
-        updates[name] = override(getattr(base, name), table, name)
+    updates = {name: settings(scenario, name, getattr(base, name)) for name in scenario.tables}
     try:
         return replace(base, **updates)
     except ValueError as err:
@@ -85,14 +69,46 @@ class Transport:
     """Everything a run needs, built from a TransportConfig."""
 
     config: TransportConfig
-    reference: Reference
-    geometry: TowGeometry
-    object_model: DiscreteModel
-    asv_model: DiscreteModel
+    world: World
     coordinator: Coordinator
     asvs: list[AsvController]
     plant: IdealPlant | CoupledPlant
-    force_limits: tuple[np.ndarray, np.ndarray]
+
+    @property
+    def reference(self) -> Reference:
+        return self.world.reference
+
+    @property
+    def geometry(self) -> TowGeometry:
+        return self.world.geometry
+
+    @property
+    def object_model(self) -> DiscreteModel:
+        return self.world.object_model
+
+    @property
+    def asv_model(self) -> DiscreteModel:
+        return self.world.asv_model
+
+    @property
+    def force_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        ctrl = self.coordinator.controller
+        return ctrl.force_lower, ctrl.force_upper
+
+
+def build(config: TransportConfig) -> Transport:
+    w = world(config.scenario, config.run, config.reference)
+    coordinator = build_coordinator(w, config.configuration, config.object, config.admm, config.allocation)
+    asvs = [build_agent(w, i, config.asv, config.admm) for i in range(w.geometry.n_asv)]
+    return Transport(config, w, coordinator, asvs, build_plant(w, config.plant))
+
+
+def build_plant(w: World, kind: str) -> IdealPlant | CoupledPlant:
+    if kind == "ideal":
+        return IdealPlant(w.object_model, w.asv_model)
+    if kind == "coupled":
+        return CoupledPlant(w.object_model, w.asv_model, w.geometry, MODEL_SCALE, lead_line(w.geometry, MODEL_SCALE), w.run.coupled_substeps)
+    raise ValueError(f"plant must be one of {PLANT_KINDS}, got {kind!r}")
 
 
 def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
@@ -100,49 +116,30 @@ def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
     return Catenary(length=geometry.lead_distance - 0.004, weight_per_length=side.weight_per_length, axial_stiffness=side.axial_stiffness)
 
 
-def build(config: TransportConfig) -> Transport:
-    sc = config.scenario
-    H = config.asv.horizon
-    if config.object.horizon != H:
-        raise ValueError(f"the object's horizon ({config.object.horizon}) must equal the ASVs' ({H})")
-    hull_asv = Hull(CYBERSHIP_II, config.run.damping)
-    hull_obj = Hull(froude_scaled(CYBERSHIP_II, config.run.object_scale, "object"), config.run.damping)
-    asv_model = DiscreteModel(hull_asv, sc.dt)
-    object_model = DiscreteModel(hull_obj, sc.dt)
-    reference = make_reference(sc.waypoints_array(), sc.speed, sc.dt, config.reference)
-    geometry = TowGeometry()
-    catenary = MODEL_SCALE
-    if config.configuration == "constant":
-        allocation = ConstantAllocation(geometry, catenary, config.allocation, H)
-    else:
-        allocation = TowlineAllocation(geometry, catenary, config.allocation, H)
-    lo, hi = allocation.envelope()
-    statics = sc.static_array()
-    encounters = plan_encounters(reference.path, statics[:, :2], statics[:, 2])
-    obj_ctrl = ObjectController(object_model, lo, hi, config.object, config.admm, OBJECT_LIMITS)
-    coordinator = Coordinator(obj_ctrl, allocation, reference, encounters, sc.moving_obstacles, config.admm.max_iterations)
-    asvs = [AsvController(i, asv_model, config.asv, config.admm, ASV_LIMITS) for i in range(geometry.n_asv)]
-    if config.plant == "ideal":
-        plant = IdealPlant(object_model, asv_model)
-    else:
-        plant = CoupledPlant(object_model, asv_model, geometry, catenary, lead_line(geometry, catenary), config.run.coupled_substeps)
-    return Transport(config, reference, geometry, object_model, asv_model, coordinator, asvs, plant, (lo, hi))
+def rest_offsets(w: World, configuration: str, allocation: AllocationSettings) -> np.ndarray:
+    """Where the ASVs start, at rest: the constant offsets, or the side lines at their nominal span."""
+    g = w.geometry
+    if configuration == "constant":
+        return g.constant_offsets()
+    span = allocation.nominal_span
+    return np.array([g.side_offset_from_spans(span, span, 1), g.side_offset_from_spans(span, span, -1), g.lead_offset()])
 
 
-@dataclass
-class Timing:
-    asv: float = 0.0
-    coordinator: float = 0.0
-
-
-def initial_states(transport: Transport) -> tuple[np.ndarray, np.ndarray]:
+def initial_states(transport: Transport) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """At rest, in formation, the object on the first waypoint heading along the first leg."""
-    ref = transport.reference
-    obj = np.array([ref.position[0, 0], ref.position[0, 1], ref.yaw[0], 0.0, 0.0, 0.0])
-    offsets = transport.coordinator.allocation.allocate(np.zeros((transport.config.asv.horizon, 3))).offsets[0]
-    c, s = np.cos(obj[2]), np.sin(obj[2])
-    asvs = np.array([[obj[0] + c * o[0] - s * o[1], obj[1] + s * o[0] + c * o[1], obj[2], 0, 0, 0] for o in offsets])
+    offsets = rest_offsets(transport.world, transport.config.configuration, transport.config.allocation)
+    obj, asvs = start_states(transport.world, offsets)
     return obj, asvs, offsets
+
+
+def arrived(w: World, time: float, object_state: np.ndarray) -> bool:
+    """The run's end: the reference is over and the object is at rest near the last waypoint."""
+    goal = w.scenario.waypoints_array()[-1]
+    return (
+        time >= w.reference.duration
+        and np.hypot(*(object_state[:2] - goal)) <= w.run.goal_tolerance
+        and np.hypot(object_state[3], object_state[4]) <= w.run.goal_speed
+    )
 
 
 def run(transport: Transport, progress: Callable[[int, float], None] | None = None) -> dict[str, np.ndarray]:
@@ -155,7 +152,6 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
     dt, H = sc.dt, cfg.asv.horizon
     N, M = transport.geometry.n_asv, transport.geometry.n_lines
     obj, asvs, offsets0 = initial_states(transport)
-    goal = sc.waypoints_array()[-1]
     limit_steps = int(np.ceil((transport.reference.duration + cfg.run.extra_time) / dt))
 
     t_log = [0.0]
@@ -213,8 +209,7 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
         asv_log.append(asvs.copy())
         if progress is not None:
             progress(k, coord.clock.index / max(len(transport.reference.t) - 1, 1))
-        at_end = coord.clock.index >= len(transport.reference.t) - 1
-        if at_end and np.hypot(*(obj[:2] - goal)) <= cfg.run.goal_tolerance and np.hypot(obj[3], obj[4]) <= cfg.run.goal_speed:
+        if arrived(transport.world, t + dt, obj):
             reached = True
             break
 
