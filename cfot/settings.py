@@ -12,10 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from cfot.optim.avoidance import Encounter, plan_encounters
+from plant.catenary import MODEL_SCALE, Catenary
 from plant.discrete import DiscreteModel
 from plant.formation import TowGeometry
 from plant.reference import Reference, ReferenceSettings, make_reference
 from plant.scenario import Scenario, ScenarioError, override
+from plant.simulator import PLANT_KINDS, CoupledPlant, IdealPlant
 from plant.vessel import CYBERSHIP_II, DAMPING_KINDS, Hull, froude_scaled
 
 #: The optional tables a scenario file may hold; each overrides one settings class.
@@ -94,3 +96,66 @@ def initial_states(w: World, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarra
     c, s = np.cos(obj[2]), np.sin(obj[2])
     asvs = np.array([[obj[0] + c * o[0] - s * o[1], obj[1] + s * o[0] + c * o[1], obj[2], 0, 0, 0] for o in offsets])
     return obj, asvs
+
+
+def rest_offsets(w: World, configuration: str, nominal_span: float) -> np.ndarray:
+    """Where the ASVs start, at rest: the constant offsets, or the side lines at their nominal span."""
+    g = w.geometry
+    if configuration == "constant":
+        return g.constant_offsets()
+    return np.array([g.side_offset_from_spans(nominal_span, nominal_span, 1), g.side_offset_from_spans(nominal_span, nominal_span, -1), g.lead_offset()])
+
+
+def arrived(w: World, time: float, object_state: np.ndarray) -> bool:
+    """The run's end: the reference is over and the object is at rest near the last waypoint."""
+    goal = w.scenario.waypoints_array()[-1]
+    return (
+        time >= w.reference.duration
+        and np.hypot(*(object_state[:2] - goal)) <= w.run.goal_tolerance
+        and np.hypot(object_state[3], object_state[4]) <= w.run.goal_speed
+    )
+
+
+def step_limit(w: World) -> int:
+    """Steps after which a run that has not arrived fails."""
+    return int(np.ceil((w.reference.duration + w.run.extra_time) / w.scenario.dt))
+
+
+def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
+    """ASV 3's line: the side lines' make, long enough to span its 1.255 m without sagging much."""
+    return Catenary(length=geometry.lead_distance - 0.004, weight_per_length=side.weight_per_length, axial_stiffness=side.axial_stiffness)
+
+
+def build_plant(w: World, kind: str) -> IdealPlant | CoupledPlant:
+    if kind == "ideal":
+        return IdealPlant(w.object_model, w.asv_model)
+    if kind == "coupled":
+        return CoupledPlant(w.object_model, w.asv_model, w.geometry, MODEL_SCALE, lead_line(w.geometry, MODEL_SCALE), w.run.coupled_substeps)
+    raise ValueError(f"plant must be one of {PLANT_KINDS}, got {kind!r}")
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    """What each process of a distributed run is told on its command line."""
+
+    run: str = "cfot"  # run id: the key namespace cfot/<run>/...
+    scenario: str = "rotterdam"  # builtin name or TOML file
+    configuration: str = "constant"  # "constant" or "towline"
+    plant: str = "ideal"  # "ideal" or "coupled" (the plant process only)
+    clock: str = "lockstep"  # "lockstep" or "realtime"
+    time_scale: float = 1.0  # realtime: simulated seconds per wall second
+    deadline: float = 10.0  # s: the longest a lockstep wait lasts before a message is taken as lost
+    startup: float = 60.0  # s: how long the plant waits for every participant to join
+    out: str | None = None  # the plant writes results.npz here
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be lockstep or realtime, got {self.clock!r}")
+        if not (self.time_scale > 0 and self.deadline > 0 and self.startup > 0):
+            raise ValueError("time_scale, deadline and startup must be positive")
+
+    def round_timeout(self, dt: float) -> float:
+        """How long a participant waits for one message of a negotiation round."""
+        if self.clock == "lockstep":
+            return self.deadline
+        return 0.25 * dt / self.time_scale

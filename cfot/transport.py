@@ -16,13 +16,13 @@ from agents.controller import AsvController, AsvSettings
 from agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import forecast
-from cfot.settings import RunSettings, World, check_tables, settings, world
+from cfot.record import Recorder
+from cfot.settings import RunSettings, World, arrived, build_plant, check_tables, rest_offsets, settings, step_limit, world
 from cfot.settings import initial_states as start_states
 from coordinator.allocation import AllocationSettings
 from coordinator.negotiation import Coordinator
 from coordinator.object_mpc import ObjectSettings
 from coordinator.setup import build_coordinator
-from plant.catenary import MODEL_SCALE, Catenary
 from plant.discrete import DiscreteModel
 from plant.formation import TowGeometry
 from plant.reference import Reference, ReferenceSettings
@@ -103,43 +103,11 @@ def build(config: TransportConfig) -> Transport:
     return Transport(config, w, coordinator, asvs, build_plant(w, config.plant))
 
 
-def build_plant(w: World, kind: str) -> IdealPlant | CoupledPlant:
-    if kind == "ideal":
-        return IdealPlant(w.object_model, w.asv_model)
-    if kind == "coupled":
-        return CoupledPlant(w.object_model, w.asv_model, w.geometry, MODEL_SCALE, lead_line(w.geometry, MODEL_SCALE), w.run.coupled_substeps)
-    raise ValueError(f"plant must be one of {PLANT_KINDS}, got {kind!r}")
-
-
-def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
-    """ASV 3's line: the side lines' make, long enough to span its 1.255 m without sagging much."""
-    return Catenary(length=geometry.lead_distance - 0.004, weight_per_length=side.weight_per_length, axial_stiffness=side.axial_stiffness)
-
-
-def rest_offsets(w: World, configuration: str, allocation: AllocationSettings) -> np.ndarray:
-    """Where the ASVs start, at rest: the constant offsets, or the side lines at their nominal span."""
-    g = w.geometry
-    if configuration == "constant":
-        return g.constant_offsets()
-    span = allocation.nominal_span
-    return np.array([g.side_offset_from_spans(span, span, 1), g.side_offset_from_spans(span, span, -1), g.lead_offset()])
-
-
 def initial_states(transport: Transport) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """At rest, in formation, the object on the first waypoint heading along the first leg."""
-    offsets = rest_offsets(transport.world, transport.config.configuration, transport.config.allocation)
+    offsets = rest_offsets(transport.world, transport.config.configuration, transport.config.allocation.nominal_span)
     obj, asvs = start_states(transport.world, offsets)
     return obj, asvs, offsets
-
-
-def arrived(w: World, time: float, object_state: np.ndarray) -> bool:
-    """The run's end: the reference is over and the object is at rest near the last waypoint."""
-    goal = w.scenario.waypoints_array()[-1]
-    return (
-        time >= w.reference.duration
-        and np.hypot(*(object_state[:2] - goal)) <= w.run.goal_tolerance
-        and np.hypot(object_state[3], object_state[4]) <= w.run.goal_speed
-    )
 
 
 def run(transport: Transport, progress: Callable[[int, float], None] | None = None) -> dict[str, np.ndarray]:
@@ -152,14 +120,9 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
     dt, H = sc.dt, cfg.asv.horizon
     N, M = transport.geometry.n_asv, transport.geometry.n_lines
     obj, asvs, offsets0 = initial_states(transport)
-    limit_steps = int(np.ceil((transport.reference.duration + cfg.run.extra_time) / dt))
+    limit_steps = step_limit(transport.world)
 
-    t_log = [0.0]
-    obj_log, asv_log = [obj.copy()], [asvs.copy()]
-    tau_log, tow_log, obj_tau_log = [], [], []
-    tension_log, span_log, angle_log = [], [], []
-    offset_log = [offsets0.copy()]
-    iters_log, seconds_log = [], []
+    recorder = Recorder(transport.world, obj, asvs, offsets0)
     hardest = (-1, -1, None)
     others_prev = [None] * N
     reached = False
@@ -190,54 +153,15 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
             hardest = (k, record.iterations, record.residuals)
         step = transport.plant.step(obj, asvs, record.object_force, tau, tow)
         obj, asvs = step.object_state, step.asv_states
-        tau_log.append(tau)
-        tow_log.append(tow)
-        obj_tau_log.append(step.object_force)
-        if step.tension is not None:
-            tension_log.append(step.tension)
-            span_log.append(step.span)
-            angle_log.append(transport.geometry.angles(_offsets_of(obj, asvs)))
-        else:
-            tension_log.append(record.tension)
-            span_log.append(record.span)
-            angle_log.append(record.angle)
-        offset_log.append(record.offsets_next)
-        iters_log.append(record.iterations)
-        seconds_log.append(seconds)
-        t_log.append(t + dt)
-        obj_log.append(obj.copy())
-        asv_log.append(asvs.copy())
+        recorder.step(t + dt, step, tau, tow, record.tension, record.span, record.angle, record.offsets_next, record.iterations, seconds)
         if progress is not None:
             progress(k, coord.clock.index / max(len(transport.reference.t) - 1, 1))
         if arrived(transport.world, t + dt, obj):
             reached = True
             break
 
-    K = len(iters_log)
-    times = np.array(t_log)
-    moving = sc.moving_positions(times) if sc.moving_obstacles else np.zeros((0, K + 1, 2))
-    results = {
-        "t": times,
-        "object_state": np.array(obj_log),
-        "asv_state": np.array(asv_log).transpose(1, 0, 2),
-        "asv_tau": np.array(tau_log).transpose(1, 0, 2),
-        "asv_tow": np.array(tow_log).transpose(1, 0, 2),
-        "object_tau": np.array(obj_tau_log),
-        "towline_tension": np.array(tension_log).reshape(K, M),
-        "towline_span": np.array(span_log).reshape(K, M),
-        "towline_angle": np.array(angle_log).reshape(K, M),
-        "formation_offset": np.array(offset_log).transpose(1, 0, 2),
-        "admm_iterations": np.array(iters_log, dtype=int),
-        "step_seconds": np.array(seconds_log),
-        "reference": transport.reference.position.copy(),
-        "static_obstacles": sc.static_array(),
-        "moving_obstacles": moving,
-        "moving_obstacle_radii": np.array([m.radius for m in sc.moving_obstacles]),
-        "damping": np.array(cfg.run.damping),
-        "reached_goal": np.array(reached),
-        "object_force_lower": transport.force_limits[0],
-        "object_force_upper": transport.force_limits[1],
-    }
+    results = recorder.results(reached, cfg.run.damping)
+    results["object_force_lower"], results["object_force_upper"] = transport.force_limits
     k_hard, _, history = hardest
     if history:
         results["residual_history_step"] = np.array(k_hard)
@@ -247,9 +171,3 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
         results["dual_tolerance"] = np.array([min(r.dual_tolerance for r in it) for it in history])
     return results
 
-
-def _offsets_of(obj: np.ndarray, asvs: np.ndarray) -> np.ndarray:
-    """The ASVs' actual positions in the object's body frame [N, 2]."""
-    c, s = np.cos(obj[2]), np.sin(obj[2])
-    d = asvs[:, :2] - obj[:2]
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)

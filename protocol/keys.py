@@ -168,6 +168,11 @@ def agent_command_selector(run: str) -> str:
     return f"{ROOT}/{check_run_id(run)}/agent/*/command"
 
 
+def command_selector(run: str) -> str:
+    """``cfot/<run>/**/command``: the ASVs' and the coordinator's commands (the plant listens)."""
+    return f"{ROOT}/{check_run_id(run)}/**/command"
+
+
 def heartbeat_selector(run: str) -> str:
     """``cfot/<run>/**/heartbeat``: every participant's heartbeat."""
     return f"{ROOT}/{check_run_id(run)}/**/heartbeat"

@@ -286,8 +286,8 @@ class AsvPrediction(Payload):
         Array(("H", 3)), FORCE_UNITS, "predicted own-motion inputs tau_i(k..k+H-1|k), body frame"
     )
     dual: np.ndarray = wire(
-        Array(("H", 3)), "cost/m, cost/m, cost/rad",
-        "ADMM dual variable lambda_i over the horizon, per [north, east, yaw]",
+        Array(("H", 3)), POSE_UNITS,
+        "ADMM scaled dual u_i = lambda_i / rho over the horizon, per [north, east, yaw]",
     )
     primal_residual: float = wire(
         Float(minimum=0.0), "m (mixed with rad)", "2-norm of eta_i - z_i over the horizon"
@@ -356,6 +356,9 @@ class ObjectCommand(Payload):
     )
     iterations: int = wire(Int(), "", "ADMM iterations used in step k")
     step_seconds: float = wire(Float(minimum=0.0), "s", "wall time of the negotiation")
+    reused_predictions: np.ndarray = wire(
+        Array(("N",)), "", "per ASV (row i-1): iterations of step k in which its last prediction stood in for a missing one"
+    )
 
 
 @message_kind(

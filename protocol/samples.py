@@ -91,6 +91,7 @@ def sample_payloads(sizes: SampleSizes = SampleSizes(), seed: int = 0) -> dict[K
             formation_offsets=rng.normal(size=(n, 2)),
             iterations=2,
             step_seconds=0.03,
+            reused_predictions=np.array([0.0, 1.0, 0.0][:n] + [0.0] * max(0, n - 3)),
         ),
         Kind.STEP_CONTROL: StepControl(action=Action.ITERATE),
         Kind.HEARTBEAT: Heartbeat(role=Role.AGENT, status="running"),

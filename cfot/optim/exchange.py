@@ -31,3 +31,71 @@ class AsvReply:
     prediction: Plan  # its predicted states and inputs
     scaled_dual: np.ndarray  # [H, 3] u_i = lambda_i / rho
     residuals: Residuals | None  # of the word just received (None at the first iteration)
+
+
+# ---------------------------------------------------------------- on the wire
+# The same words and replies as protocol payloads (protocol.messages), both ways.
+
+
+def plan_payload(words: list[CoordinatorWord], stop: bool):
+    from protocol.messages import CoordinatorPlan
+
+    return CoordinatorPlan(
+        object_states=words[0].object_states,
+        expected=np.stack([w.expected for w in words]),
+        tow_forces=np.stack([w.tow for w in words]),
+        formation_offsets=np.stack([w.offset for w in words]),
+        stop=stop,
+    )
+
+
+def words_of(plan) -> list[CoordinatorWord]:
+    """The coordinator's words to each ASV, from a CoordinatorPlan payload."""
+    return [
+        CoordinatorWord(
+            expected=np.array(plan.expected[i]),
+            tow=np.array(plan.tow_forces[i]),
+            object_states=np.array(plan.object_states),
+            offset=np.array(plan.formation_offsets[i]),
+        )
+        for i in range(plan.expected.shape[0])
+    ]
+
+
+def prediction_payload(asv: int, reply: AsvReply):
+    """An AsvPrediction for ASV ``asv`` (1-based); residuals of the first iteration are zero, not converged."""
+    from protocol.messages import AsvPrediction
+
+    res = reply.residuals
+    return AsvPrediction(
+        asv=asv,
+        states=reply.prediction.states,
+        inputs=reply.prediction.inputs,
+        dual=reply.scaled_dual,
+        primal_residual=0.0 if res is None else res.primal,
+        dual_residual=0.0 if res is None else res.dual,
+        primal_tolerance=0.0 if res is None else res.primal_tolerance,
+        dual_tolerance=0.0 if res is None else res.dual_tolerance,
+        converged=False if res is None else res.converged,
+    )
+
+
+def reply_of(prediction, first: bool) -> AsvReply:
+    """An AsvReply from an AsvPrediction payload (``first``: the step's first iteration, no residuals yet)."""
+    residuals = None
+    if not first:
+        residuals = Residuals(prediction.primal_residual, prediction.dual_residual, prediction.primal_tolerance, prediction.dual_tolerance)
+    plan = Plan(states=np.array(prediction.states), inputs=np.array(prediction.inputs), slack=np.zeros(0))
+    return AsvReply(plan, np.array(prediction.dual), residuals)
+
+
+def stand_in(last: AsvReply, steps: int = 0) -> AsvReply:
+    """A missing ASV's reply: its last broadcast prediction, shifted by ``steps`` samples, not converged."""
+    states, inputs = last.prediction.states, last.prediction.inputs
+    if steps:
+        states = np.vstack([states[steps:], np.repeat(states[-1:], steps, axis=0)])
+        inputs = np.vstack([inputs[steps:], np.zeros((steps, 3))])
+        dual = np.zeros_like(last.scaled_dual)
+    else:
+        dual = last.scaled_dual
+    return AsvReply(Plan(states=states.copy(), inputs=inputs.copy(), slack=np.zeros(0)), dual.copy(), Residuals(np.inf, np.inf, 0.0, 0.0))

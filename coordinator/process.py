@@ -1,0 +1,125 @@
+"""``cfot coordinator``: the object's MPC, the allocation and the negotiation, over Zenoh.
+
+A thin shell around ``coordinator.negotiation.Coordinator``: on each PlantState it
+opens the step (CoordinatorPlan, iteration 0), gathers the agents' AsvPredictions of
+each iteration, and answers with the next CoordinatorPlan, until the stopping rule or
+the cap ends the step (a plan with ``stop``) and it sends the ObjectCommand to the
+plant. A prediction that does not come within the round's deadline is replaced by the
+agent's last broadcast prediction (shifted by the steps elapsed), and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from cfot.optim.admm import AdmmSettings
+from cfot.optim.exchange import AsvReply, plan_payload, reply_of, stand_in
+from cfot.optim.mpc import Plan
+from cfot.settings import ProcessOptions, RunSettings, settings, world
+from coordinator.allocation import AllocationSettings
+from coordinator.object_mpc import ObjectSettings
+from coordinator.setup import build_coordinator
+from plant.reference import ReferenceSettings
+from plant.scenario import load_scenario
+from protocol.errors import ReceiveTimeout
+from protocol.keys import plant_state_key, prediction_selector
+from protocol.messages import ObjectCommand
+from protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+
+log = logging.getLogger("cfot.coordinator")
+
+
+def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
+    scenario = load_scenario(options.scenario)
+    w = world(scenario, settings(scenario, "run", RunSettings()), settings(scenario, "reference", ReferenceSettings()))
+    coordinator = build_coordinator(
+        w,
+        options.configuration,
+        settings(scenario, "object", ObjectSettings()),
+        settings(scenario, "admm", AdmmSettings()),
+        settings(scenario, "allocation", AllocationSettings()),
+    )
+    n = w.geometry.n_asv
+    timeout = options.round_timeout(scenario.dt)
+    with open_session(zenoh_config(connection)) as session, Participant(session, options.run, "coordinator") as me:
+        me.watch(lambda key, alive: log.warning("%s %s", key, "joined" if alive else "left"))
+        states = me.subscribe(plant_state_key(options.run))
+        predictions = me.subscribe(prediction_selector(options.run))
+        me.declare_alive()  # after subscribing: the plant starts once everyone is alive
+        last: list[tuple[int, AsvReply] | None] = [None] * n
+        while True:
+            try:
+                message = states.receive(options.startup + options.deadline)
+            except ReceiveTimeout as err:
+                log.error("the plant went quiet: %s", err)
+                return 1
+            state = message.payload
+            if state.done:
+                return 0
+            k = message.header.step
+            started = time.perf_counter()
+            words = coordinator.begin(state.time, state.object_state, state.asv_states)
+            me.publish(plan_payload(words, False), step=k, iteration=0)
+            reused = np.zeros(n)
+            s = 1
+            while True:
+                got = _gather(predictions, k, s, n, timeout)
+                replies = []
+                for i in range(n):
+                    if i in got:
+                        reply = reply_of(got[i], first=(s == 1))
+                        last[i] = (k, reply)
+                    else:
+                        reused[i] += 1
+                        reply = stand_in(last[i][1], k - last[i][0]) if last[i] else _from_word(words[i], state.asv_states[i])
+                        log.warning("step %d iteration %d: no prediction from agent/%d, reusing its last", k, s, i + 1)
+                    replies.append(reply)
+                words, stop = coordinator.iterate(replies)
+                if stop:
+                    me.publish(plan_payload(words, True), step=k, iteration=s - 1)
+                    break
+                me.publish(plan_payload(words, False), step=k, iteration=s)
+                s += 1
+            record = coordinator.finish()
+            me.publish(
+                ObjectCommand(
+                    tau=record.object_force,
+                    towline_tension=record.tension,
+                    towline_span=record.span,
+                    towline_angle=record.angle,
+                    formation_offsets=record.offsets_next,
+                    iterations=record.iterations,
+                    step_seconds=time.perf_counter() - started,
+                    reused_predictions=reused,
+                ),
+                step=k,
+                iteration=record.iterations,
+            )
+
+
+def _gather(subscription, step: int, iteration: int, n: int, timeout: float) -> dict:
+    """The AsvPrediction payloads of (step, iteration) from each agent that sends one in time."""
+    got: dict[int, object] = {}
+    deadline = time.monotonic() + timeout
+    while len(got) < n:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            break
+        try:
+            message = subscription.receive(remaining, where=lambda m: m.header.step == step and m.header.iteration == iteration)
+        except ReceiveTimeout:
+            break
+        got[message.payload.asv - 1] = message.payload
+    return got
+
+
+def _from_word(word, state: np.ndarray) -> AsvReply:
+    """A stand-in for an agent never heard from: at the coordinator's expected poses."""
+    from cfot.optim.admm import Residuals
+
+    H = word.expected.shape[0]
+    states = np.vstack([state, np.column_stack([word.expected, np.zeros((H, 3))])])
+    return AsvReply(Plan(states=states, inputs=np.zeros((H, 3)), slack=np.zeros(0)), np.zeros((H, 3)), Residuals(np.inf, np.inf, 0.0, 0.0))

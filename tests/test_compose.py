@@ -1,0 +1,294 @@
+"""The compose deployment: a zenoh router and one container per process, each its client.
+
+No Docker engine runs here, so the files are checked for what the engine and the
+processes will rely on: the compose file against the Compose specification's schema,
+the zenoh configs by zenoh itself (and by a router and clients opened from them on
+loopback), the commands by the project's own parser, the Dockerfile and its context.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import json
+import re
+import shlex
+import socket
+import threading
+import time
+import tomllib
+from importlib.metadata import version
+from pathlib import Path
+
+import jsonschema
+import pytest
+import yaml
+import zenoh
+
+from protocol.session import ConnectionSettings, zenoh_config
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE_FILE = ROOT / "docker-compose.yml"
+COMPOSE_SCHEMA = Path(__file__).resolve().parents[2] / "shared/data/compose-spec/compose-spec.json"
+PROCESSES = ("plant", "coordinator", "agent1", "agent2", "agent3")
+AGENT_IDS = (1, 2, 3)
+RUN = "rotterdam"
+WAIT_S = 5.0  # s, bound on every zenoh wait below
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    return yaml.safe_load(COMPOSE_FILE.read_text())
+
+
+def _json(config: zenoh.Config, key: str):
+    return json.loads(config.get_json(key))
+
+
+def _bind_mounts(service: dict) -> dict[str, dict]:
+    """target -> long-syntax mount, for the service's bind mounts (short syntax read too)."""
+    mounts = {}
+    for volume in service.get("volumes", []):
+        if isinstance(volume, str):
+            source, target, *mode = volume.split(":")
+            volume = {"type": "bind" if source.startswith((".", "/")) else "volume",
+                      "source": source, "target": target, "read_only": mode == ["ro"]}
+        if volume["type"] == "bind":
+            mounts[volume["target"]] = volume
+    return mounts
+
+
+def _environment(service: dict) -> dict[str, str]:
+    env = service.get("environment", {})
+    if isinstance(env, list):
+        env = dict(item.split("=", 1) for item in env)
+    return {key: str(value) for key, value in env.items()}
+
+
+def _depends_on(service: dict) -> set[str]:
+    return set(service.get("depends_on", []))  # list form, or the mapping's keys
+
+
+def _command(service: dict) -> list[str]:
+    command = service["command"]
+    return shlex.split(command) if isinstance(command, str) else [str(word) for word in command]
+
+
+def _flag(command: list[str], flag: str) -> str:
+    assert command.count(flag) == 1, f"{flag} should appear once in {command}"
+    return command[command.index(flag) + 1]
+
+
+def _client_config_source(compose: dict, name: str) -> Path:
+    """The host file that $ZENOH_CONFIG names inside the service's container."""
+    service = compose["services"][name]
+    target = _environment(service).get("ZENOH_CONFIG")
+    assert target, f"{name} does not set ZENOH_CONFIG"
+    mounts = _bind_mounts(service)
+    assert target in mounts, f"{name}: ZENOH_CONFIG={target} is not a mounted file ({sorted(mounts)})"
+    return ROOT / mounts[target]["source"]
+
+
+def test_compose_file_follows_the_compose_specification(compose):
+    if not COMPOSE_SCHEMA.is_file():
+        pytest.skip(f"the Compose schema is not beside the checkout (looked for {COMPOSE_SCHEMA})")
+    schema = json.loads(COMPOSE_SCHEMA.read_text())
+    jsonschema.Draft7Validator.check_schema(schema)  # the draft its $schema names
+    errors = sorted(jsonschema.Draft7Validator(schema).iter_errors(compose), key=lambda e: e.json_path)
+    assert not errors, "\n".join(f"{e.json_path}: {e.message}" for e in errors)
+    assert "version" not in compose, "the Compose spec has no top-level version (it is obsolete)"
+
+
+def test_there_is_a_router_and_one_container_per_process(compose):
+    assert set(compose["services"]) == {"router", *PROCESSES}
+
+
+def test_the_processes_run_one_scenario_under_one_run_id_with_each_agent_once(compose):
+    services = compose["services"]
+    commands = {name: _command(services[name]) for name in PROCESSES}
+    assert commands["plant"] == [
+        "plant", "--run", RUN, "--scenario", "rotterdam", "--config", "constant",
+        "--clock", "lockstep", "--out", "/out",
+    ]
+    assert commands["coordinator"] == ["coordinator", "--run", RUN, "--scenario", "rotterdam", "--config", "constant"]
+    ids = []
+    for i in AGENT_IDS:
+        command = commands[f"agent{i}"]
+        assert command[0] == "agent", command
+        assert _flag(command, "--id") == str(i), f"service agent{i} runs {command}"
+        ids.append(int(_flag(command, "--id")))
+    assert sorted(ids) == list(AGENT_IDS), f"agent ids {ids}: each of 1..3 exactly once"
+    # one run id keeps them on one key space; one scenario and configuration, one problem
+    for flag in ("--run", "--scenario", "--config"):
+        values = {name: _flag(command, flag) for name, command in commands.items()}
+        assert len(set(values.values())) == 1, f"the processes disagree on {flag}: {values}"
+    out = _flag(commands["plant"], "--out")
+    assert out in _bind_mounts(services["plant"]), f"the plant writes to {out}, which is not mounted"
+
+
+def test_every_process_is_a_client_of_the_router_through_its_mounted_config(compose, monkeypatch):
+    services = compose["services"]
+    router_listen = _json(zenoh.Config.from_file(_router_config_source(compose)), "listen/endpoints")
+    router_ports = {endpoint.rsplit(":", 1)[1] for endpoint in router_listen}
+    for name in PROCESSES:
+        service = services[name]
+        assert "router" in _depends_on(service), f"{name} does not depend on the router"
+        mount = _bind_mounts(service)[_environment(service)["ZENOH_CONFIG"]]
+        assert mount.get("read_only") is True, f"{name} mounts its zenoh config writable"
+        # what protocol.session builds when the file comes from $ZENOH_CONFIG and no flag is given
+        monkeypatch.setenv("ZENOH_CONFIG", str(_client_config_source(compose, name)))
+        config = zenoh_config(ConnectionSettings())
+        assert _json(config, "mode") == "client", name
+        assert _json(config, "scouting/multicast/enabled") is False, name
+        for endpoint in _json(config, "connect/endpoints"):
+            host, port = re.fullmatch(r"tcp/([^:]+):([0-9]+)", endpoint).groups()
+            assert host in services and port in router_ports, (
+                f"{name} connects to {endpoint}, not to a port the router service listens on ({router_listen})"
+            )
+        timeout_ms = _json(config, "connect/timeout_ms")
+        assert isinstance(timeout_ms, int) and 0 < timeout_ms <= 60_000, (
+            f"{name} waits {timeout_ms} ms for the router: it should retry, for a bounded time"
+        )
+
+
+def _router_config_source(compose: dict) -> Path:
+    router = compose["services"]["router"]
+    command = _command(router)
+    target = _flag(command, "-c")
+    mounts = _bind_mounts(router)
+    assert target in mounts, f"zenohd reads {target}, which is not mounted ({sorted(mounts)})"
+    return ROOT / mounts[target]["source"]
+
+
+def test_the_router_is_zenohd_of_the_installed_zenoh_version(compose):
+    router = compose["services"]["router"]
+    installed = version("eclipse-zenoh")
+    assert router["image"] == f"eclipse/zenoh:{installed}", (
+        f"router image {router['image']} but eclipse-zenoh {installed} is installed: the protocols must match"
+    )
+    config = zenoh.Config.from_file(_router_config_source(compose))
+    assert _json(config, "mode") == "router"
+    assert _json(config, "listen/endpoints") == ["tcp/0.0.0.0:7447"]
+    assert _json(config, "scouting/multicast/enabled") is False
+
+
+def test_every_mounted_zenoh_config_is_in_the_repository_and_zenoh_reads_it(compose):
+    checked = set()
+    for name, service in compose["services"].items():
+        for target, mount in _bind_mounts(service).items():
+            if not target.startswith("/zenoh/"):
+                continue
+            source = ROOT / mount["source"]
+            assert source.is_file(), f"{name} mounts {mount['source']}, which is not in the repository"
+            zenoh.Config.from_file(str(source))  # zenoh refuses unknown keys, so this checks their names
+            checked.add(source)
+    assert {p.name for p in checked} == {"router.json5", "client.json5"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_process_started_before_the_router_still_joins_it_and_hears_the_others(compose):
+    """depends_on waits for the router's container, not for its listener: a client
+    opened first must retry until the router listens, then reach the other clients."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"  # the compose endpoints, moved to loopback
+    router_config = zenoh.Config.from_file(str(_router_config_source(compose)))
+    router_config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+
+    def client_config() -> zenoh.Config:
+        config = zenoh.Config.from_file(str(_client_config_source(compose, "plant")))
+        config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        return config
+
+    routers: list[tuple[float, zenoh.Session]] = []  # (time the router began to open, session)
+    starter = threading.Timer(0.5, lambda: routers.append((time.monotonic(), zenoh.open(router_config))))  # s
+    starter.start()
+    try:
+        with zenoh.open(client_config()) as plant, zenoh.open(client_config()) as agent:
+            clients_open = time.monotonic()
+            starter.join(WAIT_S)
+            assert routers, "the router did not open"
+            assert clients_open >= routers[0][0], "the client opened before the router started: with whom?"
+            received = threading.Event()
+            with plant.declare_subscriber("cfot/test/agent/1/prediction", lambda sample: received.set()):
+                time.sleep(0.2)  # s, for the subscription to reach the router
+                agent.put("cfot/test/agent/1/prediction", b"x")
+                assert received.wait(WAIT_S), f"a put did not reach the other client within {WAIT_S} s"
+    finally:
+        starter.cancel()
+        starter.join(WAIT_S)
+        for _, router in routers:
+            router.close()
+
+
+def _dockerfile() -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) of the Dockerfile, continuation lines joined."""
+    text = re.sub(r"\\\n", " ", (ROOT / "Dockerfile").read_text())
+    lines = (line.strip() for line in text.splitlines())
+    return [tuple(line.split(None, 1)) for line in lines if line and not line.startswith("#")]
+
+
+def test_the_image_installs_the_project_and_runs_cfot(compose):
+    instructions = _dockerfile()
+    assert instructions[0] == ("FROM", "python:3.11-slim")
+    entrypoints = [args for op, args in instructions if op == "ENTRYPOINT"]
+    assert entrypoints and json.loads(entrypoints[-1]) == ["cfot"]
+    copies = [args.split() for op, args in instructions if op == "COPY"]
+    context_dirs = {words[-1].rstrip("/") for words in copies if words[0] == "."}
+    assert context_dirs, "the Dockerfile does not COPY the project (COPY . DIR)"
+    installs = [args for op, args in instructions if op == "RUN" and "pip install" in args]
+    project = [i for i in installs if any(re.search(rf"pip install {re.escape(d)}(\s|$)", i) for d in context_dirs)]
+    assert project, f"no RUN pip installs the copied project ({sorted(context_dirs)}): {installs}"
+    assert not any(re.search(r"\s(-e|--editable)\s", i) for i in installs), "the install should not be editable"
+    runs = " ".join(args for op, args in instructions if op == "RUN")
+    assert re.search(r"apt-get install[^&]*\bgcc\b", runs), "no gcc: CasADi functions would not be compiled"
+    env = " ".join(args for op, args in instructions if op == "ENV")
+    assert re.search(r"\bCFOT_CACHE=/cache\b", env)
+    assert re.search(r"mkdir -p (\"?\$CFOT_CACHE\"?|/cache)", runs), "the cache directory is not created"
+    for name in PROCESSES:
+        service = compose["services"][name]
+        assert service["build"] in (".", {"context": "."}), f"{name} is not built from the Dockerfile"
+        volumes = [v for v in service["volumes"] if isinstance(v, dict) and v["type"] == "volume"]
+        assert any(v["target"] == "/cache" for v in volumes), f"{name} does not share the compiled-function cache"
+
+
+def test_the_build_context_keeps_what_pip_install_needs():
+    ignored = [
+        line.strip().removeprefix("**/").rstrip("/")
+        for line in (ROOT / ".dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    packages = [p.rstrip("*") for p in project["tool"]["setuptools"]["packages"]["find"]["include"]]
+    needed = ["pyproject.toml", project["project"]["readme"], *packages]
+    for name in needed:
+        assert (ROOT / name).exists(), name
+        assert not [p for p in ignored if fnmatch.fnmatch(name, p)], f".dockerignore leaves {name} out of the image"
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> set[str]:
+    return {
+        name
+        for action in parser._actions  # argparse has no public accessor for its subcommands
+        if isinstance(action, argparse._SubParsersAction)
+        for name in action.choices
+    }
+
+
+def test_the_commands_parse_with_the_cfot_command_line(compose, monkeypatch):
+    from cfot.cli import parser
+
+    if not {"plant", "coordinator", "agent"} <= _subcommands(parser()):
+        pytest.skip("the process subcommands are not in cfot.cli yet")
+    for name in PROCESSES:
+        command = _command(compose["services"][name])
+        try:
+            args = parser().parse_args(command)
+        except SystemExit:
+            pytest.fail(f"cfot {' '.join(command)} (service {name}) does not parse")
+        assert args.command == command[0]
+        monkeypatch.setenv("ZENOH_CONFIG", str(_client_config_source(compose, name)))
+        assert _json(zenoh_config(args), "mode") == "client", f"{name} would not be a client of the router"
