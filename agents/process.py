@@ -58,7 +58,8 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
         raise ValueError(f"--id must be 1..{n}, got {index}")
     asv = build_agent(w, index - 1, settings(scenario, "asv", AsvSettings()), settings(scenario, "admm", AdmmSettings()))
     H, dt = asv.horizon, scenario.dt
-    timeout = options.round_timeout(dt)
+    # The coordinator may wait out a round's deadline for a quiet agent before it answers.
+    timeout = 2.0 * options.round_timeout(dt)
     with open_session(zenoh_config(connection)) as session, Participant(session, options.run, "agent", index) as me:
         states = me.subscribe(plant_state_key(options.run))
         plans = me.subscribe(coordinator_plan_key(options.run))
@@ -73,6 +74,9 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
             except ReceiveTimeout as err:
                 log.error("agent/%d: the plant went quiet: %s", index, err)
                 return 1
+            newer = states.drain()  # fell behind (stopped, or slow): act on the latest state only
+            if newer:
+                message = newer[-1]
             state = message.payload
             if state.done:
                 return 0

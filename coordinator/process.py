@@ -56,6 +56,9 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
             except ReceiveTimeout as err:
                 log.error("the plant went quiet: %s", err)
                 return 1
+            newer = states.drain()  # fell behind (stopped, or slow): act on the latest state only
+            if newer:
+                message = newer[-1]
             state = message.payload
             if state.done:
                 return 0
@@ -122,4 +125,4 @@ def _from_word(word, state: np.ndarray) -> AsvReply:
 
     H = word.expected.shape[0]
     states = np.vstack([state, np.column_stack([word.expected, np.zeros((H, 3))])])
-    return AsvReply(Plan(states=states, inputs=np.zeros((H, 3)), slack=np.zeros(0)), np.zeros((H, 3)), Residuals(np.inf, np.inf, 0.0, 0.0))
+    return AsvReply(Plan(states=states, inputs=np.zeros((H, 3)), slack=np.zeros(0)), np.zeros((H, 3)), Residuals(0.0, 0.0, 0.0, 0.0))

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cfot.optim.admm import AdmmSettings
 from cfot.record import Recorder
 from cfot.settings import ProcessOptions, RunSettings, arrived, build_plant, initial_states, rest_offsets, settings, step_limit, world
 from coordinator.allocation import AllocationSettings
@@ -37,6 +38,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
     run = settings(scenario, "run", RunSettings())
     w = world(scenario, run, settings(scenario, "reference", ReferenceSettings()))
     plant = build_plant(w, options.plant)
+    admm = settings(scenario, "admm", AdmmSettings())
     n = w.geometry.n_asv
     offsets = rest_offsets(w, options.configuration, settings(scenario, "allocation", AllocationSettings()).nominal_span)
     obj, asvs = initial_states(w, offsets)
@@ -77,7 +79,8 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
             if done:
                 break
             tick += period
-            deadline = tick if options.clock == "realtime" else time.monotonic() + options.deadline
+            # Lockstep: the coordinator may wait out a deadline in every round of the negotiation.
+            deadline = tick if options.clock == "realtime" else time.monotonic() + options.deadline * (admm.max_iterations + 2)
             got, object_command = _gather(commands, k, n, deadline, options.clock == "lockstep")
             for i in range(n):
                 if i in got:

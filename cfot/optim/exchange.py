@@ -90,7 +90,11 @@ def reply_of(prediction, first: bool) -> AsvReply:
 
 
 def stand_in(last: AsvReply, steps: int = 0) -> AsvReply:
-    """A missing ASV's reply: its last broadcast prediction, shifted by ``steps`` samples, not converged."""
+    """A missing ASV's reply: its last broadcast prediction, shifted by ``steps`` samples.
+
+    The ASV is assumed to follow the prediction it broadcast (paper, Section 4.2), so it
+    does not hold up the stopping rule: its residuals are taken as zero.
+    """
     states, inputs = last.prediction.states, last.prediction.inputs
     if steps:
         states = np.vstack([states[steps:], np.repeat(states[-1:], steps, axis=0)])
@@ -98,4 +102,4 @@ def stand_in(last: AsvReply, steps: int = 0) -> AsvReply:
         dual = np.zeros_like(last.scaled_dual)
     else:
         dual = last.scaled_dual
-    return AsvReply(Plan(states=states.copy(), inputs=inputs.copy(), slack=np.zeros(0)), dual.copy(), Residuals(np.inf, np.inf, 0.0, 0.0))
+    return AsvReply(Plan(states=states.copy(), inputs=inputs.copy(), slack=np.zeros(0)), dual.copy(), Residuals(0.0, 0.0, 0.0, 0.0))

@@ -1,0 +1,136 @@
+"""Every vessel its own process (issue "Every vessel its own process: the negotiation over Zenoh").
+
+Real processes and real Zenoh sessions on loopback: ``cfot run`` against ``cfot
+simulate``, a participant killed mid-run, and a coordinator that reuses the last
+prediction of an agent that has gone quiet.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cfot.launch import LaunchError, commands, launch
+from cfot.settings import ProcessOptions
+from cfot.transport import build, config_from_scenario, run
+from plant.scenario import load_scenario
+
+pytestmark = pytest.mark.slow
+CHANNEL = str(Path(__file__).parent / "scenarios" / "channel.toml")
+
+
+def processes_alive(pids: list[int]) -> list[int]:
+    alive = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        # a zombie is gone for our purposes
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+        except FileNotFoundError:
+            continue
+        if state != "Z":
+            alive.append(pid)
+    return alive
+
+
+@pytest.fixture(scope="module")
+def in_process():
+    return run(build(config_from_scenario(load_scenario("rotterdam"))))
+
+
+def test_the_distributed_run_repeats_the_one_process_run(tmp_path, in_process):
+    """Lockstep, no faults: the plant, the coordinator and each agent in a process of its own give
+    cfot simulate's trajectories to within 1e-6 m, and every process is gone when cfot run returns."""
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", "rotterdam", "--out", str(out), "--no-figures", "--run", "eq"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    d = np.load(out / "results.npz")
+    r = in_process
+    assert d["object_state"].shape == r["object_state"].shape
+    assert np.abs(d["object_state"][:, :2] - r["object_state"][:, :2]).max() <= 1e-6
+    assert np.abs(d["asv_state"][:, :, :2] - r["asv_state"][:, :, :2]).max() <= 1e-6
+    np.testing.assert_array_equal(d["admm_iterations"], r["admm_iterations"])
+    assert d["reused_predictions"].shape == (r["admm_iterations"].shape[0], 3)
+    assert d["reused_predictions"].sum() == 0
+    assert (out / "summary.json").exists()
+    leftovers = subprocess.run(["pgrep", "-f", "--", "--run eq"], capture_output=True, text=True).stdout.split()
+    assert processes_alive([int(p) for p in leftovers]) == []
+
+
+def test_killing_an_agent_stops_every_process_and_names_it(tmp_path):
+    """An agent killed mid-run: cfot run exits non-zero naming agent/2, and nothing it started is left running."""
+    out = tmp_path / "kill"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", CHANNEL, "--out", str(out), "--no-figures", "--run", "kill"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    victim = None
+    deadline = time.monotonic() + 120
+    while victim is None and time.monotonic() < deadline:
+        # wait until the run is under way: the plant has published some steps (its log grows)
+        found = subprocess.run(["pgrep", "-f", "--", "agent --id 2 .*--run kill"], capture_output=True, text=True).stdout.split()
+        log = out / "logs" / "coordinator.log"
+        if found and log.exists():
+            time.sleep(3.0)
+            victim = int(found[0])
+        else:
+            time.sleep(0.2)
+    assert victim is not None, "the agent never started"
+    os.kill(victim, signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert "agent/2" in stderr
+    leftovers = subprocess.run(["pgrep", "-f", "--", "--run kill"], capture_output=True, text=True).stdout.split()
+    assert processes_alive([int(p) for p in leftovers]) == []
+
+
+def test_a_quiet_agent_is_stood_in_for_by_its_last_prediction(tmp_path):
+    """Agent 3 stops answering after a few steps (SIGSTOP): within each round's deadline the coordinator
+    replaces its prediction with its last broadcast one, counts it in reused_predictions, and the run goes on."""
+    options = ProcessOptions(run="quiet", scenario=CHANNEL, deadline=0.3, startup=60.0, out=str(tmp_path))
+    argv = commands(options, 3)
+    children = {name: subprocess.Popen(a, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True) for name, a in argv.items()}
+    try:
+        # freeze agent 3 again and again (0.6 s stopped, 0.9 s running) until the run ends
+        deadline = time.monotonic() + 400
+        time.sleep(1.0)
+        while children["plant"].poll() is None and time.monotonic() < deadline:
+            os.killpg(children["agent/3"].pid, signal.SIGSTOP)
+            time.sleep(0.6)
+            os.killpg(children["agent/3"].pid, signal.SIGCONT)
+            time.sleep(0.9)
+        children["plant"].wait(timeout=60)
+    finally:
+        for child in children.values():
+            if child.poll() is None:
+                os.killpg(child.pid, signal.SIGKILL)
+                child.wait()
+    d = np.load(tmp_path / "results.npz")
+    reused = d["reused_predictions"]
+    assert reused[:, 2].sum() > 0, "the frozen agent's predictions were never reused"
+    assert reused[:, :2].sum() == 0
+    assert d["admm_iterations"].shape[0] > 10
+
+
+def test_launch_refuses_nothing_silently_when_a_participant_cannot_start(tmp_path):
+    """A participant that dies at once (an unknown scenario) makes launch() raise, naming a participant."""
+    options = ProcessOptions(run="bad", scenario=str(tmp_path / "missing.toml"), startup=5.0, out=str(tmp_path))
+    with pytest.raises(LaunchError, match="coordinator|agent|plant"):
+        launch(options, 3)
