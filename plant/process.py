@@ -78,10 +78,15 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
             )
             if done:
                 break
-            tick += period
             # Lockstep: the coordinator may wait out a deadline in every round of the negotiation.
-            deadline = tick if options.clock == "realtime" else time.monotonic() + options.deadline * (admm.max_iterations + 2)
-            got, object_command = _gather(commands, k, n, deadline, options.clock == "lockstep")
+            # Realtime: a tick every period; the first step, which carries every process's
+            # one-off start-up costs, is waited for as in lockstep and starts the clock.
+            ticking = options.clock == "realtime" and k > 0
+            tick += period
+            deadline = tick if ticking else time.monotonic() + options.deadline * (admm.max_iterations + 2)
+            got, object_command = _gather(commands, k, n, deadline, not ticking)
+            if not ticking:
+                tick = time.monotonic()
             for i in range(n):
                 if i in got:
                     last_tau[i], last_tow[i] = got[i].tau, got[i].tow
@@ -102,7 +107,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
                 oc.formation_offsets, oc.iterations, oc.step_seconds, oc.reused_predictions if object_command is not None else np.zeros(n),
             )
             reached = arrived(w, t + dt, obj)
-            if options.clock == "realtime":
+            if ticking:
                 time.sleep(max(0.0, tick - time.monotonic()))
     if options.out:
         out = Path(options.out)
