@@ -106,7 +106,7 @@ def launch(options: ProcessOptions, n_asv: int, router: bool = False, log_dir: P
                     continue
                 rc = child.process.poll()
                 if rc is not None and rc != 0:  # 0 only after the plant's last word
-                    raise LaunchError(f"{child.name} (pid {child.process.pid}) exited with code {rc} before the run ended")
+                    raise LaunchError(f"{child.name} (pid {child.process.pid}) exited with code {rc} before the run ended{_tail(log_dir, child)}")
             time.sleep(0.05)
         deadline = time.monotonic() + 15.0
         for child in children:
@@ -121,6 +121,18 @@ def launch(options: ProcessOptions, n_asv: int, router: bool = False, log_dir: P
         return code
     finally:
         stop(children)
+
+
+def _tail(log_dir: Path | None, child: Child, lines: int = 6) -> str:
+    """The last lines of a child's log, for an error message ("" without a log)."""
+    if log_dir is None:
+        return ""
+    path = log_dir / f"{child.name.replace('/', '')}.log"
+    try:
+        text = path.read_text(errors="replace").strip().splitlines()[-lines:]
+    except OSError:
+        return ""
+    return f"; the end of {path}:\n  " + "\n  ".join(text) if text else ""
 
 
 def stop(children: list[Child], grace: float = 3.0) -> None:

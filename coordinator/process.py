@@ -5,7 +5,8 @@ opens the step (CoordinatorPlan, iteration 0), gathers the agents' AsvPrediction
 each iteration, and answers with the next CoordinatorPlan, until the stopping rule or
 the cap ends the step (a plan with ``stop``) and it sends the ObjectCommand to the
 plant. A prediction that does not come within the round's deadline is replaced by the
-agent's last broadcast prediction (shifted by the steps elapsed), and counted.
+agent's last broadcast prediction (shifted by the steps elapsed), and counted. With the
+realtime clock the negotiation also ends when half the plant's tick is spent.
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
     )
     n = w.geometry.n_asv
     timeout = options.round_timeout(scenario.dt)
+    # Realtime: the negotiation must end well inside the plant's tick.
+    budget = 0.5 * scenario.dt / options.time_scale if options.clock == "realtime" else None
     with open_session(zenoh_config(connection)) as session, Participant(session, options.run, "coordinator") as me:
         me.watch(lambda key, alive: log.warning("%s %s", key, "joined" if alive else "left"))
         states = me.subscribe(plant_state_key(options.run))
@@ -69,6 +72,10 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
             reused = np.zeros(n)
             s = 1
             while True:
+                if budget is not None and time.perf_counter() - started > budget and s > 1:
+                    # Realtime: the tick will not wait. The latest plan is final.
+                    me.publish(plan_payload(words, True), step=k, iteration=s - 1)
+                    break
                 got = _gather(predictions, k, s, n, timeout)
                 replies = []
                 for i in range(n):

@@ -134,3 +134,41 @@ def test_launch_refuses_nothing_silently_when_a_participant_cannot_start(tmp_pat
     options = ProcessOptions(run="bad", scenario=str(tmp_path / "missing.toml"), startup=5.0, out=str(tmp_path))
     with pytest.raises(LaunchError, match="coordinator|agent|plant"):
         launch(options, 3)
+
+
+def test_a_realtime_run_ten_times_faster_than_the_clock_holds_every_clearance(tmp_path):
+    """--clock realtime --time-scale 10: the plant ticks every 0.1 s whatever has arrived; Rotterdam completes
+    with the object 2.51 m and the ASVs 0.6275 m clear of every obstacle's edge."""
+    from cfot.summary import clearances
+
+    out = tmp_path / "rt"
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--clock", "realtime", "--time-scale", "10", "--out", str(out), "--no-figures", "--run", "rt"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    d = dict(np.load(out / "results.npz"))
+    assert bool(d["reached_goal"])
+    c = clearances(d)
+    assert c["object_static"] >= 2.51 and c["object_moving"] >= 2.51
+    assert c["asv_static"] >= 0.6275 and c["asv_moving"] >= 0.6275
+    # it took about the run's simulated time over ten in wall time
+    assert d["t"][-1] > 100.0
+
+
+def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process):
+    """cfot run --router: a Zenoh router process, everyone else a client of it; same trajectories."""
+    out = tmp_path / "router"
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--router", "--out", str(out), "--no-figures", "--run", "rtr"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    d = np.load(out / "results.npz")
+    assert np.abs(d["object_state"][:, :2] - in_process["object_state"][:, :2]).max() <= 1e-6
+    leftovers = subprocess.run(["pgrep", "-f", "--", "--run rtr|cfot.cli router"], capture_output=True, text=True).stdout.split()
+    assert processes_alive([int(p) for p in leftovers]) == []
