@@ -70,13 +70,10 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
         word = None
         while True:
             try:
-                message = states.receive(options.startup + options.deadline)
+                message = states.receive_latest(options.startup + options.deadline)
             except ReceiveTimeout as err:
                 log.error("agent/%d: the plant went quiet: %s", index, err)
                 return 1
-            newer = states.drain()  # fell behind (stopped, or slow): act on the latest state only
-            if newer:
-                message = newer[-1]
             state = message.payload
             if state.done:
                 return 0

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from cfot.optim.admm import AdmmSettings
+from cfot.optim.admm import AdmmSettings, Residuals
 from cfot.optim.exchange import AsvReply, plan_payload, reply_of, stand_in
 from cfot.optim.mpc import Plan
 from cfot.settings import ProcessOptions, RunSettings, settings, world
@@ -55,13 +55,10 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
         last: list[tuple[int, AsvReply] | None] = [None] * n
         while True:
             try:
-                message = states.receive(options.startup + options.deadline)
+                message = states.receive_latest(options.startup + options.deadline)
             except ReceiveTimeout as err:
                 log.error("the plant went quiet: %s", err)
                 return 1
-            newer = states.drain()  # fell behind (stopped, or slow): act on the latest state only
-            if newer:
-                message = newer[-1]
             state = message.payload
             if state.done:
                 return 0
@@ -128,8 +125,6 @@ def _gather(subscription, step: int, iteration: int, n: int, timeout: float) -> 
 
 def _from_word(word, state: np.ndarray) -> AsvReply:
     """A stand-in for an agent never heard from: at the coordinator's expected poses."""
-    from cfot.optim.admm import Residuals
-
     H = word.expected.shape[0]
     states = np.vstack([state, np.column_stack([word.expected, np.zeros((H, 3))])])
     return AsvReply(Plan(states=states, inputs=np.zeros((H, 3)), slack=np.zeros(0)), np.zeros((H, 3)), Residuals(0.0, 0.0, 0.0, 0.0))

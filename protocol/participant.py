@@ -99,6 +99,16 @@ class Subscription:
                     )
                 self._ready.wait(remaining)
 
+    def receive_latest(self, timeout: float) -> Message:
+        """The newest message: waits up to ``timeout`` for one, then skips any older ones queued.
+
+        For a receiver that may have fallen behind (stopped, or slow) and must act on
+        the latest state only. Raises ReceiveTimeout if none comes.
+        """
+        message = self.receive(timeout)
+        newer = self.drain()
+        return newer[-1] if newer else message
+
     def drain(self) -> list[Message]:
         """Every queued message, oldest first, without waiting."""
         with self._ready:
