@@ -25,7 +25,7 @@ import numpy as np
 from cfot.optim.admm import AdmmSettings, residuals
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
-from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, Plan, SlackPenalty, build_horizon_qp, shifted
+from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, complete, horizon_structure, shifted
 from plant.discrete import DiscreteModel
 from plant.vessel import ASV_LIMITS, VesselLimits
 
@@ -79,6 +79,7 @@ class AsvController:
         self._origin = np.zeros(3)
         self._prediction: Plan | None = None
         self._applied: Plan | None = None
+        self._structure: HorizonStructure | None = None  # built by prepare(), completed by open()
 
     @property
     def horizon(self) -> int:
@@ -97,18 +98,22 @@ class AsvController:
         obstacles: ObstacleForecast,
     ) -> AsvReply:
         """Start a time step from the measured state and the coordinator's opening word."""
-        H, s, lim = self.horizon, self.settings, self.limits
+        self.prepare(state, others, obstacles)
+        return self.open(word)
+
+    def prepare(self, state: np.ndarray, others: list[np.ndarray], obstacles: ObstacleForecast) -> None:
+        """The part of :meth:`begin` that needs no word: linearise, and the half-planes.
+
+        A process calls it as soon as the state is measured, while the coordinator
+        computes its opening word; :meth:`open` then finishes the step's start.
+        """
+        s, lim = self.settings, self.limits
         state = np.asarray(state, float)
         lin = self.model.linearise(state, self._inputs)
         predicted_xy = lin.states[1:, :2]
         if self._prediction is not None:
             # The last plan, shifted, is a better guess of where the ASV will be.
             predicted_xy = np.vstack([self._prediction.states[2:, :2], self._prediction.states[-1:, :2]])
-        tau_ff, nu_ff = self._feed_forward(word)
-        tow = word.tow
-        tau_min = np.asarray(lim.force_min) - tow
-        tau_max = np.asarray(lim.force_max) - tow
-        tau_min = np.minimum(tau_min, tau_max)
         halfplanes = [
             static_halfplanes(predicted_xy, obstacles.encounters, lim.safety_distance + s.clearance_margin, s.obstacle_reach, penalty=s.slack),
             moving_halfplanes(
@@ -122,22 +127,12 @@ class AsvController:
             ),
             separation_halfplanes(predicted_xy, others, s.separation_distance, penalty=s.slack),
         ]
-        box = FrameBox(
-            centre=word.expected[:, :2].copy(),
-            yaw=word.object_states[1:, 2].copy(),
-            half_width=np.asarray(s.formation_tolerance, float),
-            penalty=s.slack,
-        )
-        warm = self._qp.warm if self._qp is not None else None
+        H = self.horizon
         eye = np.broadcast_to(np.eye(3), (H, 3, 3))
-        self._qp = build_horizon_qp(
+        self._structure = horizon_structure(
             lin,
-            reference_state=np.column_stack([word.expected, nu_ff]),
             tracking_weight=np.concatenate([np.zeros(3), s.velocity_weights()]),
-            input_reference=tau_ff,
             input_weight=self.R,
-            input_lower=tau_min,
-            input_upper=tau_max,
             velocity_lower=np.asarray(lim.velocity_min),
             velocity_upper=np.asarray(lim.velocity_max),
             velocity_penalty=s.slack,
@@ -145,10 +140,36 @@ class AsvController:
             # z - u (weight rho): one term of weight Q + rho towards their weighted mean (see _target).
             consensus=[ConsensusTerm(eye, np.zeros((H, 3)), self.Q + self.rho)],
             halfplanes=halfplanes,
+            box_penalties=[s.slack],
+        )
+        self._origin = state[:3].copy()
+
+    def open(self, word: CoordinatorWord) -> AsvReply:
+        """Step 1 of iteration 1 against the coordinator's opening word (after :meth:`prepare`)."""
+        assert self._structure is not None, "prepare() first"
+        s, lim = self.settings, self.limits
+        structure, self._structure = self._structure, None
+        tau_ff, nu_ff = self._feed_forward(word)
+        tow = word.tow
+        tau_min = np.asarray(lim.force_min) - tow
+        tau_max = np.asarray(lim.force_max) - tow
+        tau_min = np.minimum(tau_min, tau_max)
+        box = FrameBox(
+            centre=word.expected[:, :2].copy(),
+            yaw=word.object_states[1:, 2].copy(),
+            half_width=np.asarray(s.formation_tolerance, float),
+            penalty=s.slack,
+        )
+        warm = self._qp.warm if self._qp is not None else None
+        self._qp = complete(
+            structure,
+            reference_state=np.column_stack([word.expected, nu_ff]),
+            input_reference=tau_ff,
+            input_lower=tau_min,
+            input_upper=tau_max,
             boxes=[box],
         )
         self._qp.warm = warm
-        self._origin = state[:3].copy()
         self._dual = self.admm.dual_decay * shifted(self._dual)
         self._word = word
         self._prediction = self._qp.solve([self._target(word)])

@@ -3,8 +3,9 @@
 A thin shell around ``agents.controller.AsvController``. On each PlantState it waits
 for the coordinator's opening plan, solves and broadcasts its prediction; on each
 further plan it answers with the next prediction, until a plan says ``stop``, when
-it sends its command to the plant. Separation from the other ASVs uses their
-predictions of the iteration that ended the previous step. If the coordinator's word
+it sends its command to the plant. Separation from the other ASVs uses the plans their
+commands of the previous step came from (``AsvCommand.positions``): an agent listens to
+the others' commands, not to every prediction of every round. If the coordinator's word
 does not come in time, the ASV keeps to its last agreed plan (shifted).
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import numpy as np
 
@@ -24,30 +26,42 @@ from cfot.settings import ProcessOptions, RunSettings, settings, world
 from plant.reference import ReferenceSettings
 from plant.scenario import load_scenario
 from protocol.errors import ReceiveTimeout
-from protocol.keys import coordinator_plan_key, plant_state_key, prediction_selector
+from protocol.keys import agent_command_selector, coordinator_plan_key, plant_state_key
 from protocol.messages import AsvCommand
 from protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 
 log = logging.getLogger("cfot.agent")
 
 
-class _Broadcasts:
-    """The other agents' predictions, by (agent, step, iteration), kept for two steps."""
+class _Plans:
+    """The agents' applied plans (positions at k..k+H), by (agent, step k), kept for two steps."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._by_key: dict[tuple[int, int, int], np.ndarray] = {}
+        self._changed = threading.Condition()
+        self._by_key: dict[tuple[int, int], np.ndarray] = {}
 
     def store(self, message) -> None:
-        h = message.header
-        with self._lock:
-            self._by_key[(message.payload.asv, h.step, h.iteration)] = np.array(message.payload.states[:, :2])
-            for key in [key for key in self._by_key if key[1] < h.step - 1]:
+        step = message.header.step
+        with self._changed:
+            self._by_key[(message.payload.asv, step)] = message.payload.positions
+            for key in [key for key in self._by_key if key[1] < step - 1]:
                 del self._by_key[key]
+            self._changed.notify_all()
 
-    def get(self, asv: int, step: int, iteration: int) -> np.ndarray | None:
-        with self._lock:
-            return self._by_key.get((asv, step, iteration))
+    def wait_for(self, asvs: list[int], step: int, timeout: float) -> dict[int, np.ndarray]:
+        """The plans of ``asvs`` at ``step`` that come within ``timeout`` s.
+
+        The plant starts a step once it has every command, but a command may reach
+        this agent a little after the plant's next state does.
+        """
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while True:
+                got = {i: self._by_key[(i, step)] for i in asvs if (i, step) in self._by_key}
+                remaining = deadline - time.monotonic()
+                if len(got) == len(asvs) or remaining <= 0:
+                    return got
+                self._changed.wait(remaining)
 
 
 def main(options: ProcessOptions, connection: ConnectionSettings, index: int) -> int:
@@ -60,13 +74,15 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
     H, dt = asv.horizon, scenario.dt
     # The coordinator may wait out a round's deadline for a quiet agent before it answers.
     timeout = 2.0 * options.round_timeout(dt)
+    # The others' commands of the last step reach the plant and this agent at about the same
+    # time; one that has not come within this grace is taken as lost (its sender is quiet).
+    grace = 0.25 * options.round_timeout(dt)
     with open_session(zenoh_config(connection)) as session, Participant(session, options.run, "agent", index) as me:
         states = me.subscribe(plant_state_key(options.run))
         plans = me.subscribe(coordinator_plan_key(options.run))
-        broadcasts = _Broadcasts()
-        me.subscribe(prediction_selector(options.run), callback=broadcasts.store)
+        applied = _Plans()
+        me.subscribe(agent_command_selector(options.run), callback=applied.store)
         me.declare_alive()  # after subscribing: the plant starts once everyone is alive
-        final: dict[int, int] = {}
         word = None
         while True:
             try:
@@ -79,43 +95,47 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 return 0
             k = message.header.step
             x = state.asv_states[index - 1]
+            # Everything that needs no word first, while the coordinator computes its opening plan.
+            peers = [j for j in range(1, n + 1) if j != index]
+            plans_before = applied.wait_for(peers, k - 1, grace) if k > 0 else {}
+            others = []
+            for j in peers:
+                p = plans_before.get(j)
+                if p is None and k > 0:
+                    log.warning("agent/%d: no command from agent/%d for step %d: keeping clear of where it is", index, j, k - 1)
+                others.append(np.vstack([p[2:], p[-1:]]) if p is not None else np.repeat(state.asv_states[j - 1 : j, :2], H, 0))
+            asv.prepare(x, others, forecast(w.encounters, w.moving_obstacles, state.time, dt, H))
             try:
                 plan = plans.receive(timeout, where=lambda m: m.header.step == k)
             except ReceiveTimeout:
                 log.warning("agent/%d: no word from the coordinator at step %d: keeping to the last plan", index, k)
-                _keep_to_plan(me, asv, word, k, index)
+                _keep_to_plan(me, asv, word, k, index, x)
                 continue
-            others = []
-            for j in range(1, n + 1):
-                if j == index:
-                    continue
-                p = broadcasts.get(j, k - 1, final.get(k - 1, -1))
-                others.append(np.vstack([p[2:], p[-1:]]) if p is not None else np.repeat(state.asv_states[j - 1 : j, :2], H, 0))
-            fc = forecast(w.encounters, w.moving_obstacles, state.time, dt, H)
             word = words_of(plan.payload)[index - 1]
-            reply = asv.begin(x, word, others, fc)
+            reply = asv.open(word)
             me.publish(prediction_payload(index, reply), step=k, iteration=1)
             while True:
                 try:
                     plan = plans.receive(timeout, where=lambda m: m.header.step == k)
                 except ReceiveTimeout:
                     log.warning("agent/%d: the coordinator went quiet in step %d: applying the last plan", index, k)
-                    _keep_to_plan(me, asv, word, k, index)
+                    _keep_to_plan(me, asv, word, k, index, x)
                     break
                 word = words_of(plan.payload)[index - 1]
                 if plan.payload.stop:
                     tau, tow = asv.command(word)
-                    me.publish(AsvCommand(asv=index, tau=tau, tow=tow), step=k, iteration=plan.header.iteration)
-                    final[k] = plan.header.iteration
+                    positions = asv.prediction.states[:, :2]
+                    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=positions), step=k, iteration=plan.header.iteration)
                     break
                 reply = asv.respond(word)
                 me.publish(prediction_payload(index, reply), step=k, iteration=plan.header.iteration + 1)
 
 
-def _keep_to_plan(me: Participant, asv, word, step: int, index: int) -> None:
+def _keep_to_plan(me: Participant, asv, word, step: int, index: int, state: np.ndarray) -> None:
     """No agreement this step: apply the next input of the last agreed plan."""
-    if word is None:
-        me.publish(AsvCommand(asv=index, tau=np.zeros(3), tow=np.zeros(3)), step=step)
+    if word is None:  # never heard from the coordinator: stay put
+        positions = np.repeat(state[None, :2], asv.horizon + 1, 0)
+        me.publish(AsvCommand(asv=index, tau=np.zeros(3), tow=np.zeros(3), positions=positions), step=step)
         return
     tau, tow = asv.command(word)
-    me.publish(AsvCommand(asv=index, tau=tau, tow=tow), step=step)
+    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=asv.prediction.states[:, :2]), step=step)

@@ -74,6 +74,7 @@ class Coordinator:
         self._words: list[CoordinatorWord] = []
         self._asv_states: np.ndarray | None = None
         self._iteration = 0
+        self._pending: tuple | None = None  # the object QP to build: set by begin, built by prepare
         self._history: list[list[Residuals]] = []
         self._first = True
         self.horizon = H
@@ -96,9 +97,10 @@ class Coordinator:
         predicted_xy = None
         if self._plan is not None:
             predicted_xy = np.vstack([self._plan.states[2:, :2], self._plan.states[-1:, :2]])
-        lin = self.controller.prepare(
-            object_state,
-            seed,
+        lin = self.controller.linearise(object_state, seed)
+        # The QP is built by prepare(): a process sends the opening words first.
+        self._pending = (
+            lin,
             reference_state,
             tau_ff,
             offsets,
@@ -115,6 +117,16 @@ class Coordinator:
         self._words = self._words_for(opening, self.allocation.allocate(seed), asv_yaw=None)
         return self._words
 
+    def prepare(self) -> None:
+        """Build the step's object QP (once per step, after begin).
+
+        ``iterate`` calls it when needed; a process calls it itself right after sending
+        the opening words, so that the build overlaps with the ASVs' first solves.
+        """
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            self.controller.prepare(*pending)
+
     def iterate(self, replies: list[AsvReply]) -> tuple[list[CoordinatorWord], bool]:
         """Step 2 for the ASVs' replies; ``True`` when the negotiation is over."""
         if len(replies) != self.n_asv:
@@ -125,6 +137,7 @@ class Coordinator:
             if all(r is not None and r.converged for r in res) or self._iteration >= self.max_iterations:
                 return self._words, True
         targets = np.stack([r.prediction.poses + r.scaled_dual for r in replies])
+        self.prepare()
         plan = self.controller.solve(targets)
         alloc = self.allocation.allocate(plan.inputs)
         asv_yaw = np.stack([r.prediction.states[:, 2] for r in replies])  # [N, H+1]

@@ -126,10 +126,13 @@ class ObjectController:
         tau = self.model.hull.steady_force(nu_mid, nu_dot)
         return np.clip(tau, self.force_lower, self.force_upper)
 
+    def linearise(self, state: np.ndarray, seed_inputs: np.ndarray) -> Linearisation:
+        """The seed rollout of this step from ``state`` (the opening plan) and its linearisation."""
+        return self.model.linearise(np.asarray(state, float), seed_inputs)
+
     def prepare(
         self,
-        state: np.ndarray,
-        seed_inputs: np.ndarray,
+        lin: Linearisation,
         reference_state: np.ndarray,
         input_reference: np.ndarray,
         offsets: np.ndarray,
@@ -139,10 +142,9 @@ class ObjectController:
         moving_radii: np.ndarray,
         predicted_xy: np.ndarray | None = None,
     ) -> Linearisation:
-        """Build this step's QP. ``offsets`` [H, N, 2] place the ASVs for h_i."""
+        """Build this step's QP about ``lin`` (from :meth:`linearise`). ``offsets`` [H, N, 2] place the ASVs for h_i."""
         H, s, lim = self.horizon, self.settings, self.limits
         asv_safety = self.asv_safety
-        lin = self.model.linearise(np.asarray(state, float), seed_inputs)
         xy = lin.states[1:, :2] if predicted_xy is None else predicted_xy
         yaw = lin.states[1:, 2]
         margin = s.clearance_margin
@@ -187,7 +189,6 @@ class ObjectController:
         )
         self._qp.warm = warm
         self.lin = lin
-        return lin
 
     def _formation_velocity_rows(self, offsets: np.ndarray) -> HalfPlanes:
         """Keep the ASVs' formation points within the ASVs' surge and sway limits.

@@ -66,6 +66,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
             started = time.perf_counter()
             words = coordinator.begin(state.time, state.object_state, state.asv_states)
             me.publish(plan_payload(words, False), step=k, iteration=0)
+            coordinator.prepare()  # the object QP, while the agents solve against the opening words
             reused = np.zeros(n)
             s = 1
             while True:

@@ -326,17 +326,21 @@ class CoordinatorPlan(Payload):
 
 @message_kind(
     Kind.ASV_COMMAND, topic="command", publishers=("agent",),
-    listeners=("plant", "monitor"), index_fields=("asv",),
+    listeners=("plant", "agent", "monitor"), index_fields=("asv",),
 )
 @dataclass(frozen=True, eq=False)
 class AsvCommand(Payload):
-    """ASV i's actuation over step k."""
+    """ASV i's actuation over step k, and the plan it comes from."""
 
     asv: int = wire(Int(1, MAX_ASVS), "", "i, the ASV's index; equals the sender's index")
     tau: np.ndarray = wire(
         Array((3,)), FORCE_UNITS, "own-motion input applied over step k, body frame"
     )
     tow: np.ndarray = wire(Array((3,)), FORCE_UNITS, "tow force delivered, ASV body frame")
+    positions: np.ndarray = wire(
+        Array(("H+1", 2)), "m",
+        "[north, east] of the applied plan at k..k+H; the other ASVs keep clear of it in step k+1",
+    )
 
 
 @message_kind(

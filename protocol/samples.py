@@ -82,7 +82,9 @@ def sample_payloads(sizes: SampleSizes = SampleSizes(), seed: int = 0) -> dict[K
             formation_offsets=rng.normal(size=(n, h, 2)),
             stop=False,
         ),
-        Kind.ASV_COMMAND: AsvCommand(asv=2, tau=rng.normal(size=3), tow=rng.normal(size=3)),
+        Kind.ASV_COMMAND: AsvCommand(
+            asv=2, tau=rng.normal(size=3), tow=rng.normal(size=3), positions=rng.normal(size=(h + 1, 2))
+        ),
         Kind.OBJECT_COMMAND: ObjectCommand(
             tau=rng.normal(size=3),
             towline_tension=rng.uniform(0.0, 20.0, size=m),

@@ -26,7 +26,7 @@ import numpy as np
 from protocol.errors import InvalidMessage, KeyFormatError, Reject
 from protocol.keys import MAX_ASVS
 
-SCHEMA_VERSION = 1  # the version this build writes and the only one it accepts
+SCHEMA_VERSION = 2  # the version this build writes and the only one it accepts (2: AsvCommand.positions)
 
 MAX_PAYLOAD_BYTES = 1 << 20  # bytes, the largest encoded message accepted (1 MiB)
 MAX_ARRAY_ELEMENTS = 1 << 16  # elements in one array
@@ -275,11 +275,16 @@ class Array(Spec):
     dtypes: tuple[str, ...] = (FLOAT64,)
 
     def __post_init__(self):
+        axes: list[int | tuple[str, int]] = []
         for dim in self.shape:
             if isinstance(dim, str):
                 match = _DIM_PATTERN.fullmatch(dim)
                 if match is None or match.group(1) not in DIMENSIONS:
                     raise ValueError(f"array dimension {dim!r} is not a declared symbol (+ offset)")
+                axes.append((match.group(1), int(match.group(2) or 0)))
+            else:
+                axes.append(dim)
+        object.__setattr__(self, "_axes", tuple(axes))  # parsed once: check() is on the hot path
 
     def coerce(self, value, path):
         if (
@@ -300,22 +305,22 @@ class Array(Spec):
         return array
 
     def check(self, value, path, dims):
-        wrong_shape = f"shape {list(value.shape)}, expected {self.describe_shape()}"
         if value.ndim != len(self.shape):
-            raise _fail(Reject.SHAPE_MISMATCH, path, wrong_shape)
+            raise _fail(Reject.SHAPE_MISMATCH, path, self._wrong_shape(value))
         if value.size > MAX_ARRAY_ELEMENTS:
             raise _fail(Reject.TOO_LARGE, path, f"{value.size} elements, over {MAX_ARRAY_ELEMENTS}")
-        for axis, (actual, dim) in enumerate(zip(value.shape, self.shape)):
-            where = f"{path}.shape[{axis}]"
-            if isinstance(dim, int):
+        for axis, (actual, dim) in enumerate(zip(value.shape, self._axes)):
+            if type(dim) is int:
                 if actual != dim:
-                    raise _fail(Reject.SHAPE_MISMATCH, path, wrong_shape)
+                    raise _fail(Reject.SHAPE_MISMATCH, path, self._wrong_shape(value))
                 continue
-            match = _DIM_PATTERN.fullmatch(dim)
-            name, offset = match.group(1), int(match.group(2) or 0)
-            dims.bind(name, actual - offset, where)
+            name, offset = dim
+            dims.bind(name, actual - offset, f"{path}.shape[{axis}]")
         if not np.isfinite(value).all():
             raise _fail(Reject.NON_FINITE, path, "holds NaN or infinity")
+
+    def _wrong_shape(self, value: np.ndarray) -> str:
+        return f"shape {list(value.shape)}, expected {self.describe_shape()}"
 
     def from_wire(self, raw, path):
         if not isinstance(raw, dict):
@@ -372,13 +377,19 @@ def wire(spec: Spec, unit: str, doc: str) -> Any:
     return dataclasses.field(metadata={"wire": FieldDoc(spec, unit, doc)})
 
 
+_WIRE_FIELDS: dict[type, tuple[tuple[str, FieldDoc], ...]] = {}
+
+
 def wire_fields(cls_or_instance: Any) -> tuple[tuple[str, FieldDoc], ...]:
-    """The wire fields of a declared dataclass, in declaration order."""
-    return tuple(
-        (f.name, f.metadata["wire"])
-        for f in dataclasses.fields(cls_or_instance)
-        if "wire" in f.metadata
-    )
+    """The wire fields of a declared dataclass, in declaration order (computed once per class)."""
+    cls = cls_or_instance if isinstance(cls_or_instance, type) else type(cls_or_instance)
+    fields = _WIRE_FIELDS.get(cls)
+    if fields is None:
+        fields = tuple(
+            (f.name, f.metadata["wire"]) for f in dataclasses.fields(cls) if "wire" in f.metadata
+        )
+        _WIRE_FIELDS[cls] = fields
+    return fields
 
 
 def normalise(instance: Any, prefix: str) -> None:

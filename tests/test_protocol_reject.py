@@ -16,7 +16,7 @@ import pytest
 import protocol.codec as codec
 from protocol.codec import decode
 from protocol.errors import Reject, RejectedMessage
-from protocol.schema import MAX_PAYLOAD_BYTES
+from protocol.schema import MAX_PAYLOAD_BYTES, SCHEMA_VERSION
 
 RUN = "run-1"
 STATE_KEY = f"cfot/{RUN}/plant/state"
@@ -32,7 +32,7 @@ def array(values) -> dict:
 
 def header(kind: int, sender: str) -> dict:
     return {
-        "schema": 1, "kind": kind, "run": RUN, "sender": sender,
+        "schema": SCHEMA_VERSION, "kind": kind, "run": RUN, "sender": sender,
         "step": 3, "iteration": 1, "seq": 7, "sent_at": 1.7e9,
     }
 
@@ -154,7 +154,7 @@ CASES: dict[Reject, list[tuple[str, bytes, str | None]]] = {
             pack(edit(plant_state(), "payload.object_state.order", "C")), STATE_KEY),
     ],
     Reject.WRONG_SCHEMA: [
-        ("version 2", pack(edit(plant_state(), "schema", 2)), STATE_KEY),
+        ("the next version", pack(edit(plant_state(), "schema", SCHEMA_VERSION + 1)), STATE_KEY),
         ("version 0", pack(edit(plant_state(), "schema", 0)), STATE_KEY),
     ],
     Reject.UNKNOWN_KIND: [
@@ -163,7 +163,7 @@ CASES: dict[Reject, list[tuple[str, bytes, str | None]]] = {
     ],
     Reject.WRONG_TYPE: [
         ("step as a string", pack(edit(plant_state(), "step", "3")), STATE_KEY),
-        ("schema as a float", pack(edit(plant_state(), "schema", 1.0)), STATE_KEY),
+        ("schema as a float", pack(edit(plant_state(), "schema", float(SCHEMA_VERSION))), STATE_KEY),
         ("time as a string", pack(edit(plant_state(), "payload.time", "now")), STATE_KEY),
         ("done as 1", pack(edit(plant_state(), "payload.done", 1)), STATE_KEY),
         ("seq as a bool", pack(edit(plant_state(), "seq", True)), STATE_KEY),
@@ -264,8 +264,8 @@ def test_bad_message_is_refused_with_its_reason(reason, data, key):
 
 
 def test_wrong_schema_names_the_version_and_the_sender():
-    error = refused(pack(edit(prediction(), "schema", 2)), PREDICTION_KEY)
-    assert "2" in error.detail and "agent/2" in error.detail
+    error = refused(pack(edit(prediction(), "schema", SCHEMA_VERSION + 1)), PREDICTION_KEY)
+    assert str(SCHEMA_VERSION + 1) in error.detail and "agent/2" in error.detail
 
 
 def test_spoofed_sender_is_refused_before_its_payload_is_read():

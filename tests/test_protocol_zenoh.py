@@ -6,6 +6,7 @@ do not hear each other. Every wait is bounded.
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import threading
 import time
@@ -190,7 +191,7 @@ def test_publishers_are_declared_once_per_key(sessions):
     near, _ = sessions
     with Participant(near, RUN, "agent", 4) as agent:
         command = sample_payloads()[Kind.ASV_COMMAND]
-        command = type(command)(asv=4, tau=command.tau, tow=command.tow)
+        command = dataclasses.replace(command, asv=4)
         for step in range(3):
             agent.publish(command, step=step)
         agent.heartbeat("running")

@@ -164,6 +164,31 @@ class HorizonQP:
         return Plan(states=states, inputs=inputs, slack=x[3 * H :].copy())
 
 
+@dataclass
+class HorizonStructure:
+    """The part of a step's QP that needs no references, input bounds or boxes.
+
+    :func:`horizon_structure` builds it from the linearisation and the half-planes,
+    :func:`complete` adds the rest: a controller can build it before the
+    coordinator's word arrives.
+    """
+
+    lin: Linearisation
+    S: np.ndarray  # [H, 6, 3H]
+    seed: np.ndarray  # [H, 6]
+    SQ: np.ndarray  # [6H, 3H]: S scaled by the tracking weight, row by row
+    input_weight: np.ndarray  # [3H]
+    P: np.ndarray  # [n, n], not yet symmetrised
+    q: np.ndarray  # [n]: the slack terms only
+    rows_C: list[np.ndarray]
+    rows_l: list[np.ndarray]
+    rows_u: list[np.ndarray]
+    n_rows: int
+    groups: int
+    first_box_group: int
+    consensus_maps: list[tuple[np.ndarray, np.ndarray]]
+
+
 def build_horizon_qp(
     lin: Linearisation,
     reference_state: np.ndarray,
@@ -180,36 +205,46 @@ def build_horizon_qp(
     boxes: list[FrameBox] = (),
 ) -> HorizonQP:
     """Assemble the condensed QP of one vessel over one horizon (see the module doc)."""
+    structure = horizon_structure(
+        lin, tracking_weight, input_weight, velocity_lower, velocity_upper, velocity_penalty,
+        consensus, halfplanes, [box.penalty for box in boxes],
+    )
+    return complete(structure, reference_state, input_reference, input_lower, input_upper, boxes)
+
+
+def horizon_structure(
+    lin: Linearisation,
+    tracking_weight: np.ndarray,
+    input_weight: np.ndarray,
+    velocity_lower: np.ndarray,
+    velocity_upper: np.ndarray,
+    velocity_penalty: SlackPenalty = SlackPenalty(),
+    consensus: list[ConsensusTerm] = (),
+    halfplanes: list[HalfPlanes] = (),
+    box_penalties: list[SlackPenalty] = (),
+) -> HorizonStructure:
+    """The Hessian, the velocity and half-plane rows, the consensus maps (``boxes`` come in :func:`complete`)."""
     H = lin.inputs.shape[0]
     n_u = 3 * H
-    _check("reference_state", reference_state, (H, 6))
     _check("tracking_weight", np.asarray(tracking_weight), (6,))
-    _check("input_reference", input_reference, (H, 3))
-    _check("input_lower", input_lower, (H, 3))
-    _check("input_upper", input_upper, (H, 3))
     S, seed = prediction_matrices(lin)
     S_pose = S[:, :3, :]  # [H, 3, n_u]
-    S_pos = S[:, :2, :]
     S_vel = S[:, 3:, :]
 
-    groups = 1 + len(halfplanes) + len(boxes)  # velocity, then each half-plane set, each box
+    groups = 1 + len(halfplanes) + len(box_penalties)  # velocity, then each half-plane set, each box
     n = n_u + groups
     P = np.zeros((n, n))
     q = np.zeros(n)
 
     # Tracking: 1/2 |x_seed - x_ref + S delta|_Q^2 over the full state (pose and velocity).
-    e0 = seed - reference_state
-    e0[:, 2] = wrap_angle(e0[:, 2])
     Q = np.asarray(tracking_weight, float)
     S_flat = S.reshape(6 * H, n_u)
     SQ = S_flat * np.tile(Q, H)[:, None]
     P[:n_u, :n_u] += S_flat.T @ SQ
-    q[:n_u] += SQ.T @ e0.ravel()
 
     # Input: 1/2 |tau_seed + delta - tau_ff|_R^2.
     R = np.tile(np.asarray(input_weight, float), H)
     P[np.arange(n_u), np.arange(n_u)] += R
-    q[:n_u] += R * (lin.inputs - input_reference).ravel()
 
     # Consensus terms: fixed Hessian part now, the linear part per iteration.
     maps = []
@@ -223,25 +258,16 @@ def build_horizon_qp(
         MtW[:n_u] = MW.T
         maps.append((MtW, base))
 
-    rows_C, rows_l, rows_u = [], [], []
-    box_maps = []
-    n_rows = 0
-
-    def slack_column(index: int, coefficient: np.ndarray) -> np.ndarray:
-        col = np.zeros((coefficient.shape[0], groups))
-        col[:, index] = coefficient
-        return col
-
     # Velocity bounds (soft): l - seed <= S_vel delta (+/- s) <= u - seed.
     A_vel = S_vel.reshape(3 * H, n_u)
     v_seed = seed[:, 3:].ravel()
     v_lo = np.tile(np.asarray(velocity_lower, float), H) - v_seed
     v_hi = np.tile(np.asarray(velocity_upper, float), H) - v_seed
     ones = np.ones(3 * H)
-    rows_C += [np.hstack([A_vel, slack_column(0, -ones)]), np.hstack([A_vel, slack_column(0, ones)])]
-    rows_l += [np.full(3 * H, -INF), v_lo]
-    rows_u += [v_hi, np.full(3 * H, INF)]
-    n_rows += 6 * H
+    rows_C = [np.hstack([A_vel, _slack_column(groups, 0, -ones)]), np.hstack([A_vel, _slack_column(groups, 0, ones)])]
+    rows_l = [np.full(3 * H, -INF), v_lo]
+    rows_u = [v_hi, np.full(3 * H, INF)]
+    n_rows = 6 * H
     penalties = [velocity_penalty]
 
     for g, hp in enumerate(halfplanes, start=1):
@@ -250,13 +276,53 @@ def build_horizon_qp(
             d = hp.normal.shape[1]
             A = np.einsum("ri,rik->rk", hp.normal, S[hp.step, :d, :])
             b = hp.bound - np.einsum("ri,ri->r", hp.normal, seed[hp.step, :d])
-            rows_C.append(np.hstack([A, slack_column(g, np.ones(r))]))
+            rows_C.append(np.hstack([A, _slack_column(groups, g, np.ones(r))]))
             rows_l.append(b)
             rows_u.append(np.full(r, INF))
             n_rows += r
         penalties.append(hp.penalty)
 
-    for g, box in enumerate(boxes, start=1 + len(halfplanes)):
+    for g, pen in enumerate([*penalties, *box_penalties]):
+        P[n_u + g, n_u + g] += pen.quadratic
+        q[n_u + g] += pen.linear
+
+    return HorizonStructure(
+        lin=lin, S=S, seed=seed, SQ=SQ, input_weight=R, P=P, q=q,
+        rows_C=rows_C, rows_l=rows_l, rows_u=rows_u, n_rows=n_rows, groups=groups,
+        first_box_group=1 + len(halfplanes), consensus_maps=maps,
+    )
+
+
+def complete(
+    structure: HorizonStructure,
+    reference_state: np.ndarray,
+    input_reference: np.ndarray,
+    input_lower: np.ndarray,
+    input_upper: np.ndarray,
+    boxes: list[FrameBox] = (),
+) -> HorizonQP:
+    """The QP of ``structure`` with its references, input bounds and formation boxes."""
+    st, lin = structure, structure.lin
+    H = lin.inputs.shape[0]
+    n_u = 3 * H
+    if len(boxes) != st.groups - st.first_box_group:
+        raise ValueError(f"the structure was built for {st.groups - st.first_box_group} boxes, got {len(boxes)}")
+    _check("reference_state", reference_state, (H, 6))
+    _check("input_reference", input_reference, (H, 3))
+    _check("input_lower", input_lower, (H, 3))
+    _check("input_upper", input_upper, (H, 3))
+    S, seed = st.S, st.seed
+    q = st.q.copy()
+    e0 = seed - reference_state
+    e0[:, 2] = wrap_angle(e0[:, 2])
+    q[:n_u] += st.SQ.T @ e0.ravel()
+    q[:n_u] += st.input_weight * (lin.inputs - input_reference).ravel()
+
+    rows_C, rows_l, rows_u = list(st.rows_C), list(st.rows_l), list(st.rows_u)
+    n_rows = st.n_rows
+    box_maps = []
+    S_pos = S[:, :2, :]
+    for g, box in enumerate(boxes, start=st.first_box_group):
         _check("box.centre", box.centre, (H, 2))
         c, s = np.cos(box.yaw), np.sin(box.yaw)
         axes = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], 1)  # [H, 2, 2]: rows = body axes in NED
@@ -264,33 +330,34 @@ def build_horizon_qp(
         offset = np.einsum("hai,hi->ha", axes, seed[:, :2] - box.centre).ravel()
         hw = np.tile(np.asarray(box.half_width, float), H)
         ones = np.ones(2 * H)
-        rows_C += [np.hstack([A, slack_column(g, -ones)]), np.hstack([A, slack_column(g, ones)])]
+        rows_C += [np.hstack([A, _slack_column(st.groups, g, -ones)]), np.hstack([A, _slack_column(st.groups, g, ones)])]
         rows_l += [np.full(2 * H, -INF), -hw - offset]
         rows_u += [hw - offset, np.full(2 * H, INF)]
         box_maps.append((n_rows, axes, seed[:, :2].copy(), hw))
         n_rows += 4 * H
-        penalties.append(box.penalty)
 
-    for g, pen in enumerate(penalties):
-        P[n_u + g, n_u + g] += pen.quadratic
-        q[n_u + g] += pen.linear
-
-    lb = np.concatenate([(np.asarray(input_lower, float) - lin.inputs).ravel(), np.zeros(groups)])
-    ub = np.concatenate([(np.asarray(input_upper, float) - lin.inputs).ravel(), np.full(groups, INF)])
+    lb = np.concatenate([(np.asarray(input_lower, float) - lin.inputs).ravel(), np.zeros(st.groups)])
+    ub = np.concatenate([(np.asarray(input_upper, float) - lin.inputs).ravel(), np.full(st.groups, INF)])
     return HorizonQP(
         lin=lin,
         S=S,
-        P=0.5 * (P + P.T),
+        P=0.5 * (st.P + st.P.T),
         q0=q,
         C=np.vstack(rows_C),
         l=np.concatenate(rows_l),
         u=np.concatenate(rows_u),
         lb=lb,
         ub=ub,
-        consensus_maps=maps,
-        n_slack=groups,
+        consensus_maps=st.consensus_maps,
+        n_slack=st.groups,
         box_maps=box_maps,
     )
+
+
+def _slack_column(groups: int, index: int, coefficient: np.ndarray) -> np.ndarray:
+    col = np.zeros((coefficient.shape[0], groups))
+    col[:, index] = coefficient
+    return col
 
 
 def shifted(inputs: np.ndarray, tail: np.ndarray | None = None) -> np.ndarray:
