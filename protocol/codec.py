@@ -15,7 +15,7 @@ import msgpack
 
 from protocol.errors import InvalidMessage, KeyFormatError, Reject, RejectedMessage
 from protocol.keys import ALIVE, KeyParts, parse_key, parse_sender, topic_key
-from protocol.messages import Header, Kind, Message, kind_info, kind_on_topic
+from protocol.messages import Header, Kind, Message, all_kinds, kind_info, kind_on_topic
 from protocol.schema import (
     MAX_PAYLOAD_BYTES,
     MAX_STRING_LENGTH,
@@ -27,6 +27,8 @@ from protocol.schema import (
 PAYLOAD = "payload"  # the top-level field holding the payload map
 _HEADER_NAMES = tuple(name for name, _ in wire_fields(Header))
 _TOP_NAMES = _HEADER_NAMES + (PAYLOAD,)
+_TOP_SET = frozenset(_TOP_NAMES)
+_PAYLOAD_NAMES = {info.kind: tuple(name for name, _ in wire_fields(info.payload_type)) for info in all_kinds()}
 
 _UNPACK_LIMITS = dict(
     max_str_len=4 * MAX_STRING_LENGTH,  # bytes of UTF-8
@@ -168,7 +170,8 @@ def _decode(payload: Any, key: str | None) -> Message:
             Reject.WRONG_SCHEMA,
             f"header.schema: {schema}{_sender_hint(raw)}, this build speaks {SCHEMA_VERSION}",
         )
-    check_field_names(raw, _TOP_NAMES, "message")
+    if raw.keys() != _TOP_SET:
+        check_field_names(raw, _TOP_NAMES, "message")
     header = Header(**{name: raw[name] for name in _HEADER_NAMES})
     if parts is not None:  # before the payload: a spoofed message costs little
         _check_header(header, parts)
@@ -179,7 +182,9 @@ def _decode(payload: Any, key: str | None) -> Message:
         )
     info = kind_info(Kind(header.kind))
     fields = wire_fields(info.payload_type)
-    check_field_names(payload_raw, tuple(name for name, _ in fields), "payload")
+    names = _PAYLOAD_NAMES[info.kind]
+    if len(payload_raw) != len(names) or not all(name in payload_raw for name in names):
+        check_field_names(payload_raw, names, "payload")
     values = {
         name: doc.spec.from_wire(payload_raw[name], f"payload.{name}") for name, doc in fields
     }

@@ -18,6 +18,7 @@ every message that participant publishes.
 
 from __future__ import annotations
 
+import functools
 import re
 from typing import NamedTuple
 
@@ -100,6 +101,11 @@ def parse_sender(sender: str) -> tuple[str, int | None]:
     """Split a sender name into ``(role, index)``; raise KeyFormatError if malformed."""
     if not isinstance(sender, str):
         raise KeyFormatError(f"sender {sender!r} is not a string")
+    return _parse_sender(sender)
+
+
+@functools.lru_cache(maxsize=256)  # senders repeat: every message names one
+def _parse_sender(sender: str) -> tuple[str, int | None]:
     role, slash, rest = sender.partition("/")
     index = _parse_index(rest, f"sender {sender!r}") if slash else None
     try:
@@ -196,6 +202,11 @@ def parse_key(key: str) -> KeyParts:
     """
     if not isinstance(key, str):
         raise KeyFormatError(f"key {key!r} is not a string")
+    return _parse_key(key)
+
+
+@functools.lru_cache(maxsize=1024)  # keys repeat: every message comes on one
+def _parse_key(key: str) -> KeyParts:
     chunks = key.split("/")
     if len(chunks) < 4 or chunks[0] != ROOT:
         raise KeyFormatError(f"key {key!r} is not of the form {ROOT}/<run>/<role>[/<i>]/<topic>")

@@ -144,6 +144,9 @@ class Int(Spec):
         return f"int in {self.minimum}..{self.maximum}"
 
 
+_ANY_INT = Int()
+
+
 @dataclass(frozen=True)
 class Exactly(Spec):
     """An integer that must equal ``value``; any other integer is refused with ``reason``."""
@@ -152,7 +155,7 @@ class Exactly(Spec):
     reason: Reject
 
     def coerce(self, value, path):
-        return Int().coerce(value, path)
+        return _ANY_INT.coerce(value, path)
 
     def check(self, value, path, dims):
         if value != self.value:
@@ -170,7 +173,7 @@ class IntChoice(Spec):
     reason: Reject = Reject.BAD_VALUE
 
     def coerce(self, value, path):
-        value = Int().coerce(value, path)
+        value = _ANY_INT.coerce(value, path)
         try:
             return self.choices(value)
         except ValueError:
@@ -263,6 +266,11 @@ class Str(Spec):
         return f"str (<= {self.max_length} chars)"
 
 
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+_FLOAT64 = np.dtype(FLOAT64)
+_ITEMSIZE = {FLOAT64: _FLOAT64.itemsize}
+
+
 @dataclass(frozen=True)
 class Array(Spec):
     """A float64 array of a given shape: ints are fixed sizes, ``"H"`` or ``"H+1"`` symbolic.
@@ -325,7 +333,8 @@ class Array(Spec):
     def from_wire(self, raw, path):
         if not isinstance(raw, dict):
             raise _fail(Reject.WRONG_TYPE, path, f"expected an array map, got {_show(raw)}")
-        check_field_names(raw, ("dtype", "shape", "data"), path)
+        if raw.keys() != _ARRAY_KEYS:
+            check_field_names(raw, ("dtype", "shape", "data"), path)
         dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
         if not isinstance(dtype, str):
             raise _fail(
@@ -344,7 +353,7 @@ class Array(Spec):
         count = math.prod(shape)
         if count > MAX_ARRAY_ELEMENTS:
             raise _fail(Reject.TOO_LARGE, path, f"{count} elements, over {MAX_ARRAY_ELEMENTS}")
-        itemsize = np.dtype(dtype).itemsize
+        itemsize = _ITEMSIZE[dtype]
         if len(data) != count * itemsize:
             raise _fail(
                 Reject.SHAPE_MISMATCH, path,
@@ -353,7 +362,7 @@ class Array(Spec):
         return np.frombuffer(data, dtype=dtype).reshape(shape)
 
     def to_wire(self, value):
-        data = value.astype(FLOAT64).tobytes()
+        data = (value if value.dtype == _FLOAT64 else value.astype(FLOAT64)).tobytes()
         return {"dtype": FLOAT64, "shape": list(value.shape), "data": data}
 
     def describe_shape(self) -> str:
@@ -398,11 +407,22 @@ def normalise(instance: Any, prefix: str) -> None:
     Raises InvalidMessage naming the first field that breaks its spec.
     """
     dims = Dims()
-    for name, field_doc in wire_fields(instance):
-        path = f"{prefix}.{name}"
-        value = field_doc.spec.coerce(getattr(instance, name), path)
-        field_doc.spec.check(value, path, dims)
+    for name, spec, path in _field_paths(type(instance), prefix):
+        value = spec.coerce(getattr(instance, name), path)
+        spec.check(value, path, dims)
         object.__setattr__(instance, name, value)
+
+
+_FIELD_PATHS: dict[tuple[type, str], tuple[tuple[str, Spec, str], ...]] = {}
+
+
+def _field_paths(cls: type, prefix: str) -> tuple[tuple[str, Spec, str], ...]:
+    """``(name, spec, "prefix.name")`` of each wire field (computed once per class and prefix)."""
+    paths = _FIELD_PATHS.get((cls, prefix))
+    if paths is None:
+        paths = tuple((name, doc.spec, f"{prefix}.{name}") for name, doc in wire_fields(cls))
+        _FIELD_PATHS[(cls, prefix)] = paths
+    return paths
 
 
 def check_field_names(raw: dict, expected: tuple[str, ...], path: str) -> None:
