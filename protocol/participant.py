@@ -13,6 +13,7 @@ that the process drains with :meth:`Subscription.receive`, which has a timeout.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -268,6 +269,10 @@ class Participant:
                 publisher.put(data)
             except zenoh.ZError as error:
                 raise SessionError(f"could not put on {key!r}: {error}") from error
+        # put() hands the message to zenoh's transmit thread, which the kernel tends to wake
+        # on this CPU: a caller that computes on at once delays the send by up to a
+        # scheduler tick (~1 ms measured). Yielding lets the transmit thread run first.
+        os.sched_yield()
         return message
 
     def wait_matching(self, payload_type: type[Payload], timeout: float) -> None:
