@@ -272,7 +272,7 @@ class PlantState(Payload):
 
 @message_kind(
     Kind.ASV_PREDICTION, topic="prediction", publishers=("agent",),
-    listeners=("coordinator", "agent", "monitor"), index_fields=("asv",),
+    listeners=("coordinator", "monitor"), index_fields=("asv",),
 )
 @dataclass(frozen=True, eq=False)
 class AsvPrediction(Payload):

@@ -6,8 +6,11 @@ declared once and kept (a dropped publisher is undeclared), feeds subscriptions 
 an :class:`~protocol.inbox.Inbox`, and declares and watches liveliness tokens.
 
 Zenoh runs callbacks on its own threads and queues them: a slow callback stalls the
-session. Subscriptions without a callback therefore put messages in a bounded queue
-that the process drains with :meth:`Subscription.receive`, which has a timeout.
+session. Subscriptions without a callback therefore put the raw samples in a bounded
+queue that the process drains with :meth:`Subscription.receive`, which has a timeout
+and decodes and checks each sample in the caller's thread (no second thread holds the
+GIL for it; a bad sample is counted when it is read). Subscriptions with a callback
+check each sample before the callback sees it.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ class Subscription:
         self.selector = selector
         self.inbox = inbox
         self._callback = callback
-        self._queue: deque[Message] = deque()
+        self._queue: deque[tuple[str, bytes]] = deque()  # raw samples: receive() decodes them
         self._capacity = capacity
         self._ready = threading.Condition()
         try:
@@ -61,10 +64,10 @@ class Subscription:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
-        message = self.inbox.accept(key, sample.payload.to_bytes())
-        if message is None:
-            return
         if self._callback is not None:
+            message = self.inbox.accept(key, sample.payload.to_bytes())
+            if message is None:
+                return
             try:
                 self._callback(message)
             except Exception:
@@ -75,7 +78,7 @@ class Subscription:
             if len(self._queue) >= self._capacity:
                 self._queue.popleft()
                 overflow = True
-            self._queue.append(message)
+            self._queue.append((key, sample.payload.to_bytes()))
             self._ready.notify_all()
         if overflow:
             self.inbox.count_drop(Reject.OVERFLOW, key, f"queue of {self._capacity} full")
@@ -83,22 +86,25 @@ class Subscription:
     def receive(self, timeout: float, where: Callable[[Message], bool] | None = None) -> Message:
         """The next queued message (matching ``where``, if given; others are discarded).
 
-        Raises ReceiveTimeout if none comes within ``timeout`` seconds.
+        Samples are decoded and checked here, in the caller's thread; a bad one is
+        dropped and counted by the inbox. Raises ReceiveTimeout if no (matching) message
+        comes within ``timeout`` seconds.
         """
         deadline = time.monotonic() + timeout
-        with self._ready:
-            while True:
-                while self._queue:
-                    message = self._queue.popleft()
-                    if where is None or where(message):
-                        return message
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise ReceiveTimeout(
-                        f"no {'matching ' if where else ''}message on {self.selector} "
-                        f"within {timeout:.3f} s"
-                    )
-                self._ready.wait(remaining)
+        while True:
+            with self._ready:
+                while not self._queue:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        raise ReceiveTimeout(
+                            f"no {'matching ' if where else ''}message on {self.selector} "
+                            f"within {timeout:.3f} s"
+                        )
+                    self._ready.wait(remaining)
+                key, data = self._queue.popleft()
+            message = self.inbox.accept(key, data)
+            if message is not None and (where is None or where(message)):
+                return message
 
     def receive_latest(self, timeout: float) -> Message:
         """The newest message: waits up to ``timeout`` for one, then skips any older ones queued.
@@ -111,11 +117,11 @@ class Subscription:
         return newer[-1] if newer else message
 
     def drain(self) -> list[Message]:
-        """Every queued message, oldest first, without waiting."""
+        """Every queued message that passes the inbox, oldest first, without waiting."""
         with self._ready:
-            messages = list(self._queue)
+            samples = list(self._queue)
             self._queue.clear()
-        return messages
+        return [m for m in (self.inbox.accept(key, data) for key, data in samples) if m is not None]
 
     def close(self) -> None:
         self._subscriber.undeclare()
