@@ -3,23 +3,93 @@
     python benchmarks/bench_distributed.py [--scenario rotterdam] [--config constant]
 
 Runs the scenario in one process (``cfot simulate``'s loop) and as separate processes
-over Zenoh on loopback (``cfot run``, lockstep), and prints the negotiation's wall time
-per step in both (median, p99; measured by the coordinator from the step's opening to
-its ObjectCommand) and the ratio of the medians. Target: at most 1.5.
+over Zenoh on loopback (the processes ``cfot run`` starts, lockstep), and prints the
+negotiation's wall time per step in both (median, p99; measured by the coordinator from
+the step's opening to its ObjectCommand) and the ratio of the medians (target: at most
+1.5). On Linux it also prints the CPU time each participant spends per step in steady
+state (from /proc, between the 40th step and the 40th before the last), beside the
+CPU per step of the one-process run: where the overhead goes.
 """
 
 from __future__ import annotations
 
 import argparse
+import bisect
+import json
+import os
 import subprocess
-import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
+from cfot.launch import Child, commands, stop
+from cfot.settings import ProcessOptions
 from cfot.transport import build, config_from_scenario, run
 from plant.scenario import load_scenario
+from protocol.keys import plant_state_key
+
+RUN = "bench"
+SAMPLE_PERIOD = 0.2  # s between two readings of the participants' CPU times
+MARGIN = 40  # steps left out at each end (start-up, the last steps)
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process ``pid``, or None where /proc cannot tell."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def distributed(options: ProcessOptions, n_asv: int) -> tuple[np.ndarray, dict[str, float] | None]:
+    """Run the participants; return the coordinator's step times and each one's CPU per step."""
+    argv = commands(options, n_asv)
+    endpoints = [a[a.index("--listen") + 1] for a in argv.values()]
+    config = zenoh.Config()
+    config.insert_json5("mode", '"peer"')
+    config.insert_json5("connect/endpoints", json.dumps(endpoints))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    states: list[float] = []  # wall time of each PlantState seen
+    samples: list[tuple[float, dict[str, float | None]]] = []
+    children: list[Child] = []
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(SAMPLE_PERIOD):
+            samples.append((time.time(), {c.name: cpu_seconds(c.process.pid) for c in children}))
+
+    with zenoh.open(config) as session:
+        listener = session.declare_subscriber(plant_state_key(options.run), lambda _: states.append(time.time()))
+        try:
+            for name, a in argv.items():
+                children.append(Child(name, subprocess.Popen(a, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)))
+            sampler = threading.Thread(target=sample, daemon=True)
+            sampler.start()
+            plant = next(c for c in children if c.name == "plant")
+            if plant.process.wait() != 0:
+                raise SystemExit(f"the plant exited with code {plant.process.returncode}")
+        finally:
+            done.set()
+            stop(children)
+            listener.undeclare()
+    steps = np.load(Path(options.out) / "results.npz")["step_seconds"]
+    return steps, _cpu_per_step(states, samples)
+
+
+def _cpu_per_step(states: list[float], samples: list) -> dict[str, float] | None:
+    if len(states) < 3 * MARGIN or len(samples) < 2:
+        return None
+    first = min(samples, key=lambda s: abs(s[0] - states[MARGIN]))
+    last = min(samples, key=lambda s: abs(s[0] - states[-MARGIN]))
+    count = bisect.bisect(states, last[0]) - bisect.bisect(states, first[0])
+    if count <= 0 or any(v is None for v in (*first[1].values(), *last[1].values())):
+        return None
+    return {name: (last[1][name] - first[1][name]) / count for name in first[1]}
 
 
 def main() -> None:
@@ -27,19 +97,24 @@ def main() -> None:
     p.add_argument("--scenario", default="rotterdam")
     p.add_argument("--config", default="constant", choices=("constant", "towline"))
     args = p.parse_args()
-    local = run(build(config_from_scenario(load_scenario(args.scenario), configuration=args.config)))["step_seconds"]
+    transport = build(config_from_scenario(load_scenario(args.scenario), configuration=args.config))
+    cpu = time.process_time()
+    local = run(transport)["step_seconds"]
+    local_cpu = (time.process_time() - cpu) / len(local)
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "run"
-        subprocess.run(
-            [sys.executable, "-m", "cfot.cli", "run", "--scenario", args.scenario, "--config", args.config, "--out", str(out), "--no-figures", "--run", "bench"],
-            check=True,
-            stdout=subprocess.DEVNULL,
-        )
-        remote = np.load(out / "results.npz")["step_seconds"]
+        options = ProcessOptions(run=RUN, scenario=args.scenario, configuration=args.config, out=str(Path(tmp) / "run"))
+        remote, remote_cpu = distributed(options, transport.geometry.n_asv)
     print(f"{args.scenario}, {args.config} configuration, {len(local)} steps in one process, {len(remote)} distributed")
     print(f"  in one process   median {1e3 * np.median(local):7.2f} ms   p99 {1e3 * np.percentile(local, 99):7.2f} ms")
     print(f"  distributed      median {1e3 * np.median(remote):7.2f} ms   p99 {1e3 * np.percentile(remote, 99):7.2f} ms")
     print(f"  ratio of medians {np.median(remote) / np.median(local):.2f} (target <= 1.5)")
+    print(f"CPU per step: in one process {1e3 * local_cpu:.2f} ms (plant included)")
+    if remote_cpu is None:
+        print("  distributed: not measured (needs /proc and a run of more than 120 steps)")
+        return
+    for name, seconds in remote_cpu.items():
+        print(f"  {name:12s} {1e3 * seconds:6.2f} ms")
+    print(f"  {'all':12s} {1e3 * sum(remote_cpu.values()):6.2f} ms")
 
 
 if __name__ == "__main__":
