@@ -21,6 +21,7 @@ from protocol.schema import (
     MAX_STRING_LENGTH,
     SCHEMA_VERSION,
     check_field_names,
+    quick_build,
     wire_fields,
 )
 
@@ -172,7 +173,9 @@ def _decode(payload: Any, key: str | None) -> Message:
         )
     if raw.keys() != _TOP_SET:
         check_field_names(raw, _TOP_NAMES, "message")
-    header = Header(**{name: raw[name] for name in _HEADER_NAMES})
+    header = quick_build(Header, raw, "header")
+    if header is None:  # something is off (or unusual): the full checks say what
+        header = Header(**{name: raw[name] for name in _HEADER_NAMES})
     if parts is not None:  # before the payload: a spoofed message costs little
         _check_header(header, parts)
     payload_raw = raw[PAYLOAD]
@@ -185,7 +188,10 @@ def _decode(payload: Any, key: str | None) -> Message:
     names = _PAYLOAD_NAMES[info.kind]
     if len(payload_raw) != len(names) or not all(name in payload_raw for name in names):
         check_field_names(payload_raw, names, "payload")
-    values = {
-        name: doc.spec.from_wire(payload_raw[name], f"payload.{name}") for name, doc in fields
-    }
-    return Message(header, info.payload_type(**values))
+    payload = quick_build(info.payload_type, payload_raw, "payload")
+    if payload is None:  # something is off (or unusual): the full checks say what
+        values = {
+            name: doc.spec.from_wire(payload_raw[name], f"payload.{name}") for name, doc in fields
+        }
+        payload = info.payload_type(**values)
+    return Message(header, payload)

@@ -29,6 +29,7 @@ from protocol.schema import (
     Spec,
     Str,
     normalise,
+    quick_build,
     wire,
     wire_fields,
 )
@@ -228,7 +229,7 @@ class Message:
         sent_at: float | None = None,
     ) -> Message:
         """Wrap ``payload`` in a header of the current schema (``sent_at`` defaults to now)."""
-        header = Header(
+        fields = dict(
             schema=SCHEMA_VERSION,
             kind=payload.KIND,
             run=run,
@@ -238,6 +239,10 @@ class Message:
             seq=seq,
             sent_at=time.time() if sent_at is None else sent_at,
         )
+        # The quick path takes the kind as on the wire; the constructor words any refusal.
+        header = quick_build(Header, {**fields, "kind": int(payload.KIND)}, "header")
+        if header is None:
+            header = Header(**fields)
         return cls(header, payload)
 
     @property

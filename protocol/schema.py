@@ -9,6 +9,11 @@ from the wire (``from_wire`` then the same check), and writes it (``to_wire``), 
 sender can never publish what a receiver would refuse. Symbolic dimensions (``H``,
 ``N``, ``M``, ``Q``) must agree between the fields of one payload and stay within the
 caps of :data:`DIMENSIONS`.
+
+Decoding first tries :func:`quick_build`, one pass of ``Spec.quick`` over the fields,
+which accepts only plainly valid values (the same ones, with the same results); any
+doubt, every error included, falls through to ``from_wire`` and the checks, which word
+the refusal.
 """
 
 from __future__ import annotations
@@ -113,9 +118,21 @@ class Spec:
         """Turn the Python form into the msgpack form."""
         return value
 
+    def quick(self, raw: Any, path: str, dims: Dims) -> Any:
+        """The value of a plainly valid msgpack form, or :data:`NOT_PLAIN`.
+
+        The fast path of decoding: it accepts only what ``from_wire``, ``coerce`` and
+        ``check`` accept, with the same value, and leaves anything else (every error
+        included) to them, so that the refusal and its message are theirs.
+        """
+        return NOT_PLAIN
+
     def describe(self) -> str:
         """A short type description for the documentation."""
         raise NotImplementedError
+
+
+NOT_PLAIN = object()  # Spec.quick: "take the full path"
 
 
 @dataclass(frozen=True)
@@ -129,6 +146,9 @@ class Int(Spec):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise _fail(Reject.WRONG_TYPE, path, f"expected an int, got {_show(value)}")
         return int(value)
+
+    def quick(self, raw, path, dims):
+        return raw if type(raw) is int and self.minimum <= raw <= self.maximum else NOT_PLAIN
 
     def check(self, value, path, dims):
         if value < 0 <= self.minimum:
@@ -157,6 +177,9 @@ class Exactly(Spec):
     def coerce(self, value, path):
         return _ANY_INT.coerce(value, path)
 
+    def quick(self, raw, path, dims):
+        return raw if type(raw) is int and raw == self.value else NOT_PLAIN
+
     def check(self, value, path, dims):
         if value != self.value:
             raise _fail(self.reason, path, f"{value}, this build speaks {self.value}")
@@ -182,6 +205,11 @@ class IntChoice(Spec):
     def to_wire(self, value):
         return int(value)
 
+    def quick(self, raw, path, dims):
+        if type(raw) is not int:
+            return NOT_PLAIN
+        return self.choices._value2member_map_.get(raw, NOT_PLAIN)
+
     def describe(self):
         return f"int, a {self.choices.__name__}"
 
@@ -196,6 +224,11 @@ class Float(Spec):
         if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
             raise _fail(Reject.WRONG_TYPE, path, f"expected a float, got {_show(value)}")
         return float(value)
+
+    def quick(self, raw, path, dims):
+        if type(raw) is not float or not math.isfinite(raw):
+            return NOT_PLAIN  # ints too: the full path converts them
+        return raw if self.minimum is None or raw >= self.minimum else NOT_PLAIN
 
     def check(self, value, path, dims):
         if not math.isfinite(value):
@@ -217,6 +250,9 @@ class Bool(Spec):
         if not isinstance(value, (bool, np.bool_)):
             raise _fail(Reject.WRONG_TYPE, path, f"expected a bool, got {_show(value)}")
         return bool(value)
+
+    def quick(self, raw, path, dims):
+        return raw if type(raw) is bool else NOT_PLAIN
 
     def describe(self):
         return "bool"
@@ -259,6 +295,18 @@ class Str(Spec):
 
     def to_wire(self, value):
         return value.value if isinstance(value, enum.Enum) else value
+
+    def quick(self, raw, path, dims):
+        if type(raw) is not str or len(raw) > self.max_length:
+            return NOT_PLAIN
+        if self.choices is not None:
+            return self.choices._value2member_map_.get(raw, NOT_PLAIN)
+        if self.validator is not None:
+            try:
+                self.validator(raw)
+            except KeyFormatError:
+                return NOT_PLAIN
+        return raw
 
     def describe(self):
         if self.choices is not None:
@@ -326,6 +374,31 @@ class Array(Spec):
             dims.bind(name, actual - offset, f"{path}.shape[{axis}]")
         if not np.isfinite(value).all():
             raise _fail(Reject.NON_FINITE, path, "holds NaN or infinity")
+
+    def quick(self, raw, path, dims):
+        if type(raw) is not dict or raw.keys() != _ARRAY_KEYS or raw["dtype"] != FLOAT64:
+            return NOT_PLAIN
+        shape, data = raw["shape"], raw["data"]
+        if type(shape) is not list or len(shape) != len(self._axes) or type(data) is not bytes:
+            return NOT_PLAIN
+        count = 1
+        for axis, (actual, dim) in enumerate(zip(shape, self._axes)):
+            if type(actual) is not int or actual < 0:
+                return NOT_PLAIN
+            if type(dim) is int:
+                if actual != dim:
+                    return NOT_PLAIN
+            else:
+                name, offset = dim
+                try:
+                    dims.bind(name, actual - offset, path)
+                except InvalidMessage:
+                    return NOT_PLAIN
+            count *= actual
+        if count > MAX_ARRAY_ELEMENTS or len(data) != 8 * count:
+            return NOT_PLAIN
+        value = np.frombuffer(data, dtype=_FLOAT64).reshape(shape)
+        return value if np.isfinite(value).all() else NOT_PLAIN
 
     def _wrong_shape(self, value: np.ndarray) -> str:
         return f"shape {list(value.shape)}, expected {self.describe_shape()}"
@@ -423,6 +496,25 @@ def _field_paths(cls: type, prefix: str) -> tuple[tuple[str, Spec, str], ...]:
         paths = tuple((name, doc.spec, f"{prefix}.{name}") for name, doc in wire_fields(cls))
         _FIELD_PATHS[(cls, prefix)] = paths
     return paths
+
+
+def quick_build(cls: type, raw: dict, prefix: str) -> Any:
+    """An instance of ``cls`` from the wire fields in ``raw`` if every one is plainly valid, else None.
+
+    What ``cls(**from_wire values)`` would build, without checking twice; None leaves
+    the refusal (or the odd valid value, such as an int in a float field) to it.
+    ``raw`` must hold every wire field of ``cls`` (other keys are not looked at).
+    """
+    dims = Dims()
+    values = {}
+    for name, spec, path in _field_paths(cls, prefix):
+        value = spec.quick(raw[name], path, dims)
+        if value is NOT_PLAIN:
+            return None
+        values[name] = value
+    instance = cls.__new__(cls)
+    instance.__dict__.update(values)  # frozen: no __setattr__; the values are checked
+    return instance
 
 
 def check_field_names(raw: dict, expected: tuple[str, ...], path: str) -> None:

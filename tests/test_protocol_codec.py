@@ -135,3 +135,35 @@ def test_a_role_cannot_be_the_sender_of_another_roles_kind():
     with pytest.raises(InvalidMessage) as caught:
         with_header(MESSAGES[Kind.PLANT_STATE], sender="agent/1")
     assert caught.value.reason is Reject.KIND_MISMATCH
+
+
+@pytest.mark.parametrize("kind", list(Kind), ids=lambda k: k.name)
+def test_the_quick_path_builds_what_the_full_checks_build(kind):
+    # decode() tries schema.quick_build first; it must agree with the constructors' checks.
+    from protocol.messages import Header, kind_info
+    from protocol.schema import quick_build, wire_fields
+
+    raw = msgpack.unpackb(encode(MESSAGES[kind]), raw=False)
+    payload_type = kind_info(kind).payload_type
+    full_header = Header(**{name: raw[name] for name, _ in wire_fields(Header)})
+    full_payload = payload_type(**{name: doc.spec.from_wire(raw["payload"][name], name) for name, doc in wire_fields(payload_type)})
+    quick_header = quick_build(Header, raw, "header")
+    quick_payload = quick_build(payload_type, raw["payload"], "payload")
+    assert quick_header is not None and quick_payload is not None, "a plain sample should take the quick path"
+    assert quick_header == full_header and quick_payload == full_payload
+    for name, _ in wire_fields(payload_type):
+        assert type(getattr(quick_payload, name)) is type(getattr(full_payload, name))
+
+
+def test_what_the_quick_path_leaves_to_the_full_checks_is_still_accepted():
+    # An int where a float is declared, and empty towline arrays (M = 0): valid, if unusual.
+    message = MESSAGES[Kind.OBJECT_COMMAND]
+    raw = msgpack.unpackb(encode(message), raw=False)
+    raw["sent_at"] = 1_700_000_000
+    raw["payload"]["step_seconds"] = 0
+    for name in ("towline_tension", "towline_span", "towline_angle"):
+        raw["payload"][name] = {"dtype": "<f8", "shape": [0], "data": b""}
+    decoded = decode(msgpack.packb(raw, use_bin_type=True), message_key(message))
+    assert decoded.header.sent_at == 1.7e9 and type(decoded.header.sent_at) is float
+    assert decoded.payload.step_seconds == 0.0 and type(decoded.payload.step_seconds) is float
+    assert decoded.payload.towline_tension.shape == (0,)
