@@ -49,10 +49,11 @@ def cpu_seconds(pid: int) -> float | None:
 def distributed(options: ProcessOptions, n_asv: int) -> tuple[np.ndarray, dict[str, float] | None]:
     """Run the participants; return the coordinator's step times and each one's CPU per step."""
     argv = commands(options, n_asv)
-    endpoints = [a[a.index("--listen") + 1] for a in argv.values()]
+    # A client of the plant alone, to time the steps: it adds no peer to the participants' mesh.
+    plant_endpoint = argv["plant"][argv["plant"].index("--listen") + 1]
     config = zenoh.Config()
-    config.insert_json5("mode", '"peer"')
-    config.insert_json5("connect/endpoints", json.dumps(endpoints))
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([plant_endpoint]))
     config.insert_json5("scouting/multicast/enabled", "false")
     states: list[float] = []  # wall time of each PlantState seen
     samples: list[tuple[float, dict[str, float | None]]] = []
@@ -63,22 +64,33 @@ def distributed(options: ProcessOptions, n_asv: int) -> tuple[np.ndarray, dict[s
         while not done.wait(SAMPLE_PERIOD):
             samples.append((time.time(), {c.name: cpu_seconds(c.process.pid) for c in children}))
 
-    with zenoh.open(config) as session:
-        listener = session.declare_subscriber(plant_state_key(options.run), lambda _: states.append(time.time()))
-        try:
-            for name, a in argv.items():
-                children.append(Child(name, subprocess.Popen(a, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)))
-            sampler = threading.Thread(target=sample, daemon=True)
-            sampler.start()
+    try:
+        for name, a in argv.items():
+            children.append(Child(name, subprocess.Popen(a, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)))
+        threading.Thread(target=sample, daemon=True).start()
+        with _open_when_listening(config) as session:
+            listener = session.declare_subscriber(plant_state_key(options.run), lambda _: states.append(time.time()))
             plant = next(c for c in children if c.name == "plant")
             if plant.process.wait() != 0:
                 raise SystemExit(f"the plant exited with code {plant.process.returncode}")
-        finally:
-            done.set()
-            stop(children)
             listener.undeclare()
+    finally:
+        done.set()
+        stop(children)
     steps = np.load(Path(options.out) / "results.npz")["step_seconds"]
     return steps, _cpu_per_step(states, samples)
+
+
+def _open_when_listening(config: zenoh.Config, timeout: float = 60.0) -> zenoh.Session:
+    """A client session, once the plant listens (it opens its port a moment after it starts)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
 
 
 def _cpu_per_step(states: list[float], samples: list) -> dict[str, float] | None:
