@@ -28,7 +28,7 @@ from protocol.codec import encode, message_key
 from protocol.errors import ReceiveTimeout, Reject, SessionError
 from protocol.inbox import Inbox
 from protocol.keys import alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
-from protocol.messages import Heartbeat, Message, Payload, Role, kind_info
+from protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
 
 DEFAULT_CAPACITY = 256  # messages a subscription queue holds before dropping the oldest
 MATCHING_POLL = 0.005  # s, how often wait_matching looks at the matching status
@@ -227,6 +227,7 @@ class Participant:
         self._seq = time.time_ns() // 1000 if first_seq is None else first_seq
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._keys: dict[Kind, str] = {}  # the key of each kind this participant has published
         self._subscriptions: list[Subscription] = []
         self._presences: list[Presence] = []
         self._token: zenoh.LivelinessToken | None = None
@@ -265,10 +266,13 @@ class Participant:
                 payload, run=self.run, sender=self.sender, step=step, iteration=iteration,
                 seq=self._seq, sent_at=self._clock(),
             )  # refuses a kind this role does not publish
-            key = message_key(message)
+            key = self._keys.get(message.kind)
+            if key is None:
+                key = self._keys[message.kind] = message_key(message)
             if self._closed:
                 raise SessionError(f"{self.sender} is closed: cannot publish on {key!r}")
-            data = encode(message, key)
+            data = encode(message)  # the key is the message's own (run, sender, kind): no check
+
             self._seq += 1
             publisher = self._publisher(key, isinstance(payload, Heartbeat))
             try:
