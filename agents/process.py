@@ -83,7 +83,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
         applied = _Plans()
         me.subscribe(agent_command_selector(options.run), callback=applied.store)
         me.declare_alive()  # after subscribing: the plant starts once everyone is alive
-        word = None
+        word, planned = None, 0  # the last word from the coordinator, the step of the last plan
         while True:
             try:
                 message = states.receive_latest(options.startup + options.deadline)
@@ -109,17 +109,18 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 plan = plans.receive(timeout, where=lambda m: m.header.step == k)
             except ReceiveTimeout:
                 log.warning("agent/%d: no word from the coordinator at step %d: keeping to the last plan", index, k)
-                _keep_to_plan(me, asv, word, k, index, x)
+                _keep_to_plan(me, asv, word, k, index, x, elapsed=k - planned)
                 continue
             word = words_of(plan.payload)[index - 1]
             reply = asv.open(word)
+            planned = k
             me.publish(prediction_payload(index, reply), step=k, iteration=1)
             while True:
                 try:
                     plan = plans.receive(timeout, where=lambda m: m.header.step == k)
                 except ReceiveTimeout:
                     log.warning("agent/%d: the coordinator went quiet in step %d: applying the last plan", index, k)
-                    _keep_to_plan(me, asv, word, k, index, x)
+                    _keep_to_plan(me, asv, word, k, index, x, elapsed=0)
                     break
                 word = words_of(plan.payload)[index - 1]
                 if plan.payload.stop:
@@ -131,11 +132,14 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 me.publish(prediction_payload(index, reply), step=k, iteration=plan.header.iteration + 1)
 
 
-def _keep_to_plan(me: Participant, asv, word, step: int, index: int, state: np.ndarray) -> None:
-    """No agreement this step: apply the next input of the last agreed plan."""
+def _keep_to_plan(me: Participant, asv, word, step: int, index: int, state: np.ndarray, elapsed: int) -> None:
+    """No agreement this step: apply the next input of the last agreed plan, made ``elapsed`` steps ago."""
     if word is None:  # never heard from the coordinator: stay put
         positions = np.repeat(state[None, :2], asv.horizon + 1, 0)
         me.publish(AsvCommand(asv=index, tau=np.zeros(3), tow=np.zeros(3), positions=positions), step=step)
         return
     tau, tow = asv.command(word)
-    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=asv.prediction.states[:, :2]), step=step)
+    plan = asv.prediction.states[:, :2]
+    shift = min(elapsed, plan.shape[0] - 1)  # row 0 of what the others receive is time k
+    positions = np.vstack([plan[shift:], np.repeat(plan[-1:], shift, 0)])
+    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=positions), step=step)

@@ -86,9 +86,10 @@ class Subscription:
     def receive(self, timeout: float, where: Callable[[Message], bool] | None = None) -> Message:
         """The next queued message (matching ``where``, if given; others are discarded).
 
-        Samples are decoded and checked here, in the caller's thread; a bad one is
-        dropped and counted by the inbox. Raises ReceiveTimeout if no (matching) message
-        comes within ``timeout`` seconds.
+        Samples are decoded and checked here, in the caller's thread (one reader per
+        subscription); a bad one is dropped and counted by the inbox. The queue holds
+        samples before they are checked, so bad ones take room in it too. Raises
+        ReceiveTimeout if no (matching) message comes within ``timeout`` seconds.
         """
         deadline = time.monotonic() + timeout
         while True:
@@ -105,6 +106,11 @@ class Subscription:
             message = self.inbox.accept(key, data)
             if message is not None and (where is None or where(message)):
                 return message
+            if time.monotonic() >= deadline:  # a stream of samples that do not match
+                raise ReceiveTimeout(
+                    f"no {'matching ' if where else ''}message on {self.selector} "
+                    f"within {timeout:.3f} s"
+                )
 
     def receive_latest(self, timeout: float) -> Message:
         """The newest message: waits up to ``timeout`` for one, then skips any older ones queued.

@@ -153,6 +153,35 @@ def test_receive_times_out_with_a_message_naming_the_selector(sessions):
             commands.receive(0.05)
 
 
+def test_receive_keeps_its_deadline_under_a_stream_of_samples_that_do_not_match(sessions):
+    """Samples that keep coming but never match (here: stale copies) must not hold receive() past its timeout."""
+    near, _ = sessions
+    with Participant(near, RUN, "plant") as plant:
+        commands = plant.subscribe(keys.agent_command_selector(RUN))
+        message = Message.create(sample_payloads()[Kind.ASV_COMMAND], run=RUN, sender="agent/2", step=1, seq=5)
+        sample = (message_key(message), encode(message))
+        stop = threading.Event()
+
+        def flood() -> None:  # faster than the reader can check them, for at most 3 s
+            end = time.monotonic() + 3.0
+            while not stop.is_set() and time.monotonic() < end:
+                with commands._ready:
+                    commands._queue.extend([sample] * 2000)
+                    commands._ready.notify_all()
+                time.sleep(0.001)
+
+        feeder = threading.Thread(target=flood, daemon=True)
+        feeder.start()
+        started = time.monotonic()
+        try:
+            with pytest.raises(ReceiveTimeout):
+                commands.receive(0.05, where=lambda m: m.header.step == 2)
+        finally:
+            stop.set()
+            feeder.join()
+        assert time.monotonic() - started < 1.0
+
+
 def test_a_full_queue_drops_the_oldest_and_counts_it(sessions):
     near, far = sessions
     with Participant(near, RUN, "agent", 1) as agent, \
