@@ -187,15 +187,20 @@ class AsvController:
         self._prediction = self._qp.solve([self._target(word)])
         return AsvReply(self._prediction, self._dual.copy(), res)
 
-    def command(self, word: CoordinatorWord) -> tuple[np.ndarray, np.ndarray]:
+    def command(self, word: CoordinatorWord, elapsed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The input to apply now (body frame) and the tow force delivered with it.
 
         The plan is the one whose residuals ended the negotiation (or the latest one
         at the iteration cap); its first input is kept inside the thrust limits with
-        the coordinator's final tow force.
+        the coordinator's final tow force. Without an agreement this step, ``elapsed``
+        is the number of steps since the last command: the plan kept since then is
+        advanced by as many steps (its last input held), and ``word`` must be the word
+        of that command advanced alike (``exchange.shifted_word``).
         """
         plan = self._applied if self._applied is not None else self._prediction
         assert plan is not None
+        if elapsed:
+            plan = Plan(states=_advanced(plan.states, elapsed), inputs=_advanced(plan.inputs, elapsed), slack=plan.slack)
         self._prediction = plan
         self._inputs = shifted(plan.inputs, plan.inputs[-1])
         tow = word.tow[0]
@@ -219,3 +224,9 @@ class AsvController:
         nu_mid = 0.5 * (nu[:-1] + nu[1:])
         nu_dot = (nu[1:] - nu[:-1]) / dt
         return self.model.hull.steady_force(nu_mid, nu_dot), nu[1:]
+
+
+def _advanced(rows: np.ndarray, steps: int) -> np.ndarray:
+    """``rows`` advanced by ``steps`` (at most all but the last), the last row held."""
+    steps = min(steps, rows.shape[0] - 1)
+    return np.vstack([rows[steps:], np.repeat(rows[-1:], steps, axis=0)])

@@ -21,7 +21,7 @@ from agents.controller import AsvSettings
 from agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import forecast
-from cfot.optim.exchange import prediction_payload, words_of
+from cfot.optim.exchange import prediction_payload, shifted_word, words_of
 from cfot.settings import ProcessOptions, RunSettings, settings, world
 from plant.reference import ReferenceSettings
 from plant.scenario import load_scenario
@@ -83,7 +83,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
         applied = _Plans()
         me.subscribe(agent_command_selector(options.run), callback=applied.store)
         me.declare_alive()  # after subscribing: the plant starts once everyone is alive
-        word, planned = None, 0  # the last word from the coordinator, the step of the last plan
+        word, commanded = None, -1  # the word of the last command, and its step
         while True:
             try:
                 message = states.receive_latest(options.startup + options.deadline)
@@ -109,37 +109,38 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 plan = plans.receive(timeout, where=lambda m: m.header.step == k)
             except ReceiveTimeout:
                 log.warning("agent/%d: no word from the coordinator at step %d: keeping to the last plan", index, k)
-                _keep_to_plan(me, asv, word, k, index, x, elapsed=k - planned)
+                elapsed = k - commanded
+                word = shifted_word(word, elapsed) if word is not None else None
+                _keep_to_plan(me, asv, word, k, index, x, elapsed)
+                commanded = k
                 continue
             word = words_of(plan.payload)[index - 1]
             reply = asv.open(word)
-            planned = k
             me.publish(prediction_payload(index, reply), step=k, iteration=1)
             while True:
                 try:
                     plan = plans.receive(timeout, where=lambda m: m.header.step == k)
                 except ReceiveTimeout:
                     log.warning("agent/%d: the coordinator went quiet in step %d: applying the last plan", index, k)
-                    _keep_to_plan(me, asv, word, k, index, x, elapsed=0)
+                    _keep_to_plan(me, asv, word, k, index, x, 0)
+                    commanded = k
                     break
                 word = words_of(plan.payload)[index - 1]
                 if plan.payload.stop:
                     tau, tow = asv.command(word)
                     positions = asv.prediction.states[:, :2]
                     me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=positions), step=k, iteration=plan.header.iteration)
+                    commanded = k
                     break
                 reply = asv.respond(word)
                 me.publish(prediction_payload(index, reply), step=k, iteration=plan.header.iteration + 1)
 
 
 def _keep_to_plan(me: Participant, asv, word, step: int, index: int, state: np.ndarray, elapsed: int) -> None:
-    """No agreement this step: apply the next input of the last agreed plan, made ``elapsed`` steps ago."""
+    """No agreement this step: apply the input the last agreed plan has for now, ``elapsed`` steps on."""
     if word is None:  # never heard from the coordinator: stay put
         positions = np.repeat(state[None, :2], asv.horizon + 1, 0)
         me.publish(AsvCommand(asv=index, tau=np.zeros(3), tow=np.zeros(3), positions=positions), step=step)
         return
-    tau, tow = asv.command(word)
-    plan = asv.prediction.states[:, :2]
-    shift = min(elapsed, plan.shape[0] - 1)  # row 0 of what the others receive is time k
-    positions = np.vstack([plan[shift:], np.repeat(plan[-1:], shift, 0)])
-    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=positions), step=step)
+    tau, tow = asv.command(word, elapsed)
+    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=asv.prediction.states[:, :2]), step=step)

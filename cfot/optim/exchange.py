@@ -33,6 +33,23 @@ class AsvReply:
     residuals: Residuals | None  # of the word just received (None at the first iteration)
 
 
+def shifted_word(word: CoordinatorWord, steps: int) -> CoordinatorWord:
+    """``word`` as it stands ``steps`` steps later, without a new one (the last rows held)."""
+    if steps <= 0:
+        return word
+
+    def advance(rows: np.ndarray) -> np.ndarray:
+        n = min(steps, rows.shape[0] - 1)
+        return np.vstack([rows[n:], np.repeat(rows[-1:], n, axis=0)])
+
+    return CoordinatorWord(
+        expected=advance(word.expected),
+        tow=advance(word.tow),
+        object_states=advance(word.object_states),
+        offset=advance(word.offset),
+    )
+
+
 # ---------------------------------------------------------------- on the wire
 # The same words and replies as protocol payloads (protocol.messages), both ways.
 
