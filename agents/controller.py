@@ -25,7 +25,7 @@ import numpy as np
 from cfot.optim.admm import AdmmSettings, residuals
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
-from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, complete, horizon_structure, shifted
+from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from plant.discrete import DiscreteModel
 from plant.vessel import ASV_LIMITS, VesselLimits
 
@@ -200,7 +200,7 @@ class AsvController:
         plan = self._applied if self._applied is not None else self._prediction
         assert plan is not None
         if elapsed:
-            plan = Plan(states=_advanced(plan.states, elapsed), inputs=_advanced(plan.inputs, elapsed), slack=plan.slack)
+            plan = Plan(states=advanced(plan.states, elapsed), inputs=advanced(plan.inputs, elapsed), slack=plan.slack)
         self._prediction = plan
         self._inputs = shifted(plan.inputs, plan.inputs[-1])
         tow = word.tow[0]
@@ -225,8 +225,3 @@ class AsvController:
         nu_dot = (nu[1:] - nu[:-1]) / dt
         return self.model.hull.steady_force(nu_mid, nu_dot), nu[1:]
 
-
-def _advanced(rows: np.ndarray, steps: int) -> np.ndarray:
-    """``rows`` advanced by ``steps`` (at most all but the last), the last row held."""
-    steps = min(steps, rows.shape[0] - 1)
-    return np.vstack([rows[steps:], np.repeat(rows[-1:], steps, axis=0)])

@@ -21,7 +21,7 @@ from agents.controller import AsvSettings
 from agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import forecast
-from cfot.optim.exchange import prediction_payload, shifted_word, words_of
+from cfot.optim.exchange import positions_ahead, prediction_payload, shifted_word, words_of
 from cfot.settings import ProcessOptions, RunSettings, settings, world
 from plant.reference import ReferenceSettings
 from plant.scenario import load_scenario
@@ -103,7 +103,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 p = plans_before.get(j)
                 if p is None and k > 0:
                     log.warning("agent/%d: no command from agent/%d for step %d: keeping clear of where it is", index, j, k - 1)
-                others.append(np.vstack([p[2:], p[-1:]]) if p is not None else np.repeat(state.asv_states[j - 1 : j, :2], H, 0))
+                others.append(positions_ahead(p) if p is not None else np.repeat(state.asv_states[j - 1 : j, :2], H, 0))
             asv.prepare(x, others, forecast(w.encounters, w.moving_obstacles, state.time, dt, H))
             try:
                 plan = plans.receive(timeout, where=lambda m: m.header.step == k)

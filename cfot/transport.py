@@ -16,6 +16,7 @@ from agents.controller import AsvController, AsvSettings
 from agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import forecast
+from cfot.optim.exchange import positions_ahead
 from cfot.record import Recorder
 from cfot.settings import RunSettings, World, arrived, build_plant, check_tables, rest_offsets, settings, step_limit, world
 from cfot.settings import initial_states as start_states
@@ -147,8 +148,7 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
         tau = np.array([c[0] for c in commands])
         tow = np.array([c[1] for c in commands])
         for i, asv in enumerate(transport.asvs):
-            p = asv.prediction.states[:, :2]
-            others_prev[i] = np.vstack([p[2:], p[-1:]])
+            others_prev[i] = positions_ahead(asv.prediction.states[:, :2])
         if record.iterations > hardest[1]:
             hardest = (k, record.iterations, record.residuals)
         step = transport.plant.step(obj, asvs, record.object_force, tau, tow)

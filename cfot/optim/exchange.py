@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cfot.optim.admm import Residuals
-from cfot.optim.mpc import Plan
+from cfot.optim.mpc import Plan, advanced
 
 
 @dataclass
@@ -37,17 +37,18 @@ def shifted_word(word: CoordinatorWord, steps: int) -> CoordinatorWord:
     """``word`` as it stands ``steps`` steps later, without a new one (the last rows held)."""
     if steps <= 0:
         return word
-
-    def advance(rows: np.ndarray) -> np.ndarray:
-        n = min(steps, rows.shape[0] - 1)
-        return np.vstack([rows[n:], np.repeat(rows[-1:], n, axis=0)])
-
     return CoordinatorWord(
-        expected=advance(word.expected),
-        tow=advance(word.tow),
-        object_states=advance(word.object_states),
-        offset=advance(word.offset),
+        expected=advanced(word.expected, steps),
+        tow=advanced(word.tow, steps),
+        object_states=advanced(word.object_states, steps),
+        offset=advanced(word.offset, steps),
     )
+
+
+def positions_ahead(positions: np.ndarray) -> np.ndarray:
+    """Another ASV's positions over the next step's horizon, l = 1..H [H, 2], from its plan
+    of this step over k..k+H [H+1, 2] (the last position held)."""
+    return advanced(positions, 1)[1:]
 
 
 # ---------------------------------------------------------------- on the wire
@@ -114,9 +115,9 @@ def stand_in(last: AsvReply, steps: int = 0) -> AsvReply:
     """
     states, inputs = last.prediction.states, last.prediction.inputs
     if steps:
-        states = np.vstack([states[steps:], np.repeat(states[-1:], steps, axis=0)])
-        inputs = np.vstack([inputs[steps:], np.zeros((steps, 3))])
+        states = advanced(states, steps)
+        inputs = advanced(inputs, steps, np.zeros(3))
         dual = np.zeros_like(last.scaled_dual)
     else:
-        dual = last.scaled_dual
-    return AsvReply(Plan(states=states.copy(), inputs=inputs.copy(), slack=np.zeros(0)), dual.copy(), Residuals(0.0, 0.0, 0.0, 0.0))
+        states, inputs, dual = states.copy(), inputs.copy(), last.scaled_dual
+    return AsvReply(Plan(states=states, inputs=inputs, slack=np.zeros(0)), dual.copy(), Residuals(0.0, 0.0, 0.0, 0.0))

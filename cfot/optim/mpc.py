@@ -362,9 +362,17 @@ def _slack_column(groups: int, index: int, coefficient: np.ndarray) -> np.ndarra
 
 def shifted(inputs: np.ndarray, tail: np.ndarray | None = None) -> np.ndarray:
     """The seed input of the next step: the plan shifted by one, ``tail`` (or zero) appended."""
-    out = np.empty_like(inputs)
-    out[:-1] = inputs[1:]
-    out[-1] = 0.0 if tail is None else tail
+    return advanced(inputs, 1, np.zeros(inputs.shape[1:]) if tail is None else tail)
+
+
+def advanced(rows: np.ndarray, steps: int, tail: np.ndarray | None = None) -> np.ndarray:
+    """``rows`` [n, ...] as they stand ``steps`` samples later: the first ``steps`` dropped and
+    ``tail`` (by default the last row, held) appended as often; a new array."""
+    steps = min(max(steps, 0), rows.shape[0])
+    end = rows[-1] if tail is None else np.broadcast_to(tail, rows.shape[1:])
+    out = np.empty_like(rows)
+    out[: rows.shape[0] - steps] = rows[steps:]
+    out[rows.shape[0] - steps :] = end
     return out
 
 
