@@ -216,7 +216,7 @@ class AsvController:
 
     def _feed_forward(self, word: CoordinatorWord) -> tuple[np.ndarray, np.ndarray]:
         """tau_ff(l), l = 0..H-1, and nu(l), l = 1..H, of moving with the object's plan at the formation point."""
-        H, dt = self.horizon, self.model.dt
+        dt = self.model.dt
         obj = word.object_states  # [H+1, 6]
         offset = np.vstack([word.offset[:1], word.offset])  # [H+1, 2]
         u, v, r = obj[:, 3], obj[:, 4], obj[:, 5]

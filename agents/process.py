@@ -22,8 +22,7 @@ from agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import forecast
 from cfot.optim.exchange import positions_ahead, prediction_payload, shifted_word, words_of
-from cfot.settings import ProcessOptions, RunSettings, settings, world
-from plant.reference import ReferenceSettings
+from cfot.settings import ProcessOptions, scenario_world, settings
 from plant.scenario import load_scenario
 from protocol.errors import ReceiveTimeout
 from protocol.keys import agent_command_selector, coordinator_plan_key, plant_state_key
@@ -66,7 +65,7 @@ class _Plans:
 
 def main(options: ProcessOptions, connection: ConnectionSettings, index: int) -> int:
     scenario = load_scenario(options.scenario)
-    w = world(scenario, settings(scenario, "run", RunSettings()), settings(scenario, "reference", ReferenceSettings()))
+    w = scenario_world(scenario)
     n = w.geometry.n_asv
     if not 1 <= index <= n:
         raise ValueError(f"--id must be 1..{n}, got {index}")

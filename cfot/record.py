@@ -5,14 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from cfot.settings import World
+from cfot.summary import body_offsets
 from plant.simulator import PlantStep
-
-
-def body_positions(obj: np.ndarray, asvs: np.ndarray) -> np.ndarray:
-    """The ASVs' actual positions in the object's body frame [N, 2]."""
-    c, s = np.cos(obj[2]), np.sin(obj[2])
-    d = asvs[:, :2] - obj[:2]
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
 
 
 class Recorder:
@@ -54,7 +48,8 @@ class Recorder:
         if plant.tension is not None:
             self.tension.append(plant.tension)
             self.span.append(plant.span)
-            self.angle.append(self.world.geometry.angles(body_positions(plant.object_state, plant.asv_states)))
+            positions = body_offsets(plant.object_state[None], plant.asv_states[:, None])[:, 0]  # [N, 2]
+            self.angle.append(self.world.geometry.angles(positions))
         else:
             self.tension.append(np.array(tension, float))
             self.span.append(np.array(span, float))

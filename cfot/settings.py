@@ -89,6 +89,11 @@ def world(scenario: Scenario, run: RunSettings, reference: ReferenceSettings) ->
     )
 
 
+def scenario_world(scenario: Scenario) -> World:
+    """The world of ``scenario`` with its own [run] and [reference] tables: what each process builds."""
+    return world(scenario, settings(scenario, "run", RunSettings()), settings(scenario, "reference", ReferenceSettings()))
+
+
 def initial_states(w: World, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """At rest, in formation at ``offsets`` [N, 2], the object on the first waypoint heading along the first leg."""
     ref = w.reference

@@ -119,7 +119,7 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
     cfg = transport.config
     sc = cfg.scenario
     dt, H = sc.dt, cfg.asv.horizon
-    N, M = transport.geometry.n_asv, transport.geometry.n_lines
+    N = transport.geometry.n_asv
     obj, asvs, offsets0 = initial_states(transport)
     limit_steps = step_limit(transport.world)
 

@@ -19,11 +19,10 @@ import numpy as np
 from cfot.optim.admm import AdmmSettings, Residuals
 from cfot.optim.exchange import AsvReply, plan_payload, reply_of, stand_in
 from cfot.optim.mpc import Plan
-from cfot.settings import ProcessOptions, RunSettings, settings, world
+from cfot.settings import ProcessOptions, scenario_world, settings
 from coordinator.allocation import AllocationSettings
 from coordinator.object_mpc import ObjectSettings
 from coordinator.setup import build_coordinator
-from plant.reference import ReferenceSettings
 from plant.scenario import load_scenario
 from protocol.errors import ReceiveTimeout
 from protocol.keys import plant_state_key, prediction_selector
@@ -35,7 +34,7 @@ log = logging.getLogger("cfot.coordinator")
 
 def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
     scenario = load_scenario(options.scenario)
-    w = world(scenario, settings(scenario, "run", RunSettings()), settings(scenario, "reference", ReferenceSettings()))
+    w = scenario_world(scenario)
     coordinator = build_coordinator(
         w,
         options.configuration,

@@ -21,9 +21,8 @@ import numpy as np
 
 from cfot.optim.admm import AdmmSettings
 from cfot.record import Recorder
-from cfot.settings import ProcessOptions, RunSettings, arrived, build_plant, initial_states, rest_offsets, settings, step_limit, world
+from cfot.settings import ProcessOptions, arrived, build_plant, initial_states, rest_offsets, scenario_world, settings, step_limit
 from coordinator.allocation import AllocationSettings
-from plant.reference import ReferenceSettings
 from plant.scenario import load_scenario
 from protocol.errors import ReceiveTimeout
 from protocol.keys import command_selector, sender_name
@@ -35,8 +34,7 @@ log = logging.getLogger("cfot.plant")
 
 def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
     scenario = load_scenario(options.scenario)
-    run = settings(scenario, "run", RunSettings())
-    w = world(scenario, run, settings(scenario, "reference", ReferenceSettings()))
+    w = scenario_world(scenario)
     plant = build_plant(w, options.plant)
     admm = settings(scenario, "admm", AdmmSettings())
     n = w.geometry.n_asv
@@ -112,7 +110,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
     if options.out:
         out = Path(options.out)
         out.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / "results.npz", **recorder.results(reached, run.damping))
+        np.savez_compressed(out / "results.npz", **recorder.results(reached, w.run.damping))
     return 0 if reached else 3
 
 
