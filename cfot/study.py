@@ -66,7 +66,7 @@ import numpy as np  # noqa: E402
 
 from cfot.optim.mpc import HorizonQP, Plan, SlackPenalty, build_horizon_qp, shifted  # noqa: E402
 from plant.discrete import DiscreteModel  # noqa: E402
-from plant.vessel import ASV_LIMITS, CYBERSHIP_II, Hull  # noqa: E402
+from plant.vessel import ASV_LIMITS, CYBERSHIP_II, Hull, wrap_angle  # noqa: E402
 
 CSV_NAME = "linearization_errors.csv"
 CSV_COLUMNS = ("angle_deg", "scenario1_max_error_m", "scenario2_max_error_m")
@@ -153,7 +153,11 @@ class Polyline:
             raise ValueError("waypoints must not repeat: two consecutive waypoints are equal")
         object.__setattr__(self, "waypoints", w)
         object.__setattr__(self, "ends", np.concatenate([[0.0], np.cumsum(length)]))
-        object.__setattr__(self, "headings", np.unwrap(np.arctan2(legs[:, 1], legs[:, 0])))
+        directions = np.arctan2(legs[:, 1], legs[:, 0])
+        # Each turn in (-pi, pi]: a turn straight back is +pi whichever way the path goes (np.unwrap
+        # leaves a difference of exactly -pi as it is: a turn to port).
+        turns = wrap_angle(np.diff(directions))
+        object.__setattr__(self, "headings", directions[0] + np.concatenate([[0.0], np.cumsum(turns)]))
 
     @property
     def length(self) -> float:

@@ -168,6 +168,9 @@ def test_polyline_turns_straight_back_to_starboard_and_is_followed_in_order():
     np.testing.assert_allclose(yaw, [0.0, math.pi, math.pi])
     assert path.project(np.array([5.0, 0.0]), 0.0, 20.0) == pytest.approx(5.0)  # the first pass
     assert path.project(np.array([5.0, 0.0]), 10.0, 20.0) == pytest.approx(15.0)  # searched forward
+    # east-going, the turn straight back is to starboard as well: heading pi/2 -> 3 pi/2
+    east = Polyline(np.array([[0.0, 0.0], [0.0, 10.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(east.headings, [math.pi / 2, 3 * math.pi / 2])
 
 
 @pytest.mark.parametrize(
