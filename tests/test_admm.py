@@ -63,7 +63,7 @@ def test_residuals_of_a_tiny_case_by_hand():
 
 
 def test_heading_differences_are_wrapped():
-    """Headings 3.1 and -3.1 rad are 0.083 rad apart, not 6.2: the residuals wrap the yaw difference."""
+    """Headings 3.1 and -3.1 rad are 0.083 rad apart, not 6.2: both residuals wrap the yaw difference."""
     eta = np.array([[0.0, 0.0, 3.1]])
     z = np.array([[0.0, 0.0, -3.1]])
     res = residuals(eta, z, z, np.zeros((1, 3)), np.array([0.0, 0.0, 3.1]), SETTINGS)
@@ -71,6 +71,9 @@ def test_heading_differences_are_wrapped():
     np.testing.assert_allclose(pose_difference(eta, z), [[0.0, 0.0, 6.2 - 2 * math.pi]], atol=1e-12)
     # The scale is measured from the start pose the same way: eta - o = 0, z - o = 0.083.
     assert res.primal_tolerance == pytest.approx(math.sqrt(3) * SETTINGS.eps_abs + SETTINGS.eps_rel * (2 * math.pi - 6.2), rel=1e-9)
+    # The dual residual wraps too: the expected heading moved from -3.1 to 3.1 rad, 0.083 rad.
+    moved = residuals(eta, np.array([[0.0, 0.0, 3.1]]), z, np.zeros((1, 3)), np.array([0.0, 0.0, 3.1]), SETTINGS)
+    assert moved.dual == pytest.approx(2 * math.pi - 6.2, rel=1e-12)
 
 
 def test_pose_difference_does_not_modify_its_arguments():

@@ -140,9 +140,11 @@ def test_every_process_is_a_client_of_the_router_through_its_mounted_config(comp
         config = zenoh_config(ConnectionSettings())
         assert _json(config, "mode") == "client", name
         assert _json(config, "scouting/multicast/enabled") is False, name
-        for endpoint in _json(config, "connect/endpoints"):
+        endpoints = _json(config, "connect/endpoints")
+        assert endpoints, f"{name}'s zenoh config connects to nothing"
+        for endpoint in endpoints:
             host, port = re.fullmatch(r"tcp/([^:]+):([0-9]+)", endpoint).groups()
-            assert host in services and port in router_ports, (
+            assert host == "router" and port in router_ports, (
                 f"{name} connects to {endpoint}, not to a port the router service listens on ({router_listen})"
             )
         timeout_ms = _json(config, "connect/timeout_ms")
@@ -281,8 +283,7 @@ def _subcommands(parser: argparse.ArgumentParser) -> set[str]:
 def test_the_commands_parse_with_the_cfot_command_line(compose, monkeypatch):
     from cfot.cli import parser
 
-    if not {"plant", "coordinator", "agent"} <= _subcommands(parser()):
-        pytest.skip("the process subcommands are not in cfot.cli yet")
+    assert {"plant", "coordinator", "agent"} <= _subcommands(parser())
     for name in PROCESSES:
         command = _command(compose["services"][name])
         try:

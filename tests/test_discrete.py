@@ -3,6 +3,9 @@ against finite differences, the seed roll-out, and the condensed prediction."""
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import numpy as np
 import pytest
 
@@ -111,8 +114,12 @@ def test_object_jacobians_match_central_differences():
 
 def test_compiled_horizon_equals_virtual_machine():
     """The compiled seed roll-out with Jacobians equals the same CasADi function run in its virtual machine."""
+    if os.environ.get("CFOT_NO_COMPILE") or not (shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")):
+        pytest.skip("no C compiler (or CFOT_NO_COMPILE): nothing is compiled here to compare with the virtual machine")
     compiled_model = DiscreteModel(Hull(CYBERSHIP_II, "linear"), TS)
     vm_model = virtual_machine_model(Hull(CYBERSHIP_II, "linear"))
+    assert compiled_model._horizon_function(H).class_name() == "External"  # the compiled C, not the VM
+    assert vm_model._horizon_function(H).class_name() != "External"
     x0 = np.array([0.5, 1.0, 0.2, 0.4, 0.05, 0.02])
     seed = seed_inputs(np.random.default_rng(17))
     a, b = compiled_model.linearise(x0, seed), vm_model.linearise(x0, seed)

@@ -142,6 +142,7 @@ def test_a_realtime_run_ten_times_faster_than_the_clock_holds_every_clearance(tm
     from cfot.summary import clearances
 
     out = tmp_path / "rt"
+    started = time.monotonic()
     done = subprocess.run(
         [sys.executable, "-m", "cfot.cli", "run", "--clock", "realtime", "--time-scale", "10", "--out", str(out), "--no-figures", "--run", "rt"],
         capture_output=True,
@@ -154,8 +155,11 @@ def test_a_realtime_run_ten_times_faster_than_the_clock_holds_every_clearance(tm
     c = clearances(d)
     assert c["object_static"] >= 2.51 and c["object_moving"] >= 2.51
     assert c["asv_static"] >= 0.6275 and c["asv_moving"] >= 0.6275
-    # it took about the run's simulated time over ten in wall time
+    wall = time.monotonic() - started
     assert d["t"][-1] > 100.0
+    # every step after the first waited for its tick: the run took at least its simulated time over ten
+    steps, dt = len(d["admm_iterations"]), float(d["t"][1] - d["t"][0])
+    assert wall >= 0.9 * (steps - 1) * dt / 10, f"{steps} steps of {dt} s at x10 in {wall:.1f} s of wall time"
 
 
 def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process):

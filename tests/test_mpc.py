@@ -242,6 +242,15 @@ def test_consensus_heading_error_is_wrapped(lin):
     np.testing.assert_allclose(hqp.qp([targets]).q, hqp.qp([turned]).q, atol=1e-9)
 
 
+def test_tracking_heading_error_is_wrapped(lin):
+    """A reference heading 2 pi away from another is the same reference: the tracking term wraps the yaw error."""
+    ref = reference(lin)
+    turned = ref.copy()
+    turned[:, 2] += 2.0 * np.pi
+    np.testing.assert_allclose(build(lin, ref).q0, build(lin, turned).q0, atol=1e-9)
+    assert not np.allclose(build(lin, ref).q0, build(lin, ref + np.array([0, 0, 0.1, 0, 0, 0])).q0, atol=1e-9)  # yaw counts
+
+
 def test_no_targets_leaves_the_base_linear_term(lin):
     """qp() without targets returns the step's fixed linear term q0 (and a copy of it)."""
     hqp = build(lin, reference(lin))

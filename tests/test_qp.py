@@ -21,7 +21,7 @@ DEFAULT_ACCURACY = 2e-5
 
 def installed(solver: str) -> str:
     if solver not in qpsolvers.available_solvers:
-        pytest.skip(f"solver {solver} not installed")
+        pytest.skip(f"solver {solver} not installed (an optional qpsolvers backend; the project needs daqp and proxqp)")
     return solver
 
 

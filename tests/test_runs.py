@@ -48,10 +48,16 @@ def test_every_clearance_holds_at_every_step(outcome):
     """Object 2.51 m and ASVs 0.6275 m from every obstacle's edge; ASVs 0.6275 m apart."""
     _, transport, r = outcome
     c = clearances(r)
+    scenario = transport.config.scenario
+    present = {"static": len(scenario.static_array()) > 0, "moving": bool(scenario.moving_obstacles)}
     for who, limit in (("object", OBJECT_LIMITS.safety_distance), ("asv", ASV_LIMITS.safety_distance)):
         for kind in ("static", "moving"):
             value = c[f"{who}_{kind}"]
-            assert value is None or value >= limit, f"{who} came {value:.3f} m from a {kind} obstacle's edge"
+            if not present[kind]:
+                assert value is None, f"a {kind} clearance without {kind} obstacles"
+                continue
+            assert value is not None, f"the {kind} obstacles are missing from the results"
+            assert value >= limit, f"{who} came {value:.3f} m from a {kind} obstacle's edge"
     summary = summarise(r, waypoints(transport))
     assert summary["asv_separation_min_m"] >= ASV_LIMITS.safety_distance
 
@@ -60,7 +66,8 @@ def test_the_transport_gives_way_to_the_agv(outcome):
     """The AGV has right of way: at their closest approach the object is astern of it, never ahead of its bow."""
     _, transport, r = outcome
     if not transport.config.scenario.moving_obstacles:
-        pytest.skip("this scenario has no moving obstacle")
+        assert transport.config.scenario.name != "rotterdam", "Rotterdam lost its AGV"
+        pytest.skip("this scenario has no moving obstacle, so there is no traffic to give way to")
     agv = transport.config.scenario.moving_obstacles[0]
     track = r["moving_obstacles"][0]
     moving = (r["t"] >= agv.depart) & (r["t"] < agv.arrival)

@@ -259,5 +259,6 @@ def test_wrap_angle_keeps_the_direction():
 
 
 def test_wrap_angle_interval_is_the_documented_one():
-    """wrap_angle maps to (-pi, pi] as documented: pi stays pi."""
+    """wrap_angle maps to (-pi, pi] as documented: pi stays pi, and -pi becomes pi."""
     assert wrap_angle(math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
