@@ -87,13 +87,17 @@ def stationarity_residual(qp: QP, x: np.ndarray, tol: float) -> tuple[float, int
     return float(residual), len(columns)
 
 
+def convex_cost(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A random strictly convex cost 1/2 x'Px + q'x (P = AA' + I)."""
+    A = rng.normal(size=(n, n))
+    return A @ A.T + np.eye(n), rng.normal(size=n)
+
+
 def test_inactive_constraints_give_the_unconstrained_minimum(solver):
     """With every bound and row far from the unconstrained minimiser, the solution is -P^-1 q."""
     rng = np.random.default_rng(30)
     n = 6
-    A = rng.normal(size=(n, n))
-    P = A @ A.T + np.eye(n)
-    q = rng.normal(size=n)
+    P, q = convex_cost(rng, n)
     x_star = -np.linalg.solve(P, q)
     C = rng.normal(size=(4, n))
     qp = QP(P, q, C, C @ x_star - 50.0, C @ x_star + 50.0, x_star - 50.0, x_star + 50.0)
@@ -107,9 +111,7 @@ def test_unbounded_box_is_accepted(solver):
     """Infinite bounds (written +-inf) with no rows give the unconstrained minimum."""
     rng = np.random.default_rng(31)
     n = 5
-    A = rng.normal(size=(n, n))
-    P = A @ A.T + np.eye(n)
-    q = rng.normal(size=n)
+    P, q = convex_cost(rng, n)
     qp = QP(P, q, np.zeros((0, n)), np.zeros(0), np.zeros(0), np.full(n, -np.inf), np.full(n, np.inf))
     np.testing.assert_allclose(solve(qp, solver=solver).x, -np.linalg.solve(P, q), atol=ACCURACY.get(solver, DEFAULT_ACCURACY))
 
