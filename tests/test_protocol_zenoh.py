@@ -161,13 +161,14 @@ def test_receive_keeps_its_deadline_under_a_stream_of_samples_that_do_not_match(
         message = Message.create(sample_payloads()[Kind.ASV_COMMAND], run=RUN, sender="agent/2", step=1, seq=5)
         sample = (message_key(message), encode(message))
         stop = threading.Event()
+        fed: list[int] = []  # batches put in the queue: the test means nothing without them
 
         def flood() -> None:  # faster than the reader can check them, for at most 3 s
             end = time.monotonic() + 3.0
             while not stop.is_set() and time.monotonic() < end:
-                with commands._ready:
-                    commands._queue.extend([sample] * 2000)
-                    commands._ready.notify_all()
+                for _ in range(2000):
+                    commands._queue.put(sample)
+                fed.append(2000)
                 time.sleep(0.001)
 
         feeder = threading.Thread(target=flood, daemon=True)
@@ -180,6 +181,7 @@ def test_receive_keeps_its_deadline_under_a_stream_of_samples_that_do_not_match(
             stop.set()
             feeder.join()
         assert time.monotonic() - started < 1.0
+        assert fed, "the flood never reached the subscription's queue"
 
 
 def test_a_full_queue_drops_the_oldest_and_counts_it(sessions):
