@@ -6,20 +6,22 @@ declared once and kept (a dropped publisher is undeclared), feeds subscriptions 
 an :class:`~protocol.inbox.Inbox`, and declares and watches liveliness tokens.
 
 Zenoh runs callbacks on its own threads and queues them: a slow callback stalls the
-session. Subscriptions without a callback therefore put the raw samples in a bounded
-queue that the process drains with :meth:`Subscription.receive`, which has a timeout
-and decodes and checks each sample in the caller's thread (no second thread holds the
-GIL for it; a bad sample is counted when it is read). Subscriptions with a callback
-check each sample before the callback sees it.
+session. Subscriptions without a callback therefore leave the raw samples in a zenoh
+ring channel (which drops the oldest when full, never stalling the session) that the
+process reads with :meth:`Subscription.receive`, which has a timeout and decodes and
+checks each sample in the caller's thread (no zenoh thread runs Python for it; a bad
+sample is counted when it is read). Subscriptions with a callback check each sample
+before the callback sees it.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 
 import zenoh
@@ -31,6 +33,12 @@ from protocol.keys import alive_key, alive_selector, check_run_id, parse_key, se
 from protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
 
 DEFAULT_CAPACITY = 256  # messages a subscription queue holds before dropping the oldest
+CHANNEL_FACTOR = 4  # the zenoh channel behind a queue holds this many times its capacity
+WAKE = b"cfot/alarm"  # the attachment of a session-local sample that ends a wait (never sent)
+WAKE_CHUNK = "_alarm"  # stands for wildcards in the key of such a sample
+ALARM_IDLE = 1.0  # s, the longest an alarm thread sleeps with no wait armed
+ALARM_MIN_IDLE = 0.01  # s, the shortest
+CLOSE_TRIES = 100  # undeclaring a subscription a reader still waits on: tries, 10 ms apart
 MATCHING_POLL = 0.005  # s, how often wait_matching looks at the matching status
 ENCODING = zenoh.Encoding("application/msgpack").with_schema("cfot")
 
@@ -38,7 +46,14 @@ _log = logging.getLogger(__name__)
 
 
 class Subscription:
-    """A zenoh subscriber whose samples go through an Inbox, then to a callback or a queue."""
+    """A zenoh subscriber whose samples go through an Inbox, then to a callback or a queue.
+
+    Without a callback the samples wait in a zenoh ring channel that the reader takes
+    them from in its own thread (:meth:`receive`): one thread wakes per message, not
+    two, and no zenoh thread holds the GIL for Python code (a lockstep step ~5 % faster
+    than with a Python callback feeding a queue, measured). The channel's receive has no
+    timeout, so ``alarm`` ends a wait at its deadline with a session-local sample.
+    """
 
     def __init__(
         self,
@@ -46,42 +61,79 @@ class Subscription:
         selector: str,
         *,
         inbox: Inbox,
+        alarm: _Alarm,
         callback: Callable[[Message], None] | None = None,
         capacity: int = DEFAULT_CAPACITY,
     ) -> None:
+        if capacity < 1:
+            raise ValueError(f"a subscription holds at least one message, not {capacity}")
         self.selector = selector
         self.inbox = inbox
         self._callback = callback
-        # Raw samples, decoded by receive(). A SimpleQueue (C, one lock) wakes the reader
-        # sooner than a Condition: ~0.05 ms less per message measured.
-        self._queue: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self._alarm = alarm
         self._capacity = capacity
+        # Samples taken from the channel and not yet read: at most ``capacity``, the
+        # oldest dropped (and counted) first. The channel holds a few times as many
+        # (beyond that zenoh drops the oldest uncounted, and never stalls the session).
+        self._pending: deque[tuple[str, bytes]] = deque()
+        self._wake_key = wake_key(selector)
+        self._closed = False
+        handler = self._on_sample if callback is not None else zenoh.handlers.RingChannel(CHANNEL_FACTOR * capacity)
         try:
-            self._subscriber = session.declare_subscriber(selector, self._on_sample)
+            self._subscriber = session.declare_subscriber(selector, handler)
         except zenoh.ZError as error:
             raise SessionError(f"could not subscribe to {selector!r}: {error}") from error
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
+        if sample.kind != zenoh.SampleKind.PUT or _is_wake(sample):
             return
-        key = str(sample.key_expr)
-        if self._callback is not None:
-            message = self.inbox.accept(key, sample.payload.to_bytes())
-            if message is None:
-                return
-            try:
-                self._callback(message)
-            except Exception:
-                _log.exception("callback on %s failed on a %s", self.selector, message.kind.name)
+        message = self.inbox.accept(str(sample.key_expr), sample.payload.to_bytes())
+        if message is None:
             return
-        self._queue.put((key, sample.payload.to_bytes()))
-        # Over the capacity by one per thread putting at the same time, at most.
-        if self._queue.qsize() > self._capacity:
-            try:
-                dropped, _ = self._queue.get_nowait()  # the oldest
-            except queue.Empty:  # the reader took it first
-                return
+        try:
+            self._callback(message)
+        except Exception:
+            _log.exception("callback on %s failed on a %s", self.selector, message.kind.name)
+
+    def _take(self, sample: zenoh.Sample) -> None:
+        """Keep a sample from the channel for reading (alarms and deletions are not kept)."""
+        if sample.kind != zenoh.SampleKind.PUT or _is_wake(sample):
+            return
+        self._pending.append((str(sample.key_expr), sample.payload.to_bytes()))
+        if len(self._pending) > self._capacity:
+            dropped, _ = self._pending.popleft()  # the oldest
             self.inbox.count_drop(Reject.OVERFLOW, dropped, f"queue of {self._capacity} full")
+
+    def _pull(self) -> None:
+        """Take every sample the channel holds now, without waiting."""
+        while (sample := self._subscriber.try_recv()) is not None:
+            self._take(sample)
+
+    def _wait(self, deadline: float) -> bool:
+        """Block until a sample comes (kept) or ``deadline`` passes (False)."""
+        self._alarm.arm(self, deadline)
+        try:
+            while True:
+                try:
+                    sample = self._subscriber.recv()
+                except zenoh.ZError as error:
+                    raise SessionError(f"subscription to {self.selector!r} ended: {error}") from error
+                if self._closed:
+                    raise SessionError(f"subscription to {self.selector!r} is closed")
+                if not _is_wake(sample):
+                    self._take(sample)
+                    return True
+                if time.monotonic() >= deadline:
+                    return False
+                # an alarm of an earlier wait, or of another subscription: wait on
+        finally:
+            self._alarm.disarm(self)
+
+    def wake(self) -> None:
+        """End a wait in :meth:`receive` (the alarm calls this at its deadline)."""
+        self._alarm.session.put(
+            self._wake_key, b"", attachment=WAKE, allowed_destination=zenoh.Locality.SESSION_LOCAL
+        )
 
     def receive(self, timeout: float, where: Callable[[Message], bool] | None = None) -> Message:
         """The next queued message (matching ``where``, if given; others are discarded).
@@ -91,23 +143,25 @@ class Subscription:
         samples before they are checked, so bad ones take room in it too. Raises
         ReceiveTimeout if no (matching) message comes within ``timeout`` seconds.
         """
+        if self._callback is not None:
+            raise SessionError(f"the subscription to {self.selector!r} delivers to a callback")
         deadline = time.monotonic() + timeout
         while True:
-            try:
-                key, data = self._queue.get(timeout=max(deadline - time.monotonic(), 0.0))
-            except queue.Empty:
-                raise ReceiveTimeout(
-                    f"no {'matching ' if where else ''}message on {self.selector} "
-                    f"within {timeout:.3f} s"
-                ) from None
-            message = self.inbox.accept(key, data)
-            if message is not None and (where is None or where(message)):
-                return message
-            if time.monotonic() >= deadline:  # a stream of samples that do not match
-                raise ReceiveTimeout(
-                    f"no {'matching ' if where else ''}message on {self.selector} "
-                    f"within {timeout:.3f} s"
-                )
+            self._pull()
+            while self._pending:
+                key, data = self._pending.popleft()
+                message = self.inbox.accept(key, data)
+                if message is not None and (where is None or where(message)):
+                    return message
+                if time.monotonic() >= deadline:  # a stream of samples that do not match
+                    raise self._timeout(timeout, where)
+            if time.monotonic() >= deadline or not self._wait(deadline):
+                raise self._timeout(timeout, where)
+
+    def _timeout(self, timeout: float, where: object) -> ReceiveTimeout:
+        return ReceiveTimeout(
+            f"no {'matching ' if where else ''}message on {self.selector} within {timeout:.3f} s"
+        )
 
     def receive_latest(self, timeout: float) -> Message:
         """The newest message: waits up to ``timeout`` for one, then skips any older ones queued.
@@ -121,16 +175,104 @@ class Subscription:
 
     def drain(self) -> list[Message]:
         """Every queued message that passes the inbox, oldest first, without waiting."""
-        samples = []
-        while True:
-            try:
-                samples.append(self._queue.get_nowait())
-            except queue.Empty:
-                break
+        if self._callback is not None:
+            return []
+        self._pull()
+        samples, self._pending = self._pending, deque()
         return [m for m in (self.inbox.accept(key, data) for key, data in samples) if m is not None]
 
     def close(self) -> None:
-        self._subscriber.undeclare()
+        """Undeclare the subscriber (idempotent); a wait in :meth:`receive` ends with SessionError."""
+        if self._closed:
+            return
+        self._closed = True
+        for _ in range(CLOSE_TRIES):
+            try:
+                self._subscriber.undeclare()
+                return
+            except RuntimeError:  # a reader is in recv(): wake it, it sees the subscription closed
+                self.wake()
+                time.sleep(0.01)
+        _log.warning("could not undeclare the subscription to %s: a reader keeps waiting on it", self.selector)
+
+
+class _Alarm:
+    """Wakes a subscription whose wait has reached its deadline (one thread per participant).
+
+    The thread sleeps until the earliest deadline armed. A wait that ends in time
+    disarms without waking the thread, which then finds nothing due and sleeps on, as
+    long as the last timeout: a reader that waits with a similar timeout again arms a
+    deadline after that, so the thread is woken early only when a shorter wait begins.
+    """
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._changed = threading.Condition()
+        self._deadlines: dict[Subscription, float] = {}
+        self._next = math.inf  # when the sleeping thread wakes (-inf while it is awake)
+        self._idle = ALARM_IDLE
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def arm(self, subscription: Subscription, deadline: float) -> None:
+        with self._changed:
+            if self._closed:
+                raise SessionError("the participant is closed")
+            self._deadlines[subscription] = deadline
+            self._idle = min(max(deadline - time.monotonic(), ALARM_MIN_IDLE), ALARM_IDLE)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="cfot-alarm", daemon=True)
+                self._thread.start()
+            elif deadline < self._next:
+                self._changed.notify()
+
+    def disarm(self, subscription: Subscription) -> None:
+        with self._changed:
+            self._deadlines.pop(subscription, None)
+
+    def _run(self) -> None:
+        with self._changed:
+            while not self._closed:
+                now = time.monotonic()
+                due = [s for s, deadline in self._deadlines.items() if deadline <= now]
+                for subscription in due:
+                    del self._deadlines[subscription]
+                if due:
+                    self._changed.release()
+                    try:
+                        for subscription in due:
+                            try:
+                                subscription.wake()
+                            except Exception:  # a closed session: its reader fails on its own
+                                _log.exception("could not wake the reader of %s", subscription.selector)
+                    finally:
+                        self._changed.acquire()
+                    continue
+                self._next = min(self._deadlines.values(), default=now + self._idle)
+                self._changed.wait(self._next - now)
+                self._next = -math.inf
+
+    def close(self) -> None:
+        with self._changed:
+            self._closed = True
+            self._changed.notify()
+            thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join()
+
+
+def wake_key(selector: str) -> str:
+    """A key that ``selector`` matches, for the session-local alarm samples of its subscription."""
+    chunks = [WAKE_CHUNK if chunk in ("*", "**") else chunk.replace("$*", WAKE_CHUNK) for chunk in selector.split("/")]
+    key = "/".join(chunks)
+    if not zenoh.KeyExpr(selector).intersects(zenoh.KeyExpr(key)):
+        raise SessionError(f"no key for the alarm samples of {selector!r} (tried {key!r})")
+    return key
+
+
+def _is_wake(sample: zenoh.Sample) -> bool:
+    attachment = sample.attachment
+    return attachment is not None and attachment.to_bytes() == WAKE
 
 
 class Presence:
@@ -236,6 +378,7 @@ class Participant:
         self._keys: dict[Kind, str] = {}  # the key of each kind this participant has published
         self._subscriptions: list[Subscription] = []
         self._presences: list[Presence] = []
+        self._alarm = _Alarm(session)  # its thread starts with the first wait
         self._token: zenoh.LivelinessToken | None = None
         self._closed = False
 
@@ -318,7 +461,7 @@ class Participant:
         """Subscribe to ``selector``; messages go to ``callback``, or to the queue if None."""
         inbox = inbox or Inbox(f"{self.sender} on {selector}")
         subscription = Subscription(
-            self.session, selector, inbox=inbox, callback=callback, capacity=capacity
+            self.session, selector, inbox=inbox, alarm=self._alarm, callback=callback, capacity=capacity
         )
         with self._lock:
             self._subscriptions.append(subscription)
@@ -367,6 +510,7 @@ class Participant:
             token, self._token = self._token, None
         for entity in entities:
             entity.close()
+        self._alarm.close()
         for publisher in publishers:
             publisher.undeclare()
         if token is not None:

@@ -15,7 +15,7 @@ import pytest
 
 from protocol import keys
 from protocol.codec import encode, message_key
-from protocol.errors import InvalidMessage, ReceiveTimeout, Reject
+from protocol.errors import InvalidMessage, ReceiveTimeout, Reject, SessionError
 from protocol.loopback import free_tcp_port, loopback_config, loopback_sessions
 from protocol.messages import (
     AsvPrediction,
@@ -26,7 +26,7 @@ from protocol.messages import (
     kind_info,
     with_header,
 )
-from protocol.participant import Participant
+from protocol.participant import Participant, wake_key
 from protocol.samples import SENDERS, sample_payloads
 from protocol.session import open_session
 
@@ -166,8 +166,7 @@ def test_receive_keeps_its_deadline_under_a_stream_of_samples_that_do_not_match(
         def flood() -> None:  # faster than the reader can check them, for at most 3 s
             end = time.monotonic() + 3.0
             while not stop.is_set() and time.monotonic() < end:
-                for _ in range(2000):
-                    commands._queue.put(sample)
+                commands._pending.extend([sample] * 2000)
                 fed.append(2000)
                 time.sleep(0.001)
 
@@ -189,12 +188,11 @@ def test_a_full_queue_drops_the_oldest_and_counts_it(sessions):
     with Participant(near, RUN, "agent", 1) as agent, \
             Participant(far, RUN, "coordinator") as coordinator:
         controls = agent.subscribe(keys.coordinator_control_key(RUN), capacity=2)
+        witness = agent.subscribe(keys.coordinator_control_key(RUN))  # tells when all five are in
         coordinator.wait_matching(StepControl, TIMEOUT)
         for s in range(5):
             coordinator.publish(StepControl(action="iterate"), step=0, iteration=s)
-        deadline = time.monotonic() + TIMEOUT
-        while controls.inbox.accepted < 5 and time.monotonic() < deadline:
-            time.sleep(0.005)
+        assert [witness.receive(TIMEOUT).header.iteration for _ in range(5)] == [0, 1, 2, 3, 4]
         assert [m.header.iteration for m in controls.drain()] == [3, 4]
         assert controls.inbox.stats().by_reason == {Reject.OVERFLOW: 3}
 
@@ -258,3 +256,70 @@ def test_publishing_from_several_threads_keeps_seq_unique(sessions):
         # put in seq order under the lock, so zenoh delivers them in seq order: none stale
         assert [m.header.seq for m in received] == sorted(m.header.seq for m in sent)
         assert controls.inbox.stats().dropped == 0
+
+
+def test_receive_keeps_each_timeout_a_shorter_one_after_a_longer_one_too(sessions):
+    """The channel's receive has no timeout: the participant's alarm ends each wait at its deadline."""
+    near, _ = sessions
+    with Participant(near, RUN, "plant") as plant:
+        commands = plant.subscribe(keys.agent_command_selector(RUN))
+        for timeout in (0.2, 0.05, 0.3, 0.02, 0.02):
+            started = time.monotonic()
+            with pytest.raises(ReceiveTimeout):
+                commands.receive(timeout)
+            waited = time.monotonic() - started
+            assert timeout <= waited < timeout + 0.1, (timeout, waited)
+
+
+def test_the_alarm_samples_stay_in_their_session_and_out_of_callbacks(sessions):
+    near, far = sessions
+    heard_far: list[object] = []
+    heard_near: list[Message] = []
+    with Participant(near, RUN, "coordinator") as coordinator:
+        far_listener = far.declare_subscriber(keys.run_selector(RUN), heard_far.append)
+        everything = coordinator.subscribe(keys.run_selector(RUN), callback=heard_near.append)
+        predictions = coordinator.subscribe(keys.prediction_selector(RUN))
+        coordinator.wait_matching(StepControl, TIMEOUT)  # the far listener is declared there
+        for _ in range(3):
+            with pytest.raises(ReceiveTimeout):
+                predictions.receive(0.02)
+        time.sleep(0.1)
+        far_listener.undeclare()
+        assert heard_far == [] and heard_near == []
+        assert everything.inbox.stats().dropped == 0 and predictions.inbox.stats().dropped == 0
+
+
+def test_closing_a_subscription_ends_a_wait_on_it():
+    with loopback_sessions(1) as (session,), Participant(session, RUN, "plant") as plant:
+        commands = plant.subscribe(keys.agent_command_selector(RUN))
+        outcome: queue.SimpleQueue = queue.SimpleQueue()
+
+        def wait() -> None:
+            try:
+                commands.receive(TIMEOUT)
+                outcome.put("received")
+            except Exception as error:
+                outcome.put(error)
+
+        reader = threading.Thread(target=wait)
+        reader.start()
+        time.sleep(0.1)  # in recv() by now
+        started = time.monotonic()
+        commands.close()
+        reader.join(TIMEOUT)
+        assert not reader.is_alive()
+        assert time.monotonic() - started < 1.0
+        assert isinstance(outcome.get_nowait(), SessionError)
+
+
+@pytest.mark.parametrize(
+    "selector, key",
+    [
+        ("cfot/r/plant/state", "cfot/r/plant/state"),
+        ("cfot/r/agent/*/prediction", "cfot/r/agent/_alarm/prediction"),
+        ("cfot/r/**", "cfot/r/_alarm"),
+        ("cfot/r/agent/a$*/command", "cfot/r/agent/a_alarm/command"),
+    ],
+)
+def test_the_alarm_key_is_one_the_selector_matches(selector, key):
+    assert wake_key(selector) == key
