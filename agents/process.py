@@ -80,7 +80,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
         states = me.subscribe(plant_state_key(options.run))
         plans = me.subscribe(coordinator_plan_key(options.run))
         applied = _Plans()
-        me.subscribe(agent_command_selector(options.run), callback=applied.store)
+        me.subscribe(agent_command_selector(options.run), callback=applied.store, remote_only=True)  # the others'
         me.declare_alive()  # after subscribing: the plant starts once everyone is alive
         word, commanded = None, -1  # the word of the last command, and its step
         while True:

@@ -64,7 +64,11 @@ class Subscription:
         alarm: _Alarm,
         callback: Callable[[Message], None] | None = None,
         capacity: int = DEFAULT_CAPACITY,
+        remote_only: bool = False,
     ) -> None:
+        if remote_only and callback is None:
+            # A queue's waits end with session-local alarm samples, which it would not get.
+            raise ValueError(f"only a subscription with a callback can be remote-only ({selector!r})")
         if capacity < 1:
             raise ValueError(f"a subscription holds at least one message, not {capacity}")
         self.selector = selector
@@ -80,7 +84,9 @@ class Subscription:
         self._closed = False
         handler = self._on_sample if callback is not None else zenoh.handlers.RingChannel(CHANNEL_FACTOR * capacity)
         try:
-            self._subscriber = session.declare_subscriber(selector, handler)
+            self._subscriber = session.declare_subscriber(
+                selector, handler, allowed_origin=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+            )
         except zenoh.ZError as error:
             raise SessionError(f"could not subscribe to {selector!r}: {error}") from error
 
@@ -457,11 +463,17 @@ class Participant:
         *,
         capacity: int = DEFAULT_CAPACITY,
         inbox: Inbox | None = None,
+        remote_only: bool = False,
     ) -> Subscription:
-        """Subscribe to ``selector``; messages go to ``callback``, or to the queue if None."""
+        """Subscribe to ``selector``; messages go to ``callback``, or to the queue if None.
+
+        ``remote_only`` (with a callback): not the messages of this session, such as this
+        participant's own on a selector that matches them.
+        """
         inbox = inbox or Inbox(f"{self.sender} on {selector}")
         subscription = Subscription(
-            self.session, selector, inbox=inbox, alarm=self._alarm, callback=callback, capacity=capacity
+            self.session, selector, inbox=inbox, alarm=self._alarm, callback=callback,
+            capacity=capacity, remote_only=remote_only,
         )
         with self._lock:
             self._subscriptions.append(subscription)

@@ -323,3 +323,28 @@ def test_closing_a_subscription_ends_a_wait_on_it():
 )
 def test_the_alarm_key_is_one_the_selector_matches(selector, key):
     assert wake_key(selector) == key
+
+
+def test_a_remote_only_subscription_hears_other_sessions_and_not_its_own(sessions):
+    near, far = sessions
+    heard: list[Message] = []
+    payload = sample_payloads()[Kind.ASV_COMMAND]
+    with Participant(near, RUN, "agent", 1) as one, Participant(far, RUN, "agent", 2) as two:
+        witness = two.subscribe(keys.agent_command_selector(RUN))
+        one.wait_matching(type(payload), TIMEOUT)  # the witness, as one has no subscription yet
+        one.subscribe(keys.agent_command_selector(RUN), callback=heard.append, remote_only=True)
+        deadline = time.monotonic() + TIMEOUT
+        while not heard and time.monotonic() < deadline:  # until the far side knows of it
+            two.publish(dataclasses.replace(payload, asv=2), step=3)
+            time.sleep(0.01)
+        one.publish(dataclasses.replace(payload, asv=1), step=3)
+        while witness.receive(TIMEOUT).header.sender != "agent/1":
+            pass
+        time.sleep(0.05)  # one's own message would have reached its callback by now
+        assert heard and {m.header.sender for m in heard} == {"agent/2"}
+
+
+def test_a_queue_cannot_be_remote_only(sessions):
+    near, _ = sessions
+    with Participant(near, RUN, "plant") as plant, pytest.raises(ValueError, match="callback"):
+        plant.subscribe(keys.agent_command_selector(RUN), remote_only=True)
