@@ -12,7 +12,6 @@ does not come in time, the ASV keeps to its last agreed plan (shifted).
 from __future__ import annotations
 
 import logging
-import threading
 import time
 
 import numpy as np
@@ -27,40 +26,46 @@ from plant.scenario import load_scenario
 from protocol.errors import ReceiveTimeout
 from protocol.keys import agent_command_selector, coordinator_plan_key, plant_state_key
 from protocol.messages import AsvCommand
+from protocol.participant import Subscription
 from protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 
 log = logging.getLogger("cfot.agent")
 
 
 class _Plans:
-    """The agents' applied plans (positions at k..k+H), by (agent, step k), kept for two steps."""
+    """The other agents' applied plans (positions at k..k+H), by (agent, step k), kept for two steps.
 
-    def __init__(self) -> None:
-        self._changed = threading.Condition()
+    Read from their commands in this agent's own thread (a queue, not a callback).
+    """
+
+    def __init__(self, commands: Subscription) -> None:
+        self._commands = commands
         self._by_key: dict[tuple[int, int], np.ndarray] = {}
 
-    def store(self, message) -> None:
+    def _store(self, message) -> None:
         step = message.header.step
-        with self._changed:
-            self._by_key[(message.payload.asv, step)] = message.payload.positions
-            for key in [key for key in self._by_key if key[1] < step - 1]:
-                del self._by_key[key]
-            self._changed.notify_all()
+        self._by_key[(message.payload.asv, step)] = message.payload.positions
+        for key in [key for key in self._by_key if key[1] < step - 1]:
+            del self._by_key[key]
 
     def wait_for(self, asvs: list[int], step: int, timeout: float) -> dict[int, np.ndarray]:
-        """The plans of ``asvs`` at ``step`` that come within ``timeout`` s.
+        """The plans of ``asvs`` at ``step`` that come within ``timeout`` s (or have come).
 
         The plant starts a step once it has every command, but a command may reach
         this agent a little after the plant's next state does.
         """
         deadline = time.monotonic() + timeout
-        with self._changed:
-            while True:
-                got = {i: self._by_key[(i, step)] for i in asvs if (i, step) in self._by_key}
-                remaining = deadline - time.monotonic()
-                if len(got) == len(asvs) or remaining <= 0:
-                    return got
-                self._changed.wait(remaining)
+        for message in self._commands.drain():
+            self._store(message)
+        while True:
+            got = {i: self._by_key[(i, step)] for i in asvs if (i, step) in self._by_key}
+            remaining = deadline - time.monotonic()
+            if len(got) == len(asvs) or remaining <= 0:
+                return got
+            try:
+                self._store(self._commands.receive(remaining))
+            except ReceiveTimeout:
+                pass
 
 
 def main(options: ProcessOptions, connection: ConnectionSettings, index: int) -> int:
@@ -79,10 +84,10 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
     with open_session(zenoh_config(connection)) as session, Participant(session, options.run, "agent", index) as me:
         states = me.subscribe(plant_state_key(options.run))
         plans = me.subscribe(coordinator_plan_key(options.run))
-        applied = _Plans()
-        me.subscribe(agent_command_selector(options.run), callback=applied.store, remote_only=True)  # the others'
+        applied = _Plans(me.subscribe(agent_command_selector(options.run), include_own=False))
         me.declare_alive()  # after subscribing: the plant starts once everyone is alive
         word, commanded = None, -1  # the word of the last command, and its step
+        read = -1  # the step whose commands of the others were read already (after this agent's own)
         while True:
             try:
                 message = states.receive_latest(options.startup + options.deadline)
@@ -96,7 +101,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
             x = state.asv_states[index - 1]
             # Everything that needs no word first, while the coordinator computes its opening plan.
             peers = [j for j in range(1, n + 1) if j != index]
-            plans_before = applied.wait_for(peers, k - 1, grace) if k > 0 else {}
+            plans_before = applied.wait_for(peers, k - 1, 0.0 if read == k - 1 else grace) if k > 0 else {}
             others = []
             for j in peers:
                 p = plans_before.get(j)
@@ -130,6 +135,9 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                     positions = asv.prediction.states[:, :2]
                     me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=positions), step=k, iteration=plan.header.iteration)
                     commanded = k
+                    # The others' commands come now, while the plant integrates: read them before its state.
+                    applied.wait_for(peers, k, grace)
+                    read = k
                     break
                 reply = asv.respond(word)
                 me.publish(prediction_payload(index, reply), step=k, iteration=plan.header.iteration + 1)

@@ -29,7 +29,7 @@ import zenoh
 from protocol.codec import encode, message_key
 from protocol.errors import ReceiveTimeout, Reject, SessionError
 from protocol.inbox import Inbox
-from protocol.keys import alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
+from protocol.keys import ROOT, alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
 from protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
 
 DEFAULT_CAPACITY = 256  # messages a subscription queue holds before dropping the oldest
@@ -64,11 +64,8 @@ class Subscription:
         alarm: _Alarm,
         callback: Callable[[Message], None] | None = None,
         capacity: int = DEFAULT_CAPACITY,
-        remote_only: bool = False,
+        skip_prefix: str | None = None,
     ) -> None:
-        if remote_only and callback is None:
-            # A queue's waits end with session-local alarm samples, which it would not get.
-            raise ValueError(f"only a subscription with a callback can be remote-only ({selector!r})")
         if capacity < 1:
             raise ValueError(f"a subscription holds at least one message, not {capacity}")
         self.selector = selector
@@ -81,19 +78,21 @@ class Subscription:
         # (beyond that zenoh drops the oldest uncounted, and never stalls the session).
         self._pending: deque[tuple[str, bytes]] = deque()
         self._wake_key = wake_key(selector)
+        self._skip = skip_prefix  # samples on keys that start so are dropped unread (not counted)
         self._closed = False
         handler = self._on_sample if callback is not None else zenoh.handlers.RingChannel(CHANNEL_FACTOR * capacity)
         try:
-            self._subscriber = session.declare_subscriber(
-                selector, handler, allowed_origin=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-            )
+            self._subscriber = session.declare_subscriber(selector, handler)
         except zenoh.ZError as error:
             raise SessionError(f"could not subscribe to {selector!r}: {error}") from error
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT or _is_wake(sample):
             return
-        message = self.inbox.accept(str(sample.key_expr), sample.payload.to_bytes())
+        key = str(sample.key_expr)
+        if self._skip is not None and key.startswith(self._skip):
+            return
+        message = self.inbox.accept(key, sample.payload.to_bytes())
         if message is None:
             return
         try:
@@ -105,7 +104,10 @@ class Subscription:
         """Keep a sample from the channel for reading (alarms and deletions are not kept)."""
         if sample.kind != zenoh.SampleKind.PUT or _is_wake(sample):
             return
-        self._pending.append((str(sample.key_expr), sample.payload.to_bytes()))
+        key = str(sample.key_expr)
+        if self._skip is not None and key.startswith(self._skip):
+            return
+        self._pending.append((key, sample.payload.to_bytes()))
         if len(self._pending) > self._capacity:
             dropped, _ = self._pending.popleft()  # the oldest
             self.inbox.count_drop(Reject.OVERFLOW, dropped, f"queue of {self._capacity} full")
@@ -463,17 +465,17 @@ class Participant:
         *,
         capacity: int = DEFAULT_CAPACITY,
         inbox: Inbox | None = None,
-        remote_only: bool = False,
+        include_own: bool = True,
     ) -> Subscription:
         """Subscribe to ``selector``; messages go to ``callback``, or to the queue if None.
 
-        ``remote_only`` (with a callback): not the messages of this session, such as this
-        participant's own on a selector that matches them.
+        With ``include_own=False`` this participant's own messages on a selector that
+        matches them are dropped unread (``agent/*/command`` for an agent: the others').
         """
         inbox = inbox or Inbox(f"{self.sender} on {selector}")
         subscription = Subscription(
             self.session, selector, inbox=inbox, alarm=self._alarm, callback=callback,
-            capacity=capacity, remote_only=remote_only,
+            capacity=capacity, skip_prefix=None if include_own else f"{ROOT}/{self.run}/{self.sender}/",
         )
         with self._lock:
             self._subscriptions.append(subscription)

@@ -325,26 +325,25 @@ def test_the_alarm_key_is_one_the_selector_matches(selector, key):
     assert wake_key(selector) == key
 
 
-def test_a_remote_only_subscription_hears_other_sessions_and_not_its_own(sessions):
+@pytest.mark.parametrize("mode", ["queue", "callback"])
+def test_a_subscription_without_its_own_messages_hears_the_others(sessions, mode):
+    """Same session and another one: only the participant's own messages are left out."""
     near, far = sessions
     heard: list[Message] = []
     payload = sample_payloads()[Kind.ASV_COMMAND]
-    with Participant(near, RUN, "agent", 1) as one, Participant(far, RUN, "agent", 2) as two:
-        witness = two.subscribe(keys.agent_command_selector(RUN))
-        one.wait_matching(type(payload), TIMEOUT)  # the witness, as one has no subscription yet
-        one.subscribe(keys.agent_command_selector(RUN), callback=heard.append, remote_only=True)
+    with Participant(near, RUN, "agent", 1) as one, Participant(near, RUN, "agent", 2) as two, \
+            Participant(far, RUN, "agent", 3) as three:
+        witness = three.subscribe(keys.agent_command_selector(RUN))
+        one.wait_matching(type(payload), TIMEOUT)  # the far witness: nothing else subscribes yet
+        commands = one.subscribe(keys.agent_command_selector(RUN), callback=heard.append if mode == "callback" else None, include_own=False)
         deadline = time.monotonic() + TIMEOUT
-        while not heard and time.monotonic() < deadline:  # until the far side knows of it
-            two.publish(dataclasses.replace(payload, asv=2), step=3)
-            time.sleep(0.01)
-        one.publish(dataclasses.replace(payload, asv=1), step=3)
-        while witness.receive(TIMEOUT).header.sender != "agent/1":
-            pass
-        time.sleep(0.05)  # one's own message would have reached its callback by now
-        assert heard and {m.header.sender for m in heard} == {"agent/2"}
-
-
-def test_a_queue_cannot_be_remote_only(sessions):
-    near, _ = sessions
-    with Participant(near, RUN, "plant") as plant, pytest.raises(ValueError, match="callback"):
-        plant.subscribe(keys.agent_command_selector(RUN), remote_only=True)
+        while len({m.header.sender for m in heard}) < 2 and time.monotonic() < deadline:
+            for sender in (one, two, three):  # until the far side knows of the subscription
+                sender.publish(dataclasses.replace(payload, asv=sender.index), step=3)
+            while witness.receive(TIMEOUT).header.sender != "agent/3":
+                pass
+            time.sleep(0.02)
+            if mode == "queue":
+                heard.extend(commands.drain())
+        assert {m.header.sender for m in heard} == {"agent/2", "agent/3"}
+        assert commands.inbox.stats().dropped == 0
