@@ -5,6 +5,7 @@ Plain data in, plain data out: no clock, no socket. Each time step:
     begin(state, plan, others, obstacles)   linearise, build the QP, solve iteration 1
     respond(plan) -> AsvReply               step 3 for the coordinator's plan s
                                             (dual update, residuals), then step 1 for s+1
+    conclude(plan)                          step 3 alone, for the final plan
     command(plan) -> (tau, tow)             what to apply once the negotiation stops
 
 The ASV tracks w_i = h_i(the coordinator's last plan), not the fixed path: tracking the
@@ -22,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cfot.optim.admm import AdmmSettings, residuals
+from cfot.optim.admm import AdmmSettings, Residuals, residuals
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
@@ -177,15 +178,24 @@ class AsvController:
 
     def respond(self, word: CoordinatorWord) -> AsvReply:
         """Step 3 for the coordinator's word at iteration s, then step 1 for s+1."""
+        res = self.conclude(word)
+        self._qp.set_box_centres([word.expected[:, :2]])
+        self._prediction = self._qp.solve([self._target(word)])
+        return AsvReply(self._prediction, self._dual.copy(), res)
+
+    def conclude(self, word: CoordinatorWord) -> Residuals:
+        """Step 3 alone for the coordinator's word at iteration s: the dual update, the residuals.
+
+        For a final word (the coordinator found the stopping rule met): the plan to apply
+        is then the prediction that the word answered (:meth:`command`).
+        """
         assert self._qp is not None and self._prediction is not None and self._word is not None
         eta = self._prediction.poses
         self._dual = self._dual + (eta - word.expected)
         res = residuals(eta, word.expected, self._word.expected, self._dual, self._origin, self.admm)
         self._applied = self._prediction
         self._word = word
-        self._qp.set_box_centres([word.expected[:, :2]])
-        self._prediction = self._qp.solve([self._target(word)])
-        return AsvReply(self._prediction, self._dual.copy(), res)
+        return res
 
     def command(self, word: CoordinatorWord, elapsed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The input to apply now (body frame) and the tow force delivered with it.

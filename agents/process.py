@@ -2,8 +2,8 @@
 
 A thin shell around ``agents.controller.AsvController``. On each PlantState it waits
 for the coordinator's opening plan, solves and broadcasts its prediction; on each
-further plan it answers with the next prediction, until a plan says ``stop``, when
-it sends its command to the plant. Separation from the other ASVs uses the plans their
+further plan it answers with the next prediction, until a plan says ``stop`` (final
+words: step 3 only), when it sends its command to the plant. Separation from the other ASVs uses the plans their
 commands of the previous step came from (``AsvCommand.positions``): an agent listens to
 the others' commands, not to every prediction of every round. If the coordinator's word
 does not come in time, the ASV keeps to its last agreed plan (shifted).
@@ -120,6 +120,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 continue
             word = words_of(plan.payload)[index - 1]
             reply = asv.open(word)
+            answered = 0  # the iteration of the last plan solved against
             me.publish(prediction_payload(index, reply), step=k, iteration=1)
             while True:
                 try:
@@ -131,6 +132,8 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                     break
                 word = words_of(plan.payload)[index - 1]
                 if plan.payload.stop:
+                    if plan.header.iteration > answered:  # new final words: step 3 only
+                        asv.conclude(word)
                     tau, tow = asv.command(word)
                     positions = asv.prediction.states[:, :2]
                     me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=positions), step=k, iteration=plan.header.iteration)
@@ -140,6 +143,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                     read = k
                     break
                 reply = asv.respond(word)
+                answered = plan.header.iteration
                 me.publish(prediction_payload(index, reply), step=k, iteration=plan.header.iteration + 1)
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import json
 import os
 import subprocess
 import tempfile
@@ -24,13 +23,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from cfot.launch import Child, commands, stop
 from cfot.settings import ProcessOptions
 from cfot.transport import build, config_from_scenario, run
 from plant.scenario import load_scenario
 from protocol.keys import plant_state_key
+from protocol.loopback import client_config, open_when_listening
 
 RUN = "bench"
 SAMPLE_PERIOD = 0.2  # s between two readings of the participants' CPU times
@@ -50,11 +49,7 @@ def distributed(options: ProcessOptions, n_asv: int) -> tuple[np.ndarray, dict[s
     """Run the participants; return the coordinator's step times and each one's CPU per step."""
     argv = commands(options, n_asv)
     # A client of the plant alone, to time the steps: it adds no peer to the participants' mesh.
-    plant_endpoint = argv["plant"][argv["plant"].index("--listen") + 1]
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps([plant_endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
+    config = client_config(argv["plant"][argv["plant"].index("--listen") + 1])
     states: list[float] = []  # wall time of each PlantState seen
     samples: list[tuple[float, dict[str, float | None]]] = []
     children: list[Child] = []
@@ -68,7 +63,7 @@ def distributed(options: ProcessOptions, n_asv: int) -> tuple[np.ndarray, dict[s
         for name, a in argv.items():
             children.append(Child(name, subprocess.Popen(a, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)))
         threading.Thread(target=sample, daemon=True).start()
-        with _open_when_listening(config) as session:
+        with open_when_listening(config) as session:
             listener = session.declare_subscriber(plant_state_key(options.run), lambda _: states.append(time.time()))
             plant = next(c for c in children if c.name == "plant")
             if plant.process.wait() != 0:
@@ -79,18 +74,6 @@ def distributed(options: ProcessOptions, n_asv: int) -> tuple[np.ndarray, dict[s
         stop(children)
     steps = np.load(Path(options.out) / "results.npz")["step_seconds"]
     return steps, _cpu_per_step(states, samples)
-
-
-def _open_when_listening(config: zenoh.Config, timeout: float = 60.0) -> zenoh.Session:
-    """A client session, once the plant listens (it opens its port a moment after it starts)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return zenoh.open(config)
-        except zenoh.ZError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.1)
 
 
 def _cpu_per_step(states: list[float], samples: list) -> dict[str, float] | None:

@@ -138,8 +138,10 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
             others = [others_prev[j] if others_prev[j] is not None else np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(N) if j != i]
             replies.append(asv.begin(asvs[i], words[i], others, fc))
         while True:
-            words, stop = coord.iterate(replies)
-            if stop:
+            words, final = coord.iterate(replies)
+            if final:
+                for i, asv in enumerate(transport.asvs):
+                    asv.conclude(words[i])
                 break
             replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
         record = coord.finish()

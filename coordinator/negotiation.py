@@ -3,16 +3,19 @@
 Each time step:
 
     words = begin(time, object_state, asv_states)      the opening word z^0 per ASV
-    loop:  words, stop = iterate(replies)              replies carry eta_i^s, u_i and the
-                                                       residuals of the previous word
+    loop:  words, final = iterate(replies)             replies carry eta_i^s and u_i
     record = finish()                                  what the object receives, the lines
 
-``iterate`` first reads the ASVs' residuals of the word it sent last: when every ASV
-has converged (or the iteration cap is reached) the negotiation stops and that word is
-final. Otherwise it solves the object's QP against eta_i^s + u_i (2a-2b), allocates the
-plan's forces to the towlines and derives each ASV's expected pose and tow force
-(2c). No clock and no socket: the process shell (or ``cfot.transport`` in one process)
-moves the words and replies.
+``iterate`` solves the object's QP against eta_i^s + u_i (2a-2b), allocates the plan's
+forces to the towlines and derives each ASV's expected pose and tow force (2c): the
+words z^s. Then it applies the stopping rule (step 4) to the residuals each ASV will
+find in step 3 for z^s, which it computes from what the ASVs broadcast (eta_i^s, u_i)
+and its own words (z^s, z^(s-1)) exactly as the ASVs do (``cfot.optim.admm``). When
+every ASV has converged (or the iteration cap is reached) z^s is final: the ASVs do
+step 3 only and apply their plan, without solving for an iteration s+1 that nobody
+would use (the paper's order: step 1 comes again only if step 4 says so). No clock and
+no socket: the process shell (or ``cfot.transport`` in one process) moves the words and
+replies.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cfot.optim.admm import Residuals
+from cfot.optim.admm import AdmmSettings, Residuals, residuals
 from cfot.optim.avoidance import Encounter, forecast
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import Plan, shifted
@@ -55,7 +58,7 @@ class Coordinator:
         reference: Reference,
         encounters: list[Encounter],
         moving_obstacles: tuple = (),
-        max_iterations: int = 20,
+        admm: AdmmSettings = AdmmSettings(),
         n_asv: int = 3,
     ) -> None:
         self.controller = controller
@@ -64,7 +67,8 @@ class Coordinator:
         self.clock = ReferenceClock(reference, controller.settings.lead)
         self.encounters = encounters
         self.moving_obstacles = tuple(moving_obstacles)
-        self.max_iterations = max_iterations
+        self.admm = admm  # the ASVs' too: the stopping rule is theirs
+        self.max_iterations = admm.max_iterations
         self.n_asv = n_asv
         self.dt = controller.model.dt
         H = controller.horizon
@@ -128,14 +132,9 @@ class Coordinator:
             self.controller.prepare(*pending)
 
     def iterate(self, replies: list[AsvReply]) -> tuple[list[CoordinatorWord], bool]:
-        """Step 2 for the ASVs' replies; ``True`` when the negotiation is over."""
+        """Step 2 for the ASVs' replies, then the stopping rule: ``True`` when the words are final."""
         if len(replies) != self.n_asv:
             raise ValueError(f"expected {self.n_asv} replies, got {len(replies)}")
-        if self._iteration > 0:
-            res = [r.residuals for r in replies]
-            self._history.append(res)
-            if all(r is not None and r.converged for r in res) or self._iteration >= self.max_iterations:
-                return self._words, True
         targets = np.stack([r.prediction.poses + r.scaled_dual for r in replies])
         self.prepare()
         plan = self.controller.solve(targets)
@@ -144,8 +143,24 @@ class Coordinator:
         self._plan = plan
         self._alloc = alloc
         self._iteration += 1
-        self._words = self._words_for(plan, alloc, asv_yaw)
-        return self._words, False
+        previous, self._words = self._words, self._words_for(plan, alloc, asv_yaw)
+        res = [self._residuals(reply, word, before, i) for i, (reply, word, before) in enumerate(zip(replies, self._words, previous))]
+        self._history.append(res)
+        final = all(r.converged for r in res) or self._iteration >= self.max_iterations
+        return self._words, final
+
+    def _residuals(self, reply: AsvReply, word: CoordinatorWord, before: CoordinatorWord, i: int) -> Residuals:
+        """ASV i's residuals of ``word`` as it computes them in step 3 (``AsvController.respond``).
+
+        Its prediction and scaled dual are in its reply, its origin in the step's
+        measured state. A stand-in reply (the ASV's prediction missing) does not hold up
+        the rule: it is assumed to follow its last broadcast plan (paper, Section 4.2).
+        """
+        if reply.stand_in:
+            return Residuals(0.0, 0.0, 0.0, 0.0)
+        eta = reply.prediction.poses
+        dual = reply.scaled_dual + (eta - word.expected)
+        return residuals(eta, word.expected, before.expected, dual, self._asv_states[i, :3], self.admm)
 
     def finish(self) -> StepRecord:
         assert self._plan is not None and self._alloc is not None

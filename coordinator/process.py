@@ -3,8 +3,7 @@
 A thin shell around ``coordinator.negotiation.Coordinator``: on each PlantState it
 opens the step (CoordinatorPlan, iteration 0), gathers the agents' AsvPredictions of
 each iteration, and answers with the next CoordinatorPlan, until the stopping rule or
-the cap ends the step (a plan with ``stop``) and it sends the ObjectCommand to the
-plant. A prediction that does not come within the round's deadline is replaced by the
+the cap makes a plan final (``stop``) and it sends the ObjectCommand to the plant. A prediction that does not come within the round's deadline is replaced by the
 agent's last broadcast prediction (shifted by the steps elapsed), and counted. With the
 realtime clock the negotiation also ends when half the plant's tick is spent.
 """
@@ -70,7 +69,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
             s = 1
             while True:
                 if budget is not None and time.perf_counter() - started > budget and s > 1:
-                    # Realtime: the tick will not wait. The latest plan is final.
+                    # Realtime: the tick will not wait. The latest plan, answered already, is final.
                     me.publish(plan_payload(words, True), step=k, iteration=s - 1)
                     break
                 got = _gather(predictions, k, s, n, timeout)
@@ -84,9 +83,9 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
                         reply = stand_in(last[i][1], k - last[i][0]) if last[i] else _from_word(words[i], state.asv_states[i])
                         log.warning("step %d iteration %d: no prediction from agent/%d, reusing its last", k, s, i + 1)
                     replies.append(reply)
-                words, stop = coordinator.iterate(replies)
-                if stop:
-                    me.publish(plan_payload(words, True), step=k, iteration=s - 1)
+                words, final = coordinator.iterate(replies)
+                if final:  # z^s: the agents do step 3 only and apply their plan
+                    me.publish(plan_payload(words, True), step=k, iteration=s)
                     break
                 me.publish(plan_payload(words, False), step=k, iteration=s)
                 s += 1
@@ -127,4 +126,4 @@ def _from_word(word, state: np.ndarray) -> AsvReply:
     """A stand-in for an agent never heard from: at the coordinator's expected poses."""
     H = word.expected.shape[0]
     states = np.vstack([state, np.column_stack([word.expected, np.zeros((H, 3))])])
-    return AsvReply(Plan(states=states, inputs=np.zeros((H, 3)), slack=np.zeros(0)), np.zeros((H, 3)), Residuals(0.0, 0.0, 0.0, 0.0))
+    return AsvReply(Plan(states=states, inputs=np.zeros((H, 3)), slack=np.zeros(0)), np.zeros((H, 3)), Residuals(0.0, 0.0, 0.0, 0.0), stand_in=True)

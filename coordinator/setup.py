@@ -27,4 +27,4 @@ def build_coordinator(
     allocation = kind(w.geometry, MODEL_SCALE, allocation_settings, H)
     lo, hi = allocation.envelope()
     controller = ObjectController(w.object_model, lo, hi, settings, admm, OBJECT_LIMITS)
-    return Coordinator(controller, allocation, w.reference, w.encounters, w.moving_obstacles, admm.max_iterations, w.geometry.n_asv)
+    return Coordinator(controller, allocation, w.reference, w.encounters, w.moving_obstacles, admm, w.geometry.n_asv)

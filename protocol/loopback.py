@@ -8,7 +8,9 @@ other. A test that plays the other side of the protocol opens its own session th
 from __future__ import annotations
 
 import contextlib
+import json
 import socket
+import time
 from collections.abc import Iterator, Sequence
 
 import zenoh
@@ -41,6 +43,28 @@ def loopback_settings(listen_port: int, connect_ports: Sequence[int] = ()) -> Co
 def loopback_config(listen_port: int, connect_ports: Sequence[int] = ()) -> zenoh.Config:
     """The config of :func:`loopback_settings` over zenoh's defaults ($ZENOH_CONFIG ignored)."""
     return apply_settings(zenoh.Config(), loopback_settings(listen_port, connect_ports))
+
+
+def client_config(listening: str) -> zenoh.Config:
+    """A client of the one session listening on ``listening`` (it joins no peer mesh), no scouting."""
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([listening]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+def open_when_listening(config: zenoh.Config, timeout: float = 60.0) -> zenoh.Session:
+    """``zenoh.open(config)``, retried until its peer listens (a process opens its port a
+    moment after it starts); raises the last ZError after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
 
 
 @contextlib.contextmanager

@@ -326,7 +326,7 @@ class CoordinatorPlan(Payload):
     formation_offsets: np.ndarray = wire(
         Array(("N", "H", 2)), "m", "commanded ASV position in the object's body frame [x, y]"
     )
-    stop: bool = wire(Bool(), "", "negotiation of this step is over: apply the latest plan")
+    stop: bool = wire(Bool(), "", "these words are final: do step 3 only (or, realtime, the words answered last again) and apply the plan")
 
 
 @message_kind(

@@ -26,8 +26,10 @@ def agreed():
         for i, asv in enumerate(transport.asvs)
     ]
     while True:
-        words, stop = coord.iterate(replies)
-        if stop:
+        words, final = coord.iterate(replies)
+        if final:
+            for i, asv in enumerate(transport.asvs):
+                asv.conclude(words[i])
             break
         replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
     asv = transport.asvs[0]

@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -21,6 +22,8 @@ from cfot.launch import LaunchError, commands, launch
 from cfot.settings import ProcessOptions
 from cfot.transport import build, config_from_scenario, run
 from plant.scenario import load_scenario
+from protocol.keys import plant_state_key
+from protocol.loopback import client_config, open_when_listening
 
 pytestmark = pytest.mark.slow
 CHANNEL = str(Path(__file__).parent / "scenarios" / "channel.toml")
@@ -107,15 +110,21 @@ def test_a_quiet_agent_is_stood_in_for_by_its_last_prediction(tmp_path):
     options = ProcessOptions(run="quiet", scenario=CHANNEL, deadline=0.3, startup=60.0, out=str(tmp_path))
     argv = commands(options, 3)
     children = {name: subprocess.Popen(a, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True) for name, a in argv.items()}
+    stepping = threading.Event()
     try:
-        # freeze agent 3 again and again (0.6 s stopped, 0.9 s running) until the run ends
+        # A client of the plant alone tells when the steps begin (it joins no peer mesh).
+        with open_when_listening(client_config(argv["plant"][argv["plant"].index("--listen") + 1])) as session:
+            listener = session.declare_subscriber(plant_state_key(options.run), lambda _: stepping.set())
+            assert stepping.wait(90), "the plant never sent a state"
+            listener.undeclare()
+        # then freeze agent 3 again and again (0.5 s stopped, longer than a round's 0.3 s
+        # deadline; 0.3 s running) until the run ends
         deadline = time.monotonic() + 400
-        time.sleep(1.0)
         while children["plant"].poll() is None and time.monotonic() < deadline:
             os.killpg(children["agent/3"].pid, signal.SIGSTOP)
-            time.sleep(0.6)
+            time.sleep(0.5)
             os.killpg(children["agent/3"].pid, signal.SIGCONT)
-            time.sleep(0.9)
+            time.sleep(0.3)
         children["plant"].wait(timeout=60)
     finally:
         for child in children.values():

@@ -30,7 +30,8 @@ class AsvReply:
 
     prediction: Plan  # its predicted states and inputs
     scaled_dual: np.ndarray  # [H, 3] u_i = lambda_i / rho
-    residuals: Residuals | None  # of the word just received (None at the first iteration)
+    residuals: Residuals | None  # the ASV's own, of the word just received (None at the first iteration)
+    stand_in: bool = False  # not the ASV's: the coordinator's guess for a missing reply
 
 
 def shifted_word(word: CoordinatorWord, steps: int) -> CoordinatorWord:
@@ -111,7 +112,7 @@ def stand_in(last: AsvReply, steps: int = 0) -> AsvReply:
     """A missing ASV's reply: its last broadcast prediction, shifted by ``steps`` samples.
 
     The ASV is assumed to follow the prediction it broadcast (paper, Section 4.2), so it
-    does not hold up the stopping rule: its residuals are taken as zero.
+    does not hold up the stopping rule: the coordinator takes its residuals as zero.
     """
     states, inputs = last.prediction.states, last.prediction.inputs
     if steps:
@@ -120,4 +121,4 @@ def stand_in(last: AsvReply, steps: int = 0) -> AsvReply:
         dual = np.zeros_like(last.scaled_dual)
     else:
         states, inputs, dual = states.copy(), inputs.copy(), last.scaled_dual
-    return AsvReply(Plan(states=states, inputs=inputs, slack=np.zeros(0)), dual.copy(), Residuals(0.0, 0.0, 0.0, 0.0))
+    return AsvReply(Plan(states=states, inputs=inputs, slack=np.zeros(0)), dual.copy(), Residuals(0.0, 0.0, 0.0, 0.0), stand_in=True)

@@ -1,0 +1,94 @@
+"""The coordinator's stopping rule: the residuals it computes are the ones each ASV finds in step 3."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cfot.optim.avoidance import forecast
+from cfot.optim.exchange import stand_in
+from cfot.transport import build, config_from_scenario, initial_states
+from plant.scenario import load_scenario
+
+STEPS = 28  # Rotterdam: steps 16, 26 and 27 take two iterations, the others one
+
+
+@pytest.fixture(scope="module")
+def negotiated():
+    """Each iteration of Rotterdam's first steps: (step, the coordinator's residuals, the ASVs' own, final)."""
+    transport = build(config_from_scenario(load_scenario("rotterdam")))
+    obj, asvs, _ = initial_states(transport)
+    coord, sc, plant = transport.coordinator, transport.config.scenario, transport.plant
+    H, n = transport.config.asv.horizon, len(transport.asvs)
+    others = [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n)]
+    rows = []
+    for k in range(STEPS):
+        t = k * sc.dt
+        words = coord.begin(t, obj, asvs)
+        fc = forecast(coord.encounters, sc.moving_obstacles, t, sc.dt, H)
+        replies = [asv.begin(asvs[i], words[i], [others[j] for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
+        while True:
+            words, final = coord.iterate(replies)
+            theirs = [asv.conclude(words[i]) if final else None for i, asv in enumerate(transport.asvs)]
+            if not final:
+                replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
+                theirs = [r.residuals for r in replies]
+            rows.append((k, coord._history[-1], theirs, final))
+            if final:
+                break
+        record = coord.finish()
+        commands = [asv.command(words[i]) for i, asv in enumerate(transport.asvs)]
+        others = [asv.prediction.states[1:, :2] for asv in transport.asvs]
+        step = plant.step(obj, asvs, record.object_force, np.array([c[0] for c in commands]), np.array([c[1] for c in commands]))
+        obj, asvs = step.object_state, step.asv_states
+    return rows, transport
+
+
+def test_the_coordinator_finds_each_asvs_own_residuals_bitwise(negotiated):
+    rows, _ = negotiated
+    for k, ours, theirs, _ in rows:
+        assert ours == theirs, k  # Residuals compare by value: the same floats
+
+
+def test_the_words_are_final_exactly_when_every_asv_has_converged_or_at_the_cap(negotiated):
+    rows, transport = negotiated
+    cap = transport.coordinator.max_iterations
+    steps = sorted({k for k, *_ in rows})
+    assert steps == list(range(STEPS))
+    for k in steps:
+        its = [(ours, final) for kk, ours, _, final in rows if kk == k]
+        assert [final for _, final in its] == [False] * (len(its) - 1) + [True]
+        for s, (ours, final) in enumerate(its, start=1):
+            assert final == (all(r.converged for r in ours) or s >= cap), (k, s)
+    assert any(len([1 for kk, *_ in rows if kk == k]) > 1 for k in steps), "no step took two iterations: the test shows little"
+
+
+def test_a_stand_in_reply_does_not_hold_up_the_rule():
+    transport = build(config_from_scenario(load_scenario("rotterdam")))
+    obj, asvs, _ = initial_states(transport)
+    coord, sc = transport.coordinator, transport.config.scenario
+    H, n = transport.config.asv.horizon, len(transport.asvs)
+    words = coord.begin(0.0, obj, asvs)
+    fc = forecast(coord.encounters, sc.moving_obstacles, 0.0, sc.dt, H)
+    replies = [asv.begin(asvs[i], words[i], [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
+    far = dataclasses.replace(replies[0].prediction, states=replies[0].prediction.states + 100.0)  # nowhere near its word
+    replies[0] = stand_in(dataclasses.replace(replies[0], prediction=far))
+    coord.iterate(replies)
+    ours = coord._history[-1]
+    assert (ours[0].primal, ours[0].dual) == (0.0, 0.0)
+    assert ours[1].primal > 0.0 and ours[2].primal > 0.0
+
+
+def test_the_cap_makes_the_words_final_converged_or_not():
+    config = config_from_scenario(load_scenario("rotterdam"))
+    transport = build(dataclasses.replace(config, admm=dataclasses.replace(config.admm, max_iterations=1, eps_abs=1e-12, eps_rel=0.0)))
+    obj, asvs, _ = initial_states(transport)
+    coord, sc = transport.coordinator, transport.config.scenario
+    H, n = transport.config.asv.horizon, len(transport.asvs)
+    words = coord.begin(0.0, obj, asvs)
+    fc = forecast(coord.encounters, sc.moving_obstacles, 0.0, sc.dt, H)
+    replies = [asv.begin(asvs[i], words[i], [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
+    _, final = coord.iterate(replies)
+    assert final and not all(r.converged for r in coord._history[-1])
