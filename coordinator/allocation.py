@@ -22,7 +22,7 @@ that cannot be delivered (NOTES, "What made the trial pass").
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -325,7 +325,7 @@ def _towline_terms(geometry: TowGeometry, catenary: Catenary) -> ca.Function:
 
     xt = geometry.tie_x
     yb = geometry.object_width / 2
-    forces, angles, tows, spans, offsets = [], [], [], [], []
+    angles, tows, spans, offsets = [], [], [], []
     total = ca.SX.zeros(3)
     for side, (jf, ja) in ((1.0, (0, 1)), (-1.0, (2, 3))):
         df, da = span(F[jf]), span(F[ja])

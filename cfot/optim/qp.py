@@ -105,7 +105,6 @@ def solve(qp: QP, solver: str = "daqp", warm: QPSolution | None = None) -> QPSol
 def _solve_daqp(qp: QP, warm: QPSolution | None) -> QPSolution:
     import daqp
 
-    n = qp.q.shape[0]
     bupper = np.concatenate([qp.ub, qp.u])
     blower = np.concatenate([qp.lb, qp.l])
     if warm is not None and warm.active is not None and warm.active.shape == bupper.shape:
