@@ -87,7 +87,6 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
         applied = _Plans(me.subscribe(agent_command_selector(options.run), include_own=False))
         me.declare_alive()  # after subscribing: the plant starts once everyone is alive
         word, commanded = None, -1  # the word of the last command, and its step
-        read = -1  # the step whose commands of the others were read already (after this agent's own)
         while True:
             try:
                 message = states.receive_latest(options.startup + options.deadline)
@@ -101,7 +100,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
             x = state.asv_states[index - 1]
             # Everything that needs no word first, while the coordinator computes its opening plan.
             peers = [j for j in range(1, n + 1) if j != index]
-            plans_before = applied.wait_for(peers, k - 1, 0.0 if read == k - 1 else grace) if k > 0 else {}
+            plans_before = applied.wait_for(peers, k - 1, grace) if k > 0 else {}
             others = []
             for j in peers:
                 p = plans_before.get(j)
@@ -120,6 +119,11 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 continue
             word = words_of(plan.payload)[index - 1]
             reply = asv.open(word)
+            if plan.payload.stop:  # the earlier plans of the step were lost: these words are final
+                log.warning("agent/%d: the first plan of step %d to come is final: applying the plan solved against it", index, k)
+                commanded = _command(me, asv, word, k, index, plan.header.iteration)
+                applied.wait_for(peers, k, grace)
+                continue
             answered = 0  # the iteration of the last plan solved against
             me.publish(prediction_payload(index, reply), step=k, iteration=1)
             while True:
@@ -134,17 +138,20 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 if plan.payload.stop:
                     if plan.header.iteration > answered:  # new final words: step 3 only
                         asv.conclude(word)
-                    tau, tow = asv.command(word)
-                    positions = asv.prediction.states[:, :2]
-                    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=positions), step=k, iteration=plan.header.iteration)
-                    commanded = k
+                    commanded = _command(me, asv, word, k, index, plan.header.iteration)
                     # The others' commands come now, while the plant integrates: read them before its state.
                     applied.wait_for(peers, k, grace)
-                    read = k
                     break
                 reply = asv.respond(word)
                 answered = plan.header.iteration
                 me.publish(prediction_payload(index, reply), step=k, iteration=plan.header.iteration + 1)
+
+
+def _command(me: Participant, asv, word, step: int, index: int, iteration: int) -> int:
+    """Send the command of the agreed plan for ``word`` (the final one); return ``step``."""
+    tau, tow = asv.command(word)
+    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=asv.prediction.states[:, :2]), step=step, iteration=iteration)
+    return step
 
 
 def _keep_to_plan(me: Participant, asv, word, step: int, index: int, state: np.ndarray, elapsed: int) -> None:

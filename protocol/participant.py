@@ -113,8 +113,15 @@ class Subscription:
             self.inbox.count_drop(Reject.OVERFLOW, dropped, f"queue of {self._capacity} full")
 
     def _pull(self) -> None:
-        """Take every sample the channel holds now, without waiting."""
-        while (sample := self._subscriber.try_recv()) is not None:
+        """Take the samples the channel holds now, without waiting (at most as many as it
+        holds when full: a flood that refills it as fast cannot keep the reader here)."""
+        for _ in range(CHANNEL_FACTOR * self._capacity):
+            try:
+                sample = self._subscriber.try_recv()
+            except zenoh.ZError as error:
+                raise SessionError(f"subscription to {self.selector!r} ended: {error}") from error
+            if sample is None:
+                return
             self._take(sample)
 
     def _wait(self, deadline: float) -> bool:
@@ -153,6 +160,10 @@ class Subscription:
         """
         if self._callback is not None:
             raise SessionError(f"the subscription to {self.selector!r} delivers to a callback")
+        if not math.isfinite(timeout):
+            raise ValueError(f"receive on {self.selector!r}: the timeout must be a finite number of seconds, not {timeout!r}")
+        if self._closed:
+            raise SessionError(f"subscription to {self.selector!r} is closed")
         deadline = time.monotonic() + timeout
         while True:
             self._pull()
@@ -185,6 +196,8 @@ class Subscription:
         """Every queued message that passes the inbox, oldest first, without waiting."""
         if self._callback is not None:
             return []
+        if self._closed:
+            raise SessionError(f"subscription to {self.selector!r} is closed")
         self._pull()
         samples, self._pending = self._pending, deque()
         return [m for m in (self.inbox.accept(key, data) for key, data in samples) if m is not None]
@@ -256,7 +269,8 @@ class _Alarm:
                     finally:
                         self._changed.acquire()
                     continue
-                self._next = min(self._deadlines.values(), default=now + self._idle)
+                # A far deadline is looked at again within ALARM_IDLE (and a wait of inf would raise).
+                self._next = min(min(self._deadlines.values(), default=now + self._idle), now + ALARM_IDLE)
                 self._changed.wait(self._next - now)
                 self._next = -math.inf
 

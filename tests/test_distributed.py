@@ -7,6 +7,8 @@ prediction of an agent that has gone quiet.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import os
 import signal
 import subprocess
@@ -19,11 +21,16 @@ import numpy as np
 import pytest
 
 from cfot.launch import LaunchError, commands, launch
+from cfot.optim.exchange import plan_payload
 from cfot.settings import ProcessOptions
-from cfot.transport import build, config_from_scenario, run
+from cfot.transport import build, config_from_scenario, initial_states, run
 from plant.scenario import load_scenario
+from protocol import keys
 from protocol.keys import plant_state_key
-from protocol.loopback import client_config, open_when_listening
+from protocol.loopback import client_config, loopback_config, open_when_listening
+from protocol.messages import PlantState
+from protocol.participant import Participant
+from protocol.session import open_session
 
 pytestmark = pytest.mark.slow
 CHANNEL = str(Path(__file__).parent / "scenarios" / "channel.toml")
@@ -185,3 +192,67 @@ def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process)
     assert np.abs(d["object_state"][:, :2] - in_process["object_state"][:, :2]).max() <= 1e-6
     leftovers = subprocess.run(["pgrep", "-f", "--", "--run rtr|cfot.cli router"], capture_output=True, text=True).stdout.split()
     assert processes_alive([int(p) for p in leftovers]) == []
+
+
+@contextlib.contextmanager
+def lone_agent(tmp_path, run: str):
+    """Agent 1 as a process, and this test's one session standing for the plant and the coordinator.
+
+    Yields (plant, coordinator, everything heard in the run, the opening words of
+    Rotterdam's first step, its PlantState); the agent has been sent step 0's state.
+    """
+    options = ProcessOptions(run=run, deadline=10.0, startup=60.0, out=str(tmp_path))
+    argv = commands(options, 3)
+    port = int(argv["coordinator"][argv["coordinator"].index("--listen") + 1].rsplit(":", 1)[1])
+    transport = build(config_from_scenario(load_scenario("rotterdam")))
+    obj, asvs, _ = initial_states(transport)
+    words = transport.coordinator.begin(0.0, obj, asvs)
+    agent = subprocess.Popen(argv["agent/1"], stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        with open_session(loopback_config(port)) as session, Participant(session, run, "plant") as plant, \
+                Participant(session, run, "coordinator") as coordinator:
+            heard = plant.subscribe(keys.run_selector(run))
+            plant.watch().wait_for(["agent/1"], 60.0)
+            state = PlantState(time=0.0, object_state=obj, asv_states=asvs, obstacle_positions=np.zeros((0, 2)), done=False)
+            plant.wait_matching(PlantState, 10.0)
+            plant.publish(state, step=0)
+            yield plant, coordinator, heard, words, state
+            plant.publish(dataclasses.replace(state, done=True), step=1)
+            assert agent.wait(timeout=30) == 0
+    finally:
+        if agent.poll() is None:
+            os.killpg(agent.pid, signal.SIGKILL)
+            agent.wait()
+
+
+def next_from_agent(heard, kind: str, timeout: float = 5.0):
+    """The agent's next message of ``kind`` (others skipped); 5 s is well inside the agent's own waits."""
+    deadline = time.monotonic() + timeout
+    while True:
+        message = heard.receive(max(deadline - time.monotonic(), 0.0))
+        if message.header.sender == "agent/1" and message.kind.name == kind:
+            return message
+        assert message.header.sender != "agent/1", f"agent/1 sent a {message.kind.name}, not a {kind}"
+
+
+def test_an_agent_whose_first_plan_of_a_step_is_final_applies_it_at_once(tmp_path):
+    """The plans before it lost: the agent solves against the final words and sends its command, no prediction."""
+    with lone_agent(tmp_path, "final-first") as (plant, coordinator, heard, words, state):
+        coordinator.publish(plan_payload(words, True), step=0, iteration=1)
+        command = next_from_agent(heard, "ASV_COMMAND")
+        assert (command.header.step, command.header.iteration) == (0, 1)
+
+
+def test_a_final_plan_that_repeats_the_words_answered_applies_the_plan_they_were_checked_against(tmp_path):
+    """Realtime, out of budget: the coordinator sends the words of iteration 1 again, final. The agent
+    answered them already, so it applies its prediction of iteration 1 (not the one it solved since)."""
+    with lone_agent(tmp_path, "final-again") as (plant, coordinator, heard, words, state):
+        coordinator.publish(plan_payload(words, False), step=0, iteration=0)
+        first = next_from_agent(heard, "ASV_PREDICTION")
+        coordinator.publish(plan_payload(words, False), step=0, iteration=1)
+        second = next_from_agent(heard, "ASV_PREDICTION")
+        coordinator.publish(plan_payload(words, True), step=0, iteration=1)
+        command = next_from_agent(heard, "ASV_COMMAND")
+        assert [first.header.iteration, second.header.iteration, command.header.iteration] == [1, 2, 1]
+        assert np.array_equal(command.payload.positions, first.payload.states[:, :2])
+        assert not np.array_equal(command.payload.positions, second.payload.states[:, :2])

@@ -193,6 +193,7 @@ def test_a_full_queue_drops_the_oldest_and_counts_it(sessions):
         for s in range(5):
             coordinator.publish(StepControl(action="iterate"), step=0, iteration=s)
         assert [witness.receive(TIMEOUT).header.iteration for _ in range(5)] == [0, 1, 2, 3, 4]
+        time.sleep(0.05)  # zenoh delivers to the two subscribers one after the other
         assert [m.header.iteration for m in controls.drain()] == [3, 4]
         assert controls.inbox.stats().by_reason == {Reject.OVERFLOW: 3}
 
@@ -303,13 +304,48 @@ def test_closing_a_subscription_ends_a_wait_on_it():
 
         reader = threading.Thread(target=wait)
         reader.start()
-        time.sleep(0.1)  # in recv() by now
+        time.sleep(0.1)  # in recv() by now, most likely: before it, the wait ends the same way
         started = time.monotonic()
         commands.close()
         reader.join(TIMEOUT)
         assert not reader.is_alive()
         assert time.monotonic() - started < 1.0
         assert isinstance(outcome.get_nowait(), SessionError)
+        with pytest.raises(SessionError, match="closed"):
+            commands.receive(0.01)
+        with pytest.raises(SessionError, match="closed"):
+            commands.drain()
+
+
+def test_a_far_deadline_leaves_the_alarm_working_for_the_next_waits(sessions):
+    """A wait of 1e11 s once made the alarm thread's Condition.wait overflow: every later wait hung."""
+    near, far = sessions
+    with Participant(near, RUN, "plant") as plant, Participant(far, RUN, "agent", 1) as agent:
+        commands = plant.subscribe(keys.agent_command_selector(RUN))
+        states = plant.subscribe(keys.plant_state_key(RUN))  # nobody sends it
+        got: queue.SimpleQueue = queue.SimpleQueue()
+        reader = threading.Thread(target=lambda: got.put(commands.receive(1e11)), daemon=True)
+        reader.start()
+        payload = dataclasses.replace(sample_payloads()[Kind.ASV_COMMAND], asv=1)
+        agent.wait_matching(type(payload), TIMEOUT)
+        time.sleep(0.05)  # the alarm thread has slept on the far deadline
+        agent.publish(payload, step=1)
+        assert got.get(timeout=TIMEOUT).header.sender == "agent/1"
+        ended: queue.SimpleQueue = queue.SimpleQueue()
+
+        def short_wait() -> None:
+            try:
+                states.receive(0.05)
+            except Exception as error:
+                ended.put(error)
+
+        started = time.monotonic()
+        waiter = threading.Thread(target=short_wait, daemon=True)  # a broken alarm never ends it
+        waiter.start()
+        assert isinstance(ended.get(timeout=2.0), ReceiveTimeout)
+        assert time.monotonic() - started < 0.5
+        with pytest.raises(ValueError, match="finite"):
+            states.receive(float("inf"))
 
 
 @pytest.mark.parametrize(
@@ -332,18 +368,18 @@ def test_a_subscription_without_its_own_messages_hears_the_others(sessions, mode
     heard: list[Message] = []
     payload = sample_payloads()[Kind.ASV_COMMAND]
     with Participant(near, RUN, "agent", 1) as one, Participant(near, RUN, "agent", 2) as two, \
-            Participant(far, RUN, "agent", 3) as three:
+            Participant(far, RUN, "agent", 3) as three, Participant(far, RUN, "agent", 10) as ten:
         witness = three.subscribe(keys.agent_command_selector(RUN))
         one.wait_matching(type(payload), TIMEOUT)  # the far witness: nothing else subscribes yet
         commands = one.subscribe(keys.agent_command_selector(RUN), callback=heard.append if mode == "callback" else None, include_own=False)
         deadline = time.monotonic() + TIMEOUT
-        while len({m.header.sender for m in heard}) < 2 and time.monotonic() < deadline:
-            for sender in (one, two, three):  # until the far side knows of the subscription
+        while len({m.header.sender for m in heard}) < 3 and time.monotonic() < deadline:
+            for sender in (one, two, three, ten):  # until the far side knows of the subscription
                 sender.publish(dataclasses.replace(payload, asv=sender.index), step=3)
             while witness.receive(TIMEOUT).header.sender != "agent/3":
                 pass
             time.sleep(0.02)
             if mode == "queue":
                 heard.extend(commands.drain())
-        assert {m.header.sender for m in heard} == {"agent/2", "agent/3"}
+        assert {m.header.sender for m in heard} == {"agent/2", "agent/3", "agent/10"}  # agent/10 is not agent/1's
         assert commands.inbox.stats().dropped == 0
