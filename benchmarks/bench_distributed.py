@@ -1,12 +1,13 @@
 """The messaging overhead: the distributed step time beside the in-process one, same scenario.
 
-    python benchmarks/bench_distributed.py [--scenario rotterdam] [--config constant]
+    python benchmarks/bench_distributed.py [--scenario rotterdam] [--config constant] [--rounds 3]
 
 Runs the scenario in one process (``cfot simulate``'s loop) and as separate processes
-over Zenoh on loopback (the processes ``cfot run`` starts, lockstep), and prints the
-negotiation's wall time per step in both (median, p99; measured by the coordinator from
-the step's opening to its ObjectCommand) and the ratio of the medians (target: at most
-1.5). On Linux it also prints the CPU time each participant spends per step in steady
+over Zenoh on loopback (the processes ``cfot run`` starts, lockstep), one after the other
+``--rounds`` times, so that both see the same phases of a shared host's load, and prints
+each round's medians, then the negotiation's wall time per step over every round in both
+(median, p99; measured by the coordinator from the step's opening to its ObjectCommand)
+and the ratio of the medians (target: at most 1.5). On Linux it also prints the CPU time each participant spends per step in steady
 state (from /proc, between the 40th step and the 40th before the last), beside the
 CPU per step of the one-process run: where the overhead goes.
 """
@@ -91,25 +92,39 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="rotterdam")
     p.add_argument("--config", default="constant", choices=("constant", "towline"))
+    p.add_argument("--rounds", type=int, default=3, help="one-process and distributed runs, alternated (default 3)")
     args = p.parse_args()
-    transport = build(config_from_scenario(load_scenario(args.scenario), configuration=args.config))
-    cpu = time.process_time()
-    local = run(transport)["step_seconds"]
-    local_cpu = (time.process_time() - cpu) / len(local)
-    with tempfile.TemporaryDirectory() as tmp:
-        options = ProcessOptions(run=RUN, scenario=args.scenario, configuration=args.config, out=str(Path(tmp) / "run"))
-        remote, remote_cpu = distributed(options, transport.geometry.n_asv)
-    print(f"{args.scenario}, {args.config} configuration, {len(local)} steps in one process, {len(remote)} distributed")
+    if args.rounds < 1:
+        p.error(f"--rounds must be at least 1, got {args.rounds}")
+    config = config_from_scenario(load_scenario(args.scenario), configuration=args.config)
+    local, remote, local_cpu, remote_cpu = [], [], [], []
+    for r in range(args.rounds):
+        transport = build(config)
+        cpu = time.process_time()
+        steps = run(transport)["step_seconds"]
+        local_cpu.append((time.process_time() - cpu) / len(steps))
+        local.append(steps)
+        with tempfile.TemporaryDirectory() as tmp:
+            options = ProcessOptions(run=RUN, scenario=args.scenario, configuration=args.config, out=str(Path(tmp) / "run"))
+            steps, cpu_per_step = distributed(options, transport.geometry.n_asv)
+        remote.append(steps)
+        remote_cpu.append(cpu_per_step)
+        print(f"round {r + 1}: one process {1e3 * np.median(local[-1]):.2f} ms, distributed {1e3 * np.median(steps):.2f} ms, "
+              f"ratio {np.median(steps) / np.median(local[-1]):.2f}", flush=True)
+    local, remote = np.concatenate(local), np.concatenate(remote)
+    print(f"{args.scenario}, {args.config} configuration, {args.rounds} rounds: {len(local)} steps in one process, {len(remote)} distributed")
     print(f"  in one process   median {1e3 * np.median(local):7.2f} ms   p99 {1e3 * np.percentile(local, 99):7.2f} ms")
     print(f"  distributed      median {1e3 * np.median(remote):7.2f} ms   p99 {1e3 * np.percentile(remote, 99):7.2f} ms")
     print(f"  ratio of medians {np.median(remote) / np.median(local):.2f} (target <= 1.5)")
-    print(f"CPU per step: in one process {1e3 * local_cpu:.2f} ms (plant included)")
-    if remote_cpu is None:
+    print(f"CPU per step (mean over rounds): in one process {1e3 * np.mean(local_cpu):.2f} ms (plant included)")
+    measured = [c for c in remote_cpu if c is not None]
+    if not measured:
         print("  distributed: not measured (needs /proc and a run of more than 120 steps)")
         return
-    for name, seconds in remote_cpu.items():
-        print(f"  {name:12s} {1e3 * seconds:6.2f} ms")
-    print(f"  {'all':12s} {1e3 * sum(remote_cpu.values()):6.2f} ms")
+    names = list(measured[0])
+    for name in names:
+        print(f"  {name:12s} {1e3 * np.mean([c[name] for c in measured]):6.2f} ms")
+    print(f"  {'all':12s} {1e3 * np.mean([sum(c.values()) for c in measured]):6.2f} ms")
 
 
 if __name__ == "__main__":
