@@ -96,25 +96,9 @@ class Coordinator:
         seed = tau_ff.copy() if self._inputs is None else shifted(self._inputs, tau_ff[-1])
         if self._alloc is None:
             self._alloc = self.allocation.allocate(seed)
-        offsets = self._offsets_ahead(self._alloc)
-        obstacles = forecast(self.encounters, self.moving_obstacles, time, self.dt, H)
-        predicted_xy = None
-        if self._plan is not None:
-            predicted_xy = np.vstack([self._plan.states[2:, :2], self._plan.states[-1:, :2]])
         lin = self.controller.linearise(object_state, seed)
         # The QP is built by prepare(): a process sends the opening words first.
-        self._pending = (
-            lin,
-            reference_state,
-            tau_ff,
-            offsets,
-            obstacles.encounters,
-            obstacles.moving_centres,
-            obstacles.moving_velocities,
-            obstacles.moving_radii,
-            predicted_xy,
-        )
-        self.obstacles = obstacles
+        self._pending = (lin, reference_state, tau_ff, time)
         opening = Plan(states=lin.states.copy(), inputs=lin.inputs.copy(), slack=np.zeros(0))
         self._iteration = 0
         self._history = []
@@ -127,9 +111,26 @@ class Coordinator:
         ``iterate`` calls it when needed; a process calls it itself right after sending
         the opening words, so that the build overlaps with the ASVs' first solves.
         """
-        if self._pending is not None:
-            pending, self._pending = self._pending, None
-            self.controller.prepare(*pending)
+        if self._pending is None:
+            return
+        (lin, reference_state, tau_ff, time), self._pending = self._pending, None
+        # The last allocation and plan are still the previous step's: iterate replaces them after this.
+        offsets = self._offsets_ahead(self._alloc)
+        obstacles = forecast(self.encounters, self.moving_obstacles, time, self.dt, self.horizon)
+        predicted_xy = None
+        if self._plan is not None:
+            predicted_xy = np.vstack([self._plan.states[2:, :2], self._plan.states[-1:, :2]])
+        self.controller.prepare(
+            lin,
+            reference_state,
+            tau_ff,
+            offsets,
+            obstacles.encounters,
+            obstacles.moving_centres,
+            obstacles.moving_velocities,
+            obstacles.moving_radii,
+            predicted_xy,
+        )
 
     def iterate(self, replies: list[AsvReply]) -> tuple[list[CoordinatorWord], bool]:
         """Step 2 for the ASVs' replies, then the stopping rule: ``True`` when the words are final."""
