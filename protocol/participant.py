@@ -86,11 +86,18 @@ class Subscription:
         except zenoh.ZError as error:
             raise SessionError(f"could not subscribe to {selector!r}: {error}") from error
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _wanted(self, sample: zenoh.Sample) -> str | None:
+        """The key of a sample to read; None for alarms, deletions and skipped keys."""
         if sample.kind != zenoh.SampleKind.PUT or _is_wake(sample):
-            return
+            return None
         key = str(sample.key_expr)
         if self._skip is not None and key.startswith(self._skip):
+            return None
+        return key
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = self._wanted(sample)
+        if key is None:
             return
         message = self.inbox.accept(key, sample.payload.to_bytes())
         if message is None:
@@ -101,11 +108,9 @@ class Subscription:
             _log.exception("callback on %s failed on a %s", self.selector, message.kind.name)
 
     def _take(self, sample: zenoh.Sample) -> None:
-        """Keep a sample from the channel for reading (alarms and deletions are not kept)."""
-        if sample.kind != zenoh.SampleKind.PUT or _is_wake(sample):
-            return
-        key = str(sample.key_expr)
-        if self._skip is not None and key.startswith(self._skip):
+        """Keep a sample from the channel for reading (if it is one to read)."""
+        key = self._wanted(sample)
+        if key is None:
             return
         self._pending.append((key, sample.payload.to_bytes()))
         if len(self._pending) > self._capacity:

@@ -29,16 +29,17 @@ def negotiated():
         words = coord.begin(t, obj, asvs)
         fc = forecast(coord.encounters, sc.moving_obstacles, t, sc.dt, H)
         replies = [asv.begin(asvs[i], words[i], [others[j] for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
+        theirs, finals = [], []
         while True:
             words, final = coord.iterate(replies)
-            theirs = [asv.conclude(words[i]) if final else None for i, asv in enumerate(transport.asvs)]
-            if not final:
-                replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
-                theirs = [r.residuals for r in replies]
-            rows.append((k, coord._history[-1], theirs, final))
+            finals.append(final)
             if final:
+                theirs.append([asv.conclude(words[i]) for i, asv in enumerate(transport.asvs)])
                 break
+            replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
+            theirs.append([r.residuals for r in replies])
         record = coord.finish()
+        rows += [(k, ours, mine, final) for ours, mine, final in zip(record.residuals, theirs, finals, strict=True)]
         commands = [asv.command(words[i]) for i, asv in enumerate(transport.asvs)]
         others = [asv.prediction.states[1:, :2] for asv in transport.asvs]
         step = plant.step(obj, asvs, record.object_force, np.array([c[0] for c in commands]), np.array([c[1] for c in commands]))
@@ -65,18 +66,23 @@ def test_the_words_are_final_exactly_when_every_asv_has_converged_or_at_the_cap(
     assert any(len([1 for kk, *_ in rows if kk == k]) > 1 for k in steps), "no step took two iterations: the test shows little"
 
 
-def test_a_stand_in_reply_does_not_hold_up_the_rule():
-    transport = build(config_from_scenario(load_scenario("rotterdam")))
+def first_replies(transport):
+    """The ASVs' replies to the opening words of Rotterdam's first step."""
     obj, asvs, _ = initial_states(transport)
     coord, sc = transport.coordinator, transport.config.scenario
     H, n = transport.config.asv.horizon, len(transport.asvs)
     words = coord.begin(0.0, obj, asvs)
     fc = forecast(coord.encounters, sc.moving_obstacles, 0.0, sc.dt, H)
-    replies = [asv.begin(asvs[i], words[i], [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
+    return [asv.begin(asvs[i], words[i], [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
+
+
+def test_a_stand_in_reply_does_not_hold_up_the_rule():
+    transport = build(config_from_scenario(load_scenario("rotterdam")))
+    replies = first_replies(transport)
     far = dataclasses.replace(replies[0].prediction, states=replies[0].prediction.states + 100.0)  # nowhere near its word
     replies[0] = stand_in(dataclasses.replace(replies[0], prediction=far))
-    coord.iterate(replies)
-    ours = coord._history[-1]
+    transport.coordinator.iterate(replies)
+    ours = transport.coordinator.finish().residuals[-1]
     assert (ours[0].primal, ours[0].dual) == (0.0, 0.0)
     assert ours[1].primal > 0.0 and ours[2].primal > 0.0
 
@@ -84,11 +90,5 @@ def test_a_stand_in_reply_does_not_hold_up_the_rule():
 def test_the_cap_makes_the_words_final_converged_or_not():
     config = config_from_scenario(load_scenario("rotterdam"))
     transport = build(dataclasses.replace(config, admm=dataclasses.replace(config.admm, max_iterations=1, eps_abs=1e-12, eps_rel=0.0)))
-    obj, asvs, _ = initial_states(transport)
-    coord, sc = transport.coordinator, transport.config.scenario
-    H, n = transport.config.asv.horizon, len(transport.asvs)
-    words = coord.begin(0.0, obj, asvs)
-    fc = forecast(coord.encounters, sc.moving_obstacles, 0.0, sc.dt, H)
-    replies = [asv.begin(asvs[i], words[i], [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
-    _, final = coord.iterate(replies)
-    assert final and not all(r.converged for r in coord._history[-1])
+    _, final = transport.coordinator.iterate(first_replies(transport))
+    assert final and not all(r.converged for r in transport.coordinator.finish().residuals[-1])
