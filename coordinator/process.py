@@ -63,7 +63,7 @@ def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
             k = message.header.step
             started = time.perf_counter()
             words = coordinator.begin(state.time, state.object_state, state.asv_states)
-            me.publish(plan_payload(words, False), step=k, iteration=0)
+            me.publish(plan_payload(words, False), step=k, iteration=0, computing_next=True)
             coordinator.prepare()  # the object QP, while the agents solve against the opening words
             reused = np.zeros(n)
             s = 1

@@ -431,9 +431,11 @@ class Participant:
             self._publishers[key] = publisher
         return publisher
 
-    def publish(self, payload: Payload, *, step: int, iteration: int = 0) -> Message:
+    def publish(self, payload: Payload, *, step: int, iteration: int = 0, computing_next: bool = False) -> Message:
         """Stamp ``payload`` (next seq, now) and put it on this participant's key for its kind.
 
+        ``computing_next``: the caller computes at once after this (rather than waiting
+        for a message), so the CPU is yielded first for zenoh to send it.
         Returns the message sent. Raises InvalidMessage if this role does not publish
         that kind, or the message breaks the schema.
         """
@@ -457,8 +459,10 @@ class Participant:
                 raise SessionError(f"could not put on {key!r}: {error}") from error
         # put() hands the message to zenoh's transmit thread, which the kernel tends to wake
         # on this CPU: a caller that computes on at once delays the send by up to a
-        # scheduler tick (~1 ms measured). Yielding lets the transmit thread run first.
-        os.sched_yield()
+        # scheduler tick (~1 ms measured). Yielding lets the transmit thread run first; a
+        # caller that waits next needs no yield (one less switch: lockstep ~4 % faster).
+        if computing_next:
+            os.sched_yield()
         return message
 
     def wait_matching(self, payload_type: type[Payload], timeout: float) -> None:
