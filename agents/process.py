@@ -3,10 +3,11 @@
 A thin shell around ``agents.controller.AsvController``. On each PlantState it waits
 for the coordinator's opening plan, solves and broadcasts its prediction; on each
 further plan it answers with the next prediction, until a plan says ``stop`` (final
-words: step 3 only), when it sends its command to the plant. Separation from the other ASVs uses the plans their
-commands of the previous step came from (``AsvCommand.positions``): an agent listens to
-the others' commands, not to every prediction of every round. If the coordinator's word
-does not come in time, the ASV keeps to its last agreed plan (shifted).
+words: step 3 only), when it sends its command to the plant. Separation from the other
+ASVs uses the plans their commands of the previous step came from
+(``AsvCommand.positions``): an agent listens to the others' commands, not to every
+prediction of every round. If the coordinator's word does not come in time, the ASV
+keeps to its last agreed plan (shifted).
 """
 
 from __future__ import annotations

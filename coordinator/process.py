@@ -3,8 +3,9 @@
 A thin shell around ``coordinator.negotiation.Coordinator``: on each PlantState it
 opens the step (CoordinatorPlan, iteration 0), gathers the agents' AsvPredictions of
 each iteration, and answers with the next CoordinatorPlan, until the stopping rule or
-the cap makes a plan final (``stop``) and it sends the ObjectCommand to the plant. A prediction that does not come within the round's deadline is replaced by the
-agent's last broadcast prediction (shifted by the steps elapsed), and counted. With the
+the cap makes a plan final (``stop``) and it sends the ObjectCommand to the plant. A
+prediction that does not come within the round's deadline is replaced by the agent's
+last broadcast prediction (shifted by the steps elapsed), and counted. With the
 realtime clock the negotiation also ends when half the plant's tick is spent.
 """
 
