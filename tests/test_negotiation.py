@@ -92,3 +92,12 @@ def test_the_cap_makes_the_words_final_converged_or_not():
     transport = build(dataclasses.replace(config, admm=dataclasses.replace(config.admm, max_iterations=1, eps_abs=1e-12, eps_rel=0.0)))
     _, final = transport.coordinator.iterate(first_replies(transport))
     assert final and not all(r.converged for r in transport.coordinator.finish().residuals[-1])
+
+
+def test_a_round_of_stand_ins_only_makes_the_words_final():
+    """Nobody answered (all quiet): the words are as good as they will get, so they are final at once
+    rather than after another round's deadline; each ASV applies its plan when it hears them."""
+    transport = build(config_from_scenario(load_scenario("rotterdam")))
+    replies = [stand_in(r) for r in first_replies(transport)]
+    _, final = transport.coordinator.iterate(replies)
+    assert final and transport.coordinator.finish().iterations == 1
