@@ -16,7 +16,7 @@ from agents.controller import AsvController, AsvSettings
 from agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import forecast
-from cfot.optim.exchange import positions_ahead
+from cfot.optim.exchange import AsvReply, CoordinatorWord, positions_ahead
 from cfot.record import Recorder
 from cfot.settings import RunSettings, World, arrived, build_plant, check_tables, rest_offsets, settings, step_limit, world
 from cfot.settings import initial_states as start_states
@@ -111,6 +111,35 @@ def initial_states(transport: Transport) -> tuple[np.ndarray, np.ndarray, np.nda
     return obj, asvs, offsets
 
 
+def open_step(transport: Transport, t: float, obj: np.ndarray, asvs: np.ndarray, others: list[np.ndarray | None]) -> list[AsvReply]:
+    """The coordinator's opening words of the step at time ``t`` and each ASV's first reply.
+
+    ``others[j]``: ASV j's positions over the horizon as the others expect them (its
+    applied plan of the last step, advanced); None: where ASV j is now.
+    """
+    coord, sc = transport.coordinator, transport.config.scenario
+    H, N = transport.config.asv.horizon, transport.geometry.n_asv
+    words = coord.begin(t, obj, asvs)
+    fc = forecast(coord.encounters, sc.moving_obstacles, t, sc.dt, H)
+    expected = [others[j] if others[j] is not None else np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(N)]
+    return [asv.begin(asvs[i], words[i], expected[:i] + expected[i + 1 :], fc) for i, asv in enumerate(transport.asvs)]
+
+
+def negotiate(transport: Transport, replies: list[AsvReply]) -> list[CoordinatorWord]:
+    """Algorithm 1 from the ASVs' first replies until the coordinator's words are final; those words.
+
+    The ASVs have done step 3 for them (``conclude``) and are ready for ``command``.
+    """
+    coord, asvs = transport.coordinator, transport.asvs
+    while True:
+        words, final = coord.iterate(replies)
+        if final:
+            for asv, word in zip(asvs, words, strict=True):
+                asv.conclude(word)
+            return words
+        replies = [asv.respond(word) for asv, word in zip(asvs, words, strict=True)]
+
+
 def run(transport: Transport, progress: Callable[[int, float], None] | None = None) -> dict[str, np.ndarray]:
     """Run the scenario to the goal (or the time limit); return results.npz's arrays.
 
@@ -118,7 +147,7 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
     """
     cfg = transport.config
     sc = cfg.scenario
-    dt, H = sc.dt, cfg.asv.horizon
+    dt = sc.dt
     N = transport.geometry.n_asv
     obj, asvs, offsets0 = initial_states(transport)
     limit_steps = step_limit(transport.world)
@@ -131,19 +160,7 @@ def run(transport: Transport, progress: Callable[[int, float], None] | None = No
     for k in range(limit_steps):
         t = k * dt
         start = wallclock.perf_counter()
-        words = coord.begin(t, obj, asvs)
-        fc = forecast(coord.encounters, sc.moving_obstacles, t, dt, H)
-        replies = []
-        for i, asv in enumerate(transport.asvs):
-            others = [others_prev[j] if others_prev[j] is not None else np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(N) if j != i]
-            replies.append(asv.begin(asvs[i], words[i], others, fc))
-        while True:
-            words, final = coord.iterate(replies)
-            if final:
-                for i, asv in enumerate(transport.asvs):
-                    asv.conclude(words[i])
-                break
-            replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
+        words = negotiate(transport, open_step(transport, t, obj, asvs, others_prev))
         record = coord.finish()
         commands = [asv.command(words[i]) for i, asv in enumerate(transport.asvs)]
         seconds = wallclock.perf_counter() - start

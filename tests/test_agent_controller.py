@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cfot.optim.avoidance import forecast
 from cfot.optim.exchange import shifted_word
-from cfot.transport import build, config_from_scenario, initial_states
+from cfot.transport import build, config_from_scenario, initial_states, negotiate, open_step
 from plant.scenario import load_scenario
 
 
@@ -16,22 +15,7 @@ def agreed():
     """Rotterdam's first step negotiated to its end: (ASV 1's controller, its final word)."""
     transport = build(config_from_scenario(load_scenario("rotterdam")))
     obj, asvs, _ = initial_states(transport)
-    coord, sc = transport.coordinator, transport.config.scenario
-    H = transport.config.asv.horizon
-    words = coord.begin(0.0, obj, asvs)
-    fc = forecast(coord.encounters, sc.moving_obstacles, 0.0, sc.dt, H)
-    n = len(transport.asvs)
-    replies = [
-        asv.begin(asvs[i], words[i], [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n) if j != i], fc)
-        for i, asv in enumerate(transport.asvs)
-    ]
-    while True:
-        words, final = coord.iterate(replies)
-        if final:
-            for i, asv in enumerate(transport.asvs):
-                asv.conclude(words[i])
-            break
-        replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
+    words = negotiate(transport, open_step(transport, 0.0, obj, asvs, [None] * len(asvs)))
     asv = transport.asvs[0]
     asv.command(words[0])
     return asv, words[0]

@@ -7,9 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cfot.optim.avoidance import forecast
-from cfot.optim.exchange import stand_in
-from cfot.transport import build, config_from_scenario, initial_states
+from cfot.optim.exchange import positions_ahead, stand_in
+from cfot.transport import build, config_from_scenario, initial_states, open_step
 from plant.scenario import load_scenario
 
 STEPS = 28  # Rotterdam: steps 16, 26 and 27 take two iterations, the others one
@@ -21,14 +20,10 @@ def negotiated():
     transport = build(config_from_scenario(load_scenario("rotterdam")))
     obj, asvs, _ = initial_states(transport)
     coord, sc, plant = transport.coordinator, transport.config.scenario, transport.plant
-    H, n = transport.config.asv.horizon, len(transport.asvs)
-    others = [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n)]
+    others = [None] * len(asvs)
     rows = []
     for k in range(STEPS):
-        t = k * sc.dt
-        words = coord.begin(t, obj, asvs)
-        fc = forecast(coord.encounters, sc.moving_obstacles, t, sc.dt, H)
-        replies = [asv.begin(asvs[i], words[i], [others[j] for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
+        replies = open_step(transport, k * sc.dt, obj, asvs, others)
         theirs, finals = [], []
         while True:
             words, final = coord.iterate(replies)
@@ -41,7 +36,7 @@ def negotiated():
         record = coord.finish()
         rows += [(k, ours, mine, final) for ours, mine, final in zip(record.residuals, theirs, finals, strict=True)]
         commands = [asv.command(words[i]) for i, asv in enumerate(transport.asvs)]
-        others = [asv.prediction.states[1:, :2] for asv in transport.asvs]
+        others = [positions_ahead(asv.prediction.states[:, :2]) for asv in transport.asvs]  # as cfot.transport.run
         step = plant.step(obj, asvs, record.object_force, np.array([c[0] for c in commands]), np.array([c[1] for c in commands]))
         obj, asvs = step.object_state, step.asv_states
     return rows, transport
@@ -69,11 +64,7 @@ def test_the_words_are_final_exactly_when_every_asv_has_converged_or_at_the_cap(
 def first_replies(transport):
     """The ASVs' replies to the opening words of Rotterdam's first step."""
     obj, asvs, _ = initial_states(transport)
-    coord, sc = transport.coordinator, transport.config.scenario
-    H, n = transport.config.asv.horizon, len(transport.asvs)
-    words = coord.begin(0.0, obj, asvs)
-    fc = forecast(coord.encounters, sc.moving_obstacles, 0.0, sc.dt, H)
-    return [asv.begin(asvs[i], words[i], [np.repeat(asvs[j : j + 1, :2], H, 0) for j in range(n) if j != i], fc) for i, asv in enumerate(transport.asvs)]
+    return open_step(transport, 0.0, obj, asvs, [None] * len(asvs))
 
 
 def test_a_stand_in_reply_does_not_hold_up_the_rule():
