@@ -234,4 +234,3 @@ class AsvController:
         nu_mid = 0.5 * (nu[:-1] + nu[1:])
         nu_dot = (nu[1:] - nu[:-1]) / dt
         return self.model.hull.steady_force(nu_mid, nu_dot), nu[1:]
-

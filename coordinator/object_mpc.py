@@ -141,7 +141,7 @@ class ObjectController:
         moving_velocities: np.ndarray,
         moving_radii: np.ndarray,
         predicted_xy: np.ndarray | None = None,
-    ) -> Linearisation:
+    ) -> None:
         """Build this step's QP about ``lin`` (from :meth:`linearise`). ``offsets`` [H, N, 2] place the ASVs for h_i."""
         H, s, lim = self.horizon, self.settings, self.limits
         asv_safety = self.asv_safety

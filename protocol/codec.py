@@ -30,6 +30,7 @@ _HEADER_NAMES = tuple(name for name, _ in wire_fields(Header))
 _TOP_NAMES = _HEADER_NAMES + (PAYLOAD,)
 _TOP_SET = frozenset(_TOP_NAMES)
 _PAYLOAD_NAMES = {info.kind: tuple(name for name, _ in wire_fields(info.payload_type)) for info in all_kinds()}
+_PAYLOAD_SETS = {kind: frozenset(names) for kind, names in _PAYLOAD_NAMES.items()}
 
 _UNPACK_LIMITS = dict(
     max_str_len=4 * MAX_STRING_LENGTH,  # bytes of UTF-8
@@ -185,9 +186,8 @@ def _decode(payload: Any, key: str | None) -> Message:
         )
     info = kind_info(Kind(header.kind))
     fields = wire_fields(info.payload_type)
-    names = _PAYLOAD_NAMES[info.kind]
-    if len(payload_raw) != len(names) or not all(name in payload_raw for name in names):
-        check_field_names(payload_raw, names, "payload")
+    if payload_raw.keys() != _PAYLOAD_SETS[info.kind]:
+        check_field_names(payload_raw, _PAYLOAD_NAMES[info.kind], "payload")
     payload = quick_build(info.payload_type, payload_raw, "payload")
     if payload is None:  # something is off (or unusual): the full checks say what
         values = {
