@@ -19,8 +19,12 @@ ACCURACY = {"daqp": 1e-9, "quadprog": 1e-9}
 DEFAULT_ACCURACY = 2e-5
 
 
+REQUIRED = ("daqp", "proxqp")  # the project's dependencies (pyproject.toml): never skipped
+
+
 def installed(solver: str) -> str:
     if solver not in qpsolvers.available_solvers:
+        assert solver not in REQUIRED, f"{solver} is a dependency of the project, yet qpsolvers does not find it"
         pytest.skip(f"solver {solver} not installed (an optional qpsolvers backend; the project needs daqp and proxqp)")
     return solver
 
