@@ -122,7 +122,8 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
             reply = asv.open(word)
             if plan.payload.stop:  # the earlier plans of the step were lost: these words are final
                 log.warning("agent/%d: the first plan of step %d to come is final: applying the plan solved against it", index, k)
-                commanded = _command(me, asv, word, k, index, plan.header.iteration)
+                _command(me, asv, word, k, index, plan.header.iteration)
+                commanded = k
                 applied.wait_for(peers, k, grace)
                 continue
             answered = 0  # the iteration of the last plan solved against
@@ -139,7 +140,8 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 if plan.payload.stop:
                     if plan.header.iteration > answered:  # new final words: step 3 only
                         asv.conclude(word)
-                    commanded = _command(me, asv, word, k, index, plan.header.iteration)
+                    _command(me, asv, word, k, index, plan.header.iteration)
+                    commanded = k
                     # The others' commands come now, while the plant integrates: read them before its state.
                     applied.wait_for(peers, k, grace)
                     break
@@ -148,11 +150,10 @@ def main(options: ProcessOptions, connection: ConnectionSettings, index: int) ->
                 me.publish(prediction_payload(index, reply), step=k, iteration=plan.header.iteration + 1)
 
 
-def _command(me: Participant, asv, word, step: int, index: int, iteration: int) -> int:
-    """Send the command of the agreed plan for ``word`` (the final one); return ``step``."""
-    tau, tow = asv.command(word)
+def _command(me: Participant, asv, word, step: int, index: int, iteration: int = 0, elapsed: int = 0) -> None:
+    """Send the command of the agreed plan for ``word`` (``elapsed`` steps on: see ``AsvController.command``)."""
+    tau, tow = asv.command(word, elapsed)
     me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=asv.prediction.states[:, :2]), step=step, iteration=iteration)
-    return step
 
 
 def _keep_to_plan(me: Participant, asv, word, step: int, index: int, state: np.ndarray, elapsed: int) -> None:
@@ -161,5 +162,4 @@ def _keep_to_plan(me: Participant, asv, word, step: int, index: int, state: np.n
         positions = np.repeat(state[None, :2], asv.horizon + 1, 0)
         me.publish(AsvCommand(asv=index, tau=np.zeros(3), tow=np.zeros(3), positions=positions), step=step)
         return
-    tau, tow = asv.command(word, elapsed)
-    me.publish(AsvCommand(asv=index, tau=tau, tow=tow, positions=asv.prediction.states[:, :2]), step=step)
+    _command(me, asv, word, step, index, elapsed=elapsed)
