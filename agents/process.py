@@ -17,18 +17,18 @@ import time
 
 import numpy as np
 
-from agents.controller import AsvSettings
-from agents.setup import build_agent
+from cfot.agents.controller import AsvSettings
+from cfot.agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import forecast
 from cfot.optim.exchange import positions_ahead, prediction_payload, shifted_word, words_of
 from cfot.settings import ProcessOptions, scenario_world, settings
-from plant.scenario import load_scenario
-from protocol.errors import ReceiveTimeout
-from protocol.keys import agent_command_selector, coordinator_plan_key, plant_state_key
-from protocol.messages import AsvCommand
-from protocol.participant import Subscription
-from protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.plant.scenario import load_scenario
+from cfot.protocol.errors import ReceiveTimeout
+from cfot.protocol.keys import agent_command_selector, coordinator_plan_key, plant_state_key
+from cfot.protocol.messages import AsvCommand
+from cfot.protocol.participant import Subscription
+from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 
 log = logging.getLogger("cfot.agent")
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from agents.controller import AsvController, AsvSettings
+from cfot.agents.controller import AsvController, AsvSettings
 from cfot.optim.admm import AdmmSettings
 from cfot.settings import World
-from plant.vessel import ASV_LIMITS
+from cfot.plant.vessel import ASV_LIMITS
 
 
 def build_agent(w: World, index: int, settings: AsvSettings, admm: AdmmSettings) -> AsvController:

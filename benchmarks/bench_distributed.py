@@ -28,9 +28,9 @@ import numpy as np
 from cfot.launch import Child, commands, stop
 from cfot.settings import ProcessOptions
 from cfot.transport import build, config_from_scenario, run
-from plant.scenario import load_scenario
-from protocol.keys import plant_state_key
-from protocol.loopback import client_config, open_when_listening
+from cfot.plant.scenario import load_scenario
+from cfot.protocol.keys import plant_state_key
+from cfot.protocol.loopback import client_config, open_when_listening
 
 RUN = "bench"
 SAMPLE_PERIOD = 0.2  # s between two readings of the participants' CPU times

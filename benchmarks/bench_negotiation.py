@@ -18,7 +18,7 @@ from collections import defaultdict
 import numpy as np
 
 from cfot.transport import build, config_from_scenario, run
-from plant.scenario import load_scenario
+from cfot.plant.scenario import load_scenario
 
 
 def timed(bucket: dict, name: str, fn):

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.scenario import ScenarioError, builtin_scenarios, load_scenario
-from protocol.session import add_connection_arguments
+from cfot.plant.scenario import ScenarioError, builtin_scenarios, load_scenario
+from cfot.protocol.session import add_connection_arguments
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -87,19 +87,19 @@ def _options(args: argparse.Namespace, out: str | None = None):
 
 
 def _participant(args: argparse.Namespace) -> int:
-    from protocol.session import ConnectionSettings
+    from cfot.protocol.session import ConnectionSettings
 
     options = _options(args)
     connection = ConnectionSettings.from_args(args)
     if args.command == "plant":
-        from plant.process import main as plant_main
+        from cfot.plant.process import main as plant_main
 
         return plant_main(options, connection)
     if args.command == "coordinator":
-        from coordinator.process import main as coordinator_main
+        from cfot.coordinator.process import main as coordinator_main
 
         return coordinator_main(options, connection)
-    from agents.process import main as agent_main
+    from cfot.agents.process import main as agent_main
 
     return agent_main(options, connection, args.id)
 

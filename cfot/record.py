@@ -6,7 +6,7 @@ import numpy as np
 
 from cfot.settings import World
 from cfot.summary import body_offsets
-from plant.simulator import PlantStep
+from cfot.plant.simulator import PlantStep
 
 
 class Recorder:

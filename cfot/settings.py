@@ -12,13 +12,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from cfot.optim.avoidance import Encounter, plan_encounters
-from plant.catenary import MODEL_SCALE, Catenary
-from plant.discrete import DiscreteModel
-from plant.formation import TowGeometry
-from plant.reference import Reference, ReferenceSettings, make_reference
-from plant.scenario import Scenario, ScenarioError, override
-from plant.simulator import PLANT_KINDS, CoupledPlant, IdealPlant
-from plant.vessel import CYBERSHIP_II, DAMPING_KINDS, Hull, froude_scaled
+from cfot.plant.catenary import MODEL_SCALE, Catenary
+from cfot.plant.discrete import DiscreteModel
+from cfot.plant.formation import TowGeometry
+from cfot.plant.reference import Reference, ReferenceSettings, make_reference
+from cfot.plant.scenario import Scenario, ScenarioError, override
+from cfot.plant.simulator import PLANT_KINDS, CoupledPlant, IdealPlant
+from cfot.plant.vessel import CYBERSHIP_II, DAMPING_KINDS, Hull, froude_scaled
 
 #: The optional tables a scenario file may hold; each overrides one settings class.
 TABLES = ("run", "asv", "object", "admm", "allocation", "reference")

@@ -65,8 +65,8 @@ import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 import numpy as np  # noqa: E402
 
 from cfot.optim.mpc import HorizonQP, Plan, SlackPenalty, build_horizon_qp, shifted  # noqa: E402
-from plant.discrete import DiscreteModel  # noqa: E402
-from plant.vessel import ASV_LIMITS, CYBERSHIP_II, Hull, wrap_angle  # noqa: E402
+from cfot.plant.discrete import DiscreteModel  # noqa: E402
+from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, Hull, wrap_angle  # noqa: E402
 
 CSV_NAME = "linearization_errors.csv"
 CSV_COLUMNS = ("angle_deg", "scenario1_max_error_m", "scenario2_max_error_m")

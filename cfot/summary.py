@@ -6,9 +6,9 @@ from typing import Mapping
 
 import numpy as np
 
-from plant.formation import TowGeometry, hull_polygon, polygon_distance
-from plant.reference import cross_track_error
-from plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, wrap_angle
+from cfot.plant.formation import TowGeometry, hull_polygon, polygon_distance
+from cfot.plant.reference import cross_track_error
+from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, wrap_angle
 
 
 def body_offsets(object_state: np.ndarray, asv_state: np.ndarray) -> np.ndarray:

@@ -12,23 +12,23 @@ from typing import Callable
 
 import numpy as np
 
-from agents.controller import AsvController, AsvSettings
-from agents.setup import build_agent
+from cfot.agents.controller import AsvController, AsvSettings
+from cfot.agents.setup import build_agent
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import forecast
 from cfot.optim.exchange import AsvReply, CoordinatorWord, positions_ahead
 from cfot.record import Recorder
 from cfot.settings import RunSettings, World, arrived, build_plant, check_tables, rest_offsets, settings, step_limit, world
 from cfot.settings import initial_states as start_states
-from coordinator.allocation import AllocationSettings
-from coordinator.negotiation import Coordinator
-from coordinator.object_mpc import ObjectSettings
-from coordinator.setup import build_coordinator
-from plant.discrete import DiscreteModel
-from plant.formation import TowGeometry
-from plant.reference import Reference, ReferenceSettings
-from plant.scenario import Scenario, ScenarioError
-from plant.simulator import PLANT_KINDS, CoupledPlant, IdealPlant
+from cfot.coordinator.allocation import AllocationSettings
+from cfot.coordinator.negotiation import Coordinator
+from cfot.coordinator.object_mpc import ObjectSettings
+from cfot.coordinator.setup import build_coordinator
+from cfot.plant.discrete import DiscreteModel
+from cfot.plant.formation import TowGeometry
+from cfot.plant.reference import Reference, ReferenceSettings
+from cfot.plant.scenario import Scenario, ScenarioError
+from cfot.plant.simulator import PLANT_KINDS, CoupledPlant, IdealPlant
 
 CONFIGURATIONS = ("constant", "towline")
 

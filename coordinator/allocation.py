@@ -29,9 +29,9 @@ import numpy as np
 from scipy.optimize import linprog
 
 from cfot.optim.qp import QP, SolverError, solve
-from plant.catenary import Catenary
-from plant.compiled import compiled
-from plant.formation import TowGeometry
+from cfot.plant.catenary import Catenary
+from cfot.plant.compiled import compiled
+from cfot.plant.formation import TowGeometry
 
 
 @dataclass(frozen=True)

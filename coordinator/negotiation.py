@@ -28,9 +28,9 @@ from cfot.optim.admm import AdmmSettings, Residuals, residuals
 from cfot.optim.avoidance import Encounter, forecast
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import Plan, shifted
-from coordinator.allocation import Allocation
-from coordinator.object_mpc import ObjectController, ReferenceClock, formation_poses
-from plant.reference import Reference
+from cfot.coordinator.allocation import Allocation
+from cfot.coordinator.object_mpc import ObjectController, ReferenceClock, formation_poses
+from cfot.plant.reference import Reference
 
 
 @dataclass

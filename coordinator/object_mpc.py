@@ -18,9 +18,9 @@ import numpy as np
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import Encounter, moving_halfplanes, static_halfplanes
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
-from plant.discrete import DiscreteModel, Linearisation
-from plant.reference import Reference
-from plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
+from cfot.plant.discrete import DiscreteModel, Linearisation
+from cfot.plant.reference import Reference
+from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
 
 
 @dataclass(frozen=True)

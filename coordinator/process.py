@@ -20,14 +20,14 @@ from cfot.optim.admm import AdmmSettings, Residuals
 from cfot.optim.exchange import AsvReply, plan_payload, reply_of, stand_in
 from cfot.optim.mpc import Plan
 from cfot.settings import ProcessOptions, scenario_world, settings
-from coordinator.allocation import AllocationSettings
-from coordinator.object_mpc import ObjectSettings
-from coordinator.setup import build_coordinator
-from plant.scenario import load_scenario
-from protocol.errors import ReceiveTimeout
-from protocol.keys import plant_state_key, prediction_selector
-from protocol.messages import ObjectCommand
-from protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.coordinator.allocation import AllocationSettings
+from cfot.coordinator.object_mpc import ObjectSettings
+from cfot.coordinator.setup import build_coordinator
+from cfot.plant.scenario import load_scenario
+from cfot.protocol.errors import ReceiveTimeout
+from cfot.protocol.keys import plant_state_key, prediction_selector
+from cfot.protocol.messages import ObjectCommand
+from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 
 log = logging.getLogger("cfot.coordinator")
 

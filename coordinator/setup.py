@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from cfot.optim.admm import AdmmSettings
 from cfot.settings import World
-from coordinator.allocation import AllocationSettings, ConstantAllocation, TowlineAllocation
-from coordinator.negotiation import Coordinator
-from coordinator.object_mpc import ObjectController, ObjectSettings
-from plant.catenary import MODEL_SCALE
-from plant.vessel import OBJECT_LIMITS
+from cfot.coordinator.allocation import AllocationSettings, ConstantAllocation, TowlineAllocation
+from cfot.coordinator.negotiation import Coordinator
+from cfot.coordinator.object_mpc import ObjectController, ObjectSettings
+from cfot.plant.catenary import MODEL_SCALE
+from cfot.plant.vessel import OBJECT_LIMITS
 
 CONFIGURATIONS = ("constant", "towline")
 

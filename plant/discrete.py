@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from plant.compiled import compiled
-from plant.vessel import Hull
+from cfot.plant.compiled import compiled
+from cfot.plant.vessel import Hull
 
 #: RK4 sub-steps per sample: 10 sub-steps of 0.1 s at Ts = 1 s.
 DEFAULT_SUBSTEPS = 10

@@ -22,12 +22,12 @@ import numpy as np
 from cfot.optim.admm import AdmmSettings
 from cfot.record import Recorder
 from cfot.settings import ProcessOptions, arrived, build_plant, initial_states, rest_offsets, scenario_world, settings, step_limit
-from coordinator.allocation import AllocationSettings
-from plant.scenario import load_scenario
-from protocol.errors import ReceiveTimeout
-from protocol.keys import command_selector, sender_name
-from protocol.messages import AsvCommand, PlantState
-from protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.coordinator.allocation import AllocationSettings
+from cfot.plant.scenario import load_scenario
+from cfot.protocol.errors import ReceiveTimeout
+from cfot.protocol.keys import command_selector, sender_name
+from cfot.protocol.messages import AsvCommand, PlantState
+from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 
 log = logging.getLogger("cfot.plant")
 

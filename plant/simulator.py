@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.catenary import Catenary
-from plant.discrete import DiscreteModel
-from plant.formation import TowGeometry
+from cfot.plant.catenary import Catenary
+from cfot.plant.discrete import DiscreteModel
+from cfot.plant.formation import TowGeometry
 
 PLANT_KINDS = ("ideal", "coupled")
 

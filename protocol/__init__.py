@@ -3,8 +3,8 @@
 See ``protocol/README.md`` for every key and field, who publishes and who listens.
 """
 
-from protocol.codec import decode, encode
-from protocol.errors import (
+from cfot.protocol.codec import decode, encode
+from cfot.protocol.errors import (
     ConfigError,
     InvalidMessage,
     KeyFormatError,
@@ -14,9 +14,9 @@ from protocol.errors import (
     RejectedMessage,
     SessionError,
 )
-from protocol.inbox import DropStats, Inbox
-from protocol.keys import KeyParts, parse_key
-from protocol.messages import (
+from cfot.protocol.inbox import DropStats, Inbox
+from cfot.protocol.keys import KeyParts, parse_key
+from cfot.protocol.messages import (
     Action,
     AsvCommand,
     AsvPrediction,
@@ -30,8 +30,8 @@ from protocol.messages import (
     Role,
     StepControl,
 )
-from protocol.schema import MAX_PAYLOAD_BYTES, SCHEMA_VERSION
-from protocol.session import (
+from cfot.protocol.schema import MAX_PAYLOAD_BYTES, SCHEMA_VERSION
+from cfot.protocol.session import (
     ConnectionSettings,
     Participant,
     Presence,

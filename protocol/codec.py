@@ -13,10 +13,10 @@ from typing import Any
 
 import msgpack
 
-from protocol.errors import InvalidMessage, KeyFormatError, Reject, RejectedMessage
-from protocol.keys import ALIVE, KeyParts, parse_key, parse_sender, topic_key
-from protocol.messages import Header, Kind, Message, all_kinds, kind_info, kind_on_topic
-from protocol.schema import (
+from cfot.protocol.errors import InvalidMessage, KeyFormatError, Reject, RejectedMessage
+from cfot.protocol.keys import ALIVE, KeyParts, parse_key, parse_sender, topic_key
+from cfot.protocol.messages import Header, Kind, Message, all_kinds, kind_info, kind_on_topic
+from cfot.protocol.schema import (
     MAX_PAYLOAD_BYTES,
     MAX_STRING_LENGTH,
     SCHEMA_VERSION,

@@ -1,6 +1,6 @@
 """Render the schema as Markdown: the generated part of ``protocol/README.md``.
 
-``python -m protocol.describe`` prints it; ``python -m protocol.describe --write``
+``python -m cfot.protocol.describe`` prints it; ``python -m cfot.protocol.describe --write``
 replaces the block between the markers in the README. A test fails when the README
 and the schema disagree.
 """
@@ -10,12 +10,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from protocol.errors import Reject
-from protocol.messages import Header, all_kinds
-from protocol.schema import DIMENSIONS, SCHEMA_VERSION, wire_fields
+from cfot.protocol.errors import Reject
+from cfot.protocol.messages import Header, all_kinds
+from cfot.protocol.schema import DIMENSIONS, SCHEMA_VERSION, wire_fields
 
 README = Path(__file__).with_name("README.md")
-BEGIN = "<!-- BEGIN GENERATED SCHEMA (python -m protocol.describe --write) -->"
+BEGIN = "<!-- BEGIN GENERATED SCHEMA (python -m cfot.protocol.describe --write) -->"
 END = "<!-- END GENERATED SCHEMA -->"
 
 _KEY_OF_TOPIC = {

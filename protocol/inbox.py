@@ -14,9 +14,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.codec import decode
-from protocol.errors import RejectedMessage, Reject
-from protocol.messages import Kind, Message
+from cfot.protocol.codec import decode
+from cfot.protocol.errors import RejectedMessage, Reject
+from cfot.protocol.messages import Kind, Message
 
 LOG_INTERVAL = 5.0  # s, the least time between two log lines for one reason
 MAX_TRACKED_KEYS = 1024  # keys with their own drop counters; the others share OTHER_KEYS

@@ -22,7 +22,7 @@ import functools
 import re
 from typing import NamedTuple
 
-from protocol.errors import KeyFormatError
+from cfot.protocol.errors import KeyFormatError
 
 ROOT = "cfot"
 ALIVE = "alive"  # the path segment under which liveliness tokens are declared

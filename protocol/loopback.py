@@ -15,7 +15,7 @@ from collections.abc import Iterator, Sequence
 
 import zenoh
 
-from protocol.session import ConnectionSettings, apply_settings, open_session
+from cfot.protocol.session import ConnectionSettings, apply_settings, open_session
 
 
 def free_tcp_port() -> int:

@@ -16,9 +16,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from protocol.errors import InvalidMessage, Reject
-from protocol.keys import MAX_ASVS, ROLES, TOPICS, check_run_id, parse_sender
-from protocol.schema import (
+from cfot.protocol.errors import InvalidMessage, Reject
+from cfot.protocol.keys import MAX_ASVS, ROLES, TOPICS, check_run_id, parse_sender
+from cfot.protocol.schema import (
     SCHEMA_VERSION,
     Array,
     Bool,

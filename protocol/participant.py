@@ -26,11 +26,11 @@ from collections.abc import Callable, Iterable
 
 import zenoh
 
-from protocol.codec import encode, message_key
-from protocol.errors import ReceiveTimeout, Reject, SessionError
-from protocol.inbox import Inbox
-from protocol.keys import ROOT, alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
-from protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
+from cfot.protocol.codec import encode, message_key
+from cfot.protocol.errors import ReceiveTimeout, Reject, SessionError
+from cfot.protocol.inbox import Inbox
+from cfot.protocol.keys import ROOT, alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
+from cfot.protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
 
 DEFAULT_CAPACITY = 256  # messages a subscription queue holds before dropping the oldest
 CHANNEL_FACTOR = 4  # the zenoh channel behind a queue holds this many times its capacity

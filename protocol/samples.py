@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.messages import (
+from cfot.protocol.messages import (
     Action,
     AsvCommand,
     AsvPrediction,

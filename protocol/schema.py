@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from protocol.errors import InvalidMessage, KeyFormatError, Reject
-from protocol.keys import MAX_ASVS
+from cfot.protocol.errors import InvalidMessage, KeyFormatError, Reject
+from cfot.protocol.keys import MAX_ASVS
 
 SCHEMA_VERSION = 2  # the version this build writes and the only one it accepts (2: AsvCommand.positions)
 

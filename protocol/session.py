@@ -24,8 +24,8 @@ from typing import Any
 
 import zenoh
 
-from protocol.errors import ConfigError, SessionError
-from protocol.participant import Participant, Presence, Subscription
+from cfot.protocol.errors import ConfigError, SessionError
+from cfot.protocol.participant import Participant, Presence, Subscription
 
 ENV_CONFIG = "ZENOH_CONFIG"  # environment variable naming a zenoh config file
 MODES = ("peer", "client")

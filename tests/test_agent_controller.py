@@ -7,7 +7,7 @@ import pytest
 
 from cfot.optim.exchange import shifted_word
 from cfot.transport import build, config_from_scenario, initial_states, negotiate, open_step
-from plant.scenario import load_scenario
+from cfot.plant.scenario import load_scenario
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,9 @@ import pytest
 from scipy.optimize import linprog
 
 from cfot.optim.qp import SolverError
-from coordinator.allocation import AllocationSettings, ConstantAllocation, TowlineAllocation, force_envelope
-from plant.catenary import MODEL_SCALE
-from plant.formation import TowGeometry
+from cfot.coordinator.allocation import AllocationSettings, ConstantAllocation, TowlineAllocation, force_envelope
+from cfot.plant.catenary import MODEL_SCALE
+from cfot.plant.formation import TowGeometry
 
 GEOMETRY = TowGeometry()
 SETTINGS = AllocationSettings()

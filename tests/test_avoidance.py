@@ -17,7 +17,7 @@ from cfot.optim.avoidance import (
     starboard_of,
     static_halfplanes,
 )
-from plant.scenario import MovingObstacle
+from cfot.plant.scenario import MovingObstacle
 
 GRID = np.stack(np.meshgrid(np.linspace(-15.0, 15.0, 121), np.linspace(-15.0, 15.0, 121)), axis=-1).reshape(-1, 2)
 

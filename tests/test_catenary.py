@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from plant.catenary import MODEL_SCALE, Catenary
+from cfot.plant.catenary import MODEL_SCALE, Catenary
 
 LINE = MODEL_SCALE
 

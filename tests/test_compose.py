@@ -25,7 +25,7 @@ import pytest
 import yaml
 import zenoh
 
-from protocol.session import ConnectionSettings, zenoh_config
+from cfot.protocol.session import ConnectionSettings, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
@@ -264,8 +264,8 @@ def test_the_build_context_keeps_what_pip_install_needs():
         if line.strip() and not line.startswith("#")
     ]
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    packages = [p.rstrip("*") for p in project["tool"]["setuptools"]["packages"]["find"]["include"]]
-    needed = ["pyproject.toml", project["project"]["readme"], *packages]
+    folders = project["tool"]["setuptools"]["package-dir"].values()
+    needed = ["pyproject.toml", project["project"]["readme"], *folders]
     for name in needed:
         assert (ROOT / name).exists(), name
         assert not [p for p in ignored if fnmatch.fnmatch(name, p)], f".dockerignore leaves {name} out of the image"

@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
-from plant.discrete import DiscreteModel, prediction_matrices
-from plant.vessel import CYBERSHIP_II, DAMPING_KINDS, Hull, froude_scaled
+from cfot.plant.discrete import DiscreteModel, prediction_matrices
+from cfot.plant.vessel import CYBERSHIP_II, DAMPING_KINDS, Hull, froude_scaled
 
 TS = 1.0  # s, the scenario's sample time
 H = 10  # the MPC horizon (NOTES: H_p = 10)

@@ -24,13 +24,13 @@ from cfot.launch import LaunchError, commands, launch
 from cfot.optim.exchange import plan_payload
 from cfot.settings import ProcessOptions
 from cfot.transport import build, config_from_scenario, initial_states, run
-from plant.scenario import load_scenario
-from protocol import keys
-from protocol.keys import plant_state_key
-from protocol.loopback import client_config, loopback_config, open_when_listening
-from protocol.messages import PlantState
-from protocol.participant import Participant
-from protocol.session import open_session
+from cfot.plant.scenario import load_scenario
+from cfot.protocol import keys
+from cfot.protocol.keys import plant_state_key
+from cfot.protocol.loopback import client_config, loopback_config, open_when_listening
+from cfot.protocol.messages import PlantState
+from cfot.protocol.participant import Participant
+from cfot.protocol.session import open_session
 
 pytestmark = pytest.mark.slow
 CHANNEL = str(Path(__file__).parent / "scenarios" / "channel.toml")

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from plant.formation import TowGeometry, hull_polygon, polygon_distance, polygons_overlap
+from cfot.plant.formation import TowGeometry, hull_polygon, polygon_distance, polygons_overlap
 
 GEOMETRY = TowGeometry()
 # The documented geometry, written out by hand (module docstring of plant.formation):
@@ -177,7 +177,7 @@ def test_hull_polygon_is_placed_and_rotated():
 
 def test_formation_poses_place_the_asvs_at_their_body_offsets():
     """h_i(eta): ASV i sits at the object's position plus R(yaw) times its body offset, with the object's heading."""
-    from coordinator.object_mpc import formation_poses
+    from cfot.coordinator.object_mpc import formation_poses
 
     rng = np.random.default_rng(21)
     poses = np.column_stack([rng.normal(size=(4, 2)) * 10.0, rng.uniform(-math.pi, math.pi, 4)])
@@ -195,7 +195,7 @@ def test_formation_poses_place_the_asvs_at_their_body_offsets():
 def test_formation_linearisation_is_the_first_order_expansion_in_yaw():
     """G eta + c equals h_i(eta) at the linearisation yaw, its yaw column is dh/dyaw (central differences), and
     away from it the error is second order: it shrinks about 4 times when the yaw deviation halves."""
-    from coordinator.object_mpc import formation_linearisation, formation_poses
+    from cfot.coordinator.object_mpc import formation_linearisation, formation_poses
 
     yaw = np.array([-2.0, 0.3, 1.2])
     offset = np.array([[0.0, 0.6275], [0.1, -0.7], [2.51, 0.0]])
@@ -225,10 +225,10 @@ def test_formation_linearisation_is_the_first_order_expansion_in_yaw():
 def test_coupled_plant_line_forces_are_gamma_times_tension():
     """The coupled plant's lines act through the same geometry: with the ASVs at body offsets from the object,
     the force on the object is Gamma(offsets) T(span), and the ASVs feel the opposite forces (massless lines)."""
-    from plant.catenary import MODEL_SCALE, Catenary
-    from plant.discrete import DiscreteModel
-    from plant.simulator import CoupledPlant
-    from plant.vessel import CYBERSHIP_II, Hull, froude_scaled
+    from cfot.plant.catenary import MODEL_SCALE, Catenary
+    from cfot.plant.discrete import DiscreteModel
+    from cfot.plant.simulator import CoupledPlant
+    from cfot.plant.vessel import CYBERSHIP_II, Hull, froude_scaled
 
     lead = Catenary(length=1.251, weight_per_length=MODEL_SCALE.weight_per_length, axial_stiffness=MODEL_SCALE.axial_stiffness)
     plant = CoupledPlant(

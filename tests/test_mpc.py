@@ -14,8 +14,8 @@ from cfot.optim.mpc import (
     build_horizon_qp,
     shifted,
 )
-from plant.discrete import DiscreteModel, prediction_matrices
-from plant.vessel import CYBERSHIP_II, Hull
+from cfot.plant.discrete import DiscreteModel, prediction_matrices
+from cfot.plant.vessel import CYBERSHIP_II, Hull
 
 TS = 1.0  # s
 H = 10

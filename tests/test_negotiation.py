@@ -9,7 +9,7 @@ import pytest
 
 from cfot.optim.exchange import positions_ahead, stand_in
 from cfot.transport import build, config_from_scenario, initial_states, open_step
-from plant.scenario import load_scenario
+from cfot.plant.scenario import load_scenario
 
 STEPS = 28  # Rotterdam: steps 16, 26 and 27 take two iterations, the others one
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from cfot.transport import build, config_from_scenario, run
-from plant.scenario import load_scenario
+from cfot.plant.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
 

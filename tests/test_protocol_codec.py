@@ -6,10 +6,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from protocol import keys
-from protocol.codec import decode, encode, message_key, to_wire
-from protocol.errors import InvalidMessage, Reject
-from protocol.messages import (
+from cfot.protocol import keys
+from cfot.protocol.codec import decode, encode, message_key, to_wire
+from cfot.protocol.errors import InvalidMessage, Reject
+from cfot.protocol.messages import (
     AsvPrediction,
     CoordinatorPlan,
     Kind,
@@ -18,8 +18,8 @@ from protocol.messages import (
     all_kinds,
     with_header,
 )
-from protocol.samples import SampleSizes, sample_messages, sample_payloads
-from protocol.schema import DIMENSIONS, SCHEMA_VERSION
+from cfot.protocol.samples import SampleSizes, sample_messages, sample_payloads
+from cfot.protocol.schema import DIMENSIONS, SCHEMA_VERSION
 
 MESSAGES = sample_messages()
 
@@ -140,8 +140,8 @@ def test_a_role_cannot_be_the_sender_of_another_roles_kind():
 @pytest.mark.parametrize("kind", list(Kind), ids=lambda k: k.name)
 def test_the_quick_path_builds_what_the_full_checks_build(kind):
     # decode() tries schema.quick_build first; it must agree with the constructors' checks.
-    from protocol.messages import Header, kind_info
-    from protocol.schema import quick_build, wire_fields
+    from cfot.protocol.messages import Header, kind_info
+    from cfot.protocol.schema import quick_build, wire_fields
 
     raw = msgpack.unpackb(encode(MESSAGES[kind]), raw=False)
     payload_type = kind_info(kind).payload_type

@@ -9,12 +9,12 @@ import threading
 import msgpack
 import pytest
 
-import protocol.inbox as inbox_module
-from protocol.codec import encode, message_key, to_wire
-from protocol.errors import Reject
-from protocol.inbox import Inbox
-from protocol.messages import Kind, with_header
-from protocol.samples import sample_messages
+import cfot.protocol.inbox as inbox_module
+from cfot.protocol.codec import encode, message_key, to_wire
+from cfot.protocol.errors import Reject
+from cfot.protocol.inbox import Inbox
+from cfot.protocol.messages import Kind, with_header
+from cfot.protocol.samples import sample_messages
 
 MESSAGES = sample_messages()
 PREDICTION = MESSAGES[Kind.ASV_PREDICTION]
@@ -109,7 +109,7 @@ def test_a_failure_inside_the_inbox_is_counted_as_internal_not_raised(monkeypatc
 def test_drops_are_logged_once_per_interval_per_reason(caplog):
     clock = FakeClock()
     inbox = Inbox("test inbox", log_interval=5.0, clock=clock)
-    with caplog.at_level(logging.WARNING, logger="protocol.inbox"):
+    with caplog.at_level(logging.WARNING, logger="cfot.protocol.inbox"):
         for _ in range(10):
             inbox.accept(KEY, b"\xc1")
         inbox.accept(KEY, msgpack.packb([1]))  # another reason: logged at once
@@ -188,7 +188,7 @@ def test_concurrent_accepts_lose_no_count(threads):
     prediction = MESSAGES[Kind.ASV_PREDICTION]
 
     def feed(asv: int) -> None:
-        from protocol.messages import AsvPrediction, Message
+        from cfot.protocol.messages import AsvPrediction, Message
 
         payload = AsvPrediction(**{**vars(prediction.payload), "asv": asv})
         for seq in range(per_thread):

@@ -8,9 +8,9 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from protocol import keys
-from protocol.errors import KeyFormatError
-from protocol.keys import KeyParts, parse_key, parse_sender
+from cfot.protocol import keys
+from cfot.protocol.errors import KeyFormatError
+from cfot.protocol.keys import KeyParts, parse_key, parse_sender
 
 RUN = "run_7-b"
 
@@ -143,7 +143,7 @@ def test_senders_parse_and_refuse():
 
 
 def test_the_role_enum_and_the_key_roles_agree():
-    from protocol.messages import Role
+    from cfot.protocol.messages import Role
 
     assert tuple(r.value for r in Role) == keys.ROLES
     assert set(keys.TOPICS) == set(keys.ROLES)

@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-from protocol import describe, keys
-from protocol.errors import Reject
-from protocol.messages import Header, all_kinds
-from protocol.schema import wire_fields
+from cfot.protocol import describe, keys
+from cfot.protocol.errors import Reject
+from cfot.protocol.messages import Header, all_kinds
+from cfot.protocol.schema import wire_fields
 
 TEXT = describe.README.read_text()
 
 
 def test_generated_schema_block_matches_the_code():
     assert describe.readme_block(TEXT) == describe.render(), (
-        "protocol/README.md is out of date: run python -m protocol.describe --write"
+        "protocol/README.md is out of date: run python -m cfot.protocol.describe --write"
     )
 
 

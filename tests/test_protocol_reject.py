@@ -13,10 +13,10 @@ import msgpack
 import numpy as np
 import pytest
 
-import protocol.codec as codec
-from protocol.codec import decode
-from protocol.errors import Reject, RejectedMessage
-from protocol.schema import MAX_PAYLOAD_BYTES, SCHEMA_VERSION
+import cfot.protocol.codec as codec
+from cfot.protocol.codec import decode
+from cfot.protocol.errors import Reject, RejectedMessage
+from cfot.protocol.schema import MAX_PAYLOAD_BYTES, SCHEMA_VERSION
 
 RUN = "run-1"
 STATE_KEY = f"cfot/{RUN}/plant/state"

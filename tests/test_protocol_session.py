@@ -10,9 +10,9 @@ import threading
 import pytest
 import zenoh
 
-from protocol.errors import ConfigError, SessionError
-from protocol.loopback import endpoint, free_tcp_port
-from protocol.session import (
+from cfot.protocol.errors import ConfigError, SessionError
+from cfot.protocol.loopback import endpoint, free_tcp_port
+from cfot.protocol.session import (
     ENV_CONFIG,
     ConnectionSettings,
     add_connection_arguments,

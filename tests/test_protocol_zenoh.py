@@ -13,11 +13,11 @@ import time
 
 import pytest
 
-from protocol import keys
-from protocol.codec import encode, message_key
-from protocol.errors import InvalidMessage, ReceiveTimeout, Reject, SessionError
-from protocol.loopback import free_tcp_port, loopback_config, loopback_sessions
-from protocol.messages import (
+from cfot.protocol import keys
+from cfot.protocol.codec import encode, message_key
+from cfot.protocol.errors import InvalidMessage, ReceiveTimeout, Reject, SessionError
+from cfot.protocol.loopback import free_tcp_port, loopback_config, loopback_sessions
+from cfot.protocol.messages import (
     AsvPrediction,
     Kind,
     Message,
@@ -26,9 +26,9 @@ from protocol.messages import (
     kind_info,
     with_header,
 )
-from protocol.participant import Participant, wake_key
-from protocol.samples import SENDERS, sample_payloads
-from protocol.session import open_session
+from cfot.protocol.participant import Participant, wake_key
+from cfot.protocol.samples import SENDERS, sample_payloads
+from cfot.protocol.session import open_session
 
 RUN = "zenoh-test"
 TIMEOUT = 5.0  # s, the bound of every wait (they take milliseconds when things work)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from plant.reference import (
+from cfot.plant.reference import (
     Reference,
     ReferenceSettings,
     cross_track_error,

@@ -12,9 +12,9 @@ import pytest
 
 from cfot.summary import body_offsets, clearances, hull_gap, summarise
 from cfot.transport import build, config_from_scenario, run
-from plant.reference import cross_track_error
-from plant.scenario import load_scenario
-from plant.vessel import ASV_LIMITS, OBJECT_LIMITS, wrap_angle
+from cfot.plant.reference import cross_track_error
+from cfot.plant.scenario import load_scenario
+from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, wrap_angle
 from pathlib import Path
 
 pytestmark = pytest.mark.slow

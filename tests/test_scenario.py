@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from plant import scenario as scenario_module
-from plant.scenario import (
+from cfot.plant import scenario as scenario_module
+from cfot.plant.scenario import (
     MovingObstacle,
     Scenario,
     ScenarioError,

@@ -22,8 +22,8 @@ from cfot.study import (
     scenario2_case,
     tracking_qp,
 )
-from plant.discrete import DiscreteModel
-from plant.vessel import CYBERSHIP_II, Hull
+from cfot.plant.discrete import DiscreteModel
+from cfot.plant.vessel import CYBERSHIP_II, Hull
 
 ANGLES = (0.0, 90.0, 180.0)
 SETTINGS = StudySettings(angles_deg=ANGLES)

@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from plant.discrete import DiscreteModel
-from plant.vessel import (
+from cfot.plant.discrete import DiscreteModel
+from cfot.plant.vessel import (
     CYBERSHIP_II,
     DAMPING_KINDS,
     Hull,

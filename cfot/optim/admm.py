@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.vessel import wrap_angle
+from cfot.plant.vessel import wrap_angle
 
 
 @dataclass(frozen=True)

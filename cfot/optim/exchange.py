@@ -57,7 +57,7 @@ def positions_ahead(positions: np.ndarray) -> np.ndarray:
 
 
 def plan_payload(words: list[CoordinatorWord], stop: bool):
-    from protocol.messages import CoordinatorPlan
+    from cfot.protocol.messages import CoordinatorPlan
 
     return CoordinatorPlan(
         object_states=words[0].object_states,
@@ -83,7 +83,7 @@ def words_of(plan) -> list[CoordinatorWord]:
 
 def prediction_payload(asv: int, reply: AsvReply):
     """An AsvPrediction for ASV ``asv`` (1-based); residuals of the first iteration are zero, not converged."""
-    from protocol.messages import AsvPrediction
+    from cfot.protocol.messages import AsvPrediction
 
     res = reply.residuals
     return AsvPrediction(

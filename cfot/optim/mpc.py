@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.optim.qp import QP, QPSolution, solve
-from plant.discrete import Linearisation, prediction_matrices
-from plant.vessel import wrap_angle
+from cfot.plant.discrete import Linearisation, prediction_matrices
+from cfot.plant.vessel import wrap_angle
 
 INF = np.inf
 
