@@ -2,7 +2,7 @@
 #   docker build -t cfot .   then   docker run --rm cfot simulate --quiet
 FROM python:3.11-slim
 
-# gcc and the C library headers: plant.compiled compiles CasADi's generated C at run
+# gcc and the C library headers: cfot.plant.compiled compiles CasADi's generated C at run
 # time (without them it falls back to CasADi's virtual machine, slower).
 RUN apt-get update \
  && apt-get install -y --no-install-recommends gcc libc6-dev \

@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.optim.admm import AdmmSettings, Residuals, residuals
-from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
+from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from cfot.plant.discrete import DiscreteModel
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits

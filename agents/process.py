@@ -1,6 +1,6 @@
 """``cfot agent --id I``: ASV I's MPC and its side of the negotiation, over Zenoh.
 
-A thin shell around ``agents.controller.AsvController``. On each PlantState it waits
+A thin shell around ``cfot.agents.controller.AsvController``. On each PlantState it waits
 for the coordinator's opening plan, solves and broadcasts its prediction; on each
 further plan it answers with the next prediction, until a plan says ``stop`` (final
 words: step 3 only), when it sends its command to the plant. Separation from the other
@@ -17,18 +17,16 @@ import time
 
 import numpy as np
 
-from cfot.agents.controller import AsvSettings
-from cfot.agents.setup import build_agent
-from cfot.optim.admm import AdmmSettings
+from cfot.config import Config, ProcessOptions
 from cfot.optim.avoidance import forecast
-from cfot.optim.exchange import positions_ahead, prediction_payload, shifted_word, words_of
-from cfot.settings import ProcessOptions, scenario_world, settings
-from cfot.plant.scenario import load_scenario
+from cfot.optim.exchange import positions_ahead, shifted_word
 from cfot.protocol.errors import ReceiveTimeout
 from cfot.protocol.keys import agent_command_selector, coordinator_plan_key, plant_state_key
 from cfot.protocol.messages import AsvCommand
 from cfot.protocol.participant import Subscription
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.wire import prediction_payload, words_of
+from cfot.world import build_agent, build_world
 
 log = logging.getLogger("cfot.agent")
 
@@ -69,13 +67,14 @@ class _Plans:
                 pass
 
 
-def main(options: ProcessOptions, connection: ConnectionSettings, index: int) -> int:
-    scenario = load_scenario(options.scenario)
-    w = scenario_world(scenario)
+def main(config: Config, options: ProcessOptions, connection: ConnectionSettings, index: int) -> int:
+    """ASV ``index`` (1-based) of ``config`` until the plant's last word; 0 then."""
+    scenario = config.scenario
+    w = build_world(config)
     n = w.geometry.n_asv
     if not 1 <= index <= n:
         raise ValueError(f"--id must be 1..{n}, got {index}")
-    asv = build_agent(w, index - 1, settings(scenario, "asv", AsvSettings()), settings(scenario, "admm", AdmmSettings()))
+    asv = build_agent(w, index - 1)
     H, dt = asv.horizon, scenario.dt
     # The coordinator may wait out a round's deadline for a quiet agent before it answers.
     timeout = 2.0 * options.round_timeout(dt)

@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
+from cfot.config import CONFIGURATIONS, ProcessOptions, config_from_scenario
 from cfot.launch import Child, commands, stop
-from cfot.settings import ProcessOptions
-from cfot.transport import build, config_from_scenario, run
 from cfot.plant.scenario import load_scenario
 from cfot.protocol.keys import plant_state_key
 from cfot.protocol.loopback import client_config, open_when_listening
+from cfot.simulation import build, run
 
 RUN = "bench"
 SAMPLE_PERIOD = 0.2  # s between two readings of the participants' CPU times
@@ -91,7 +91,7 @@ def _cpu_per_step(states: list[float], samples: list) -> dict[str, float] | None
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="rotterdam")
-    p.add_argument("--config", default="constant", choices=("constant", "towline"))
+    p.add_argument("--config", default="constant", choices=CONFIGURATIONS)
     p.add_argument("--rounds", type=int, default=3, help="one-process and distributed runs, alternated (default 3)")
     args = p.parse_args()
     if args.rounds < 1:
@@ -99,14 +99,14 @@ def main() -> None:
     config = config_from_scenario(load_scenario(args.scenario), configuration=args.config)
     local, remote, local_cpu, remote_cpu = [], [], [], []
     for r in range(args.rounds):
-        transport = build(config)
+        sim = build(config)
         cpu = time.process_time()
-        steps = run(transport)["step_seconds"]
+        steps = run(sim)["step_seconds"]
         local_cpu.append((time.process_time() - cpu) / len(steps))
         local.append(steps)
         with tempfile.TemporaryDirectory() as tmp:
             options = ProcessOptions(run=RUN, scenario=args.scenario, configuration=args.config, out=str(Path(tmp) / "run"))
-            steps, cpu_per_step = distributed(options, transport.geometry.n_asv)
+            steps, cpu_per_step = distributed(options, sim.geometry.n_asv)
         remote.append(steps)
         remote_cpu.append(cpu_per_step)
         print(f"round {r + 1}: one process {1e3 * np.median(local[-1]):.2f} ms, distributed {1e3 * np.median(steps):.2f} ms, "

@@ -17,8 +17,9 @@ from collections import defaultdict
 
 import numpy as np
 
-from cfot.transport import build, config_from_scenario, run
+from cfot.config import CONFIGURATIONS, config_from_scenario
 from cfot.plant.scenario import load_scenario
+from cfot.simulation import build, run
 
 
 def timed(bucket: dict, name: str, fn):
@@ -34,23 +35,23 @@ def timed(bucket: dict, name: str, fn):
 
 def bench(scenario_name: str, configuration: str) -> None:
     scenario = load_scenario(scenario_name)
-    transport = build(config_from_scenario(scenario, configuration=configuration))
+    sim = build(config_from_scenario(scenario, configuration=configuration))
     per_step: list[dict] = []
     bucket: dict = defaultdict(float)
-    for asv in transport.asvs:
+    for asv in sim.asvs:
         asv.begin = timed(bucket, "asv", asv.begin)
         asv.respond = timed(bucket, "asv", asv.respond)
-    ctrl = transport.coordinator.controller
+    ctrl = sim.coordinator.controller
     ctrl.prepare = timed(bucket, "object", ctrl.prepare)
     ctrl.solve = timed(bucket, "object", ctrl.solve)
-    alloc = transport.coordinator.allocation
+    alloc = sim.coordinator.allocation
     alloc.allocate = timed(bucket, "allocation", alloc.allocate)
 
     def progress(k: int, fraction: float) -> None:
         per_step.append(dict(bucket))
         bucket.clear()
 
-    results = run(transport, progress)
+    results = run(sim, progress)
     steps = 1e3 * results["step_seconds"]
     parts = {name: 1e3 * np.array([s.get(name, 0.0) for s in per_step]) for name in ("asv", "object", "allocation")}
     iters = results["admm_iterations"]
@@ -73,7 +74,7 @@ def bench(scenario_name: str, configuration: str) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="rotterdam")
-    p.add_argument("--config", nargs="+", default=["constant", "towline"], choices=("constant", "towline"))
+    p.add_argument("--config", nargs="+", default=["constant", "towline"], choices=CONFIGURATIONS)
     args = p.parse_args()
     for configuration in args.config:
         bench(args.scenario, configuration)

@@ -16,24 +16,36 @@ from pathlib import Path
 
 import numpy as np
 
-from cfot.plant.scenario import ScenarioError, builtin_scenarios, load_scenario
+from cfot.config import CLOCKS, CONFIGURATIONS, Config, load_config
+from cfot.plant.scenario import ScenarioError, builtin_scenarios
+from cfot.plant.simulator import PLANT_KINDS
 from cfot.protocol.session import add_connection_arguments
+
+
+def _config(args: argparse.Namespace) -> Config | None:
+    """The run's configuration from the command line's scenario and choices; None (said why) if refused.
+
+    Every command builds it the same way, before it creates or opens anything.
+    """
+    try:
+        return load_config(args.scenario, args.config, getattr(args, "plant", "ideal"))
+    except ScenarioError as err:
+        print(f"cfot: {err}", file=sys.stderr)
+        return None
 
 
 def _simulate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from cfot.transport import build, config_from_scenario, run
+    from cfot.simulation import build, run
 
-    try:
-        scenario = load_scenario(args.scenario)
-        config = config_from_scenario(scenario, configuration=args.config, plant=args.plant)
-    except ScenarioError as err:
-        print(f"cfot: {err}", file=sys.stderr)
+    config = _config(args)
+    if config is None:
         return 2
+    scenario = config.scenario
     out = Path(args.out or f"runs/{scenario.name}-{args.config}-{args.plant}")
     out.mkdir(parents=True, exist_ok=True)
-    transport = build(config)
+    sim = build(config)
     with tqdm(total=100, unit="%", desc=f"{scenario.name} ({args.config}, {args.plant})", disable=args.quiet, mininterval=0.5) as bar:
 
         def progress(k: int, fraction: float) -> None:
@@ -41,9 +53,9 @@ def _simulate(args: argparse.Namespace) -> int:
             bar.set_postfix(step=k, refresh=False)
             bar.refresh()
 
-        results = run(transport, progress)
+        results = run(sim, progress)
     np.savez_compressed(out / "results.npz", **results)
-    return _report(results, scenario, config, transport.force_limits, out, args)
+    return _report(results, scenario, config, sim.force_limits, out, args)
 
 
 def _report(results, scenario, config, force_limits, out: Path, args: argparse.Namespace, meta: dict | None = None) -> int:
@@ -71,7 +83,7 @@ def _report(results, scenario, config, force_limits, out: Path, args: argparse.N
 
 
 def _options(args: argparse.Namespace, out: str | None = None):
-    from cfot.settings import ProcessOptions
+    from cfot.config import ProcessOptions
 
     return ProcessOptions(
         run=args.run,
@@ -89,19 +101,22 @@ def _options(args: argparse.Namespace, out: str | None = None):
 def _participant(args: argparse.Namespace) -> int:
     from cfot.protocol.session import ConnectionSettings
 
+    config = _config(args)  # refused, as cfot simulate refuses it, before a session is opened
+    if config is None:
+        return 2
     options = _options(args)
     connection = ConnectionSettings.from_args(args)
     if args.command == "plant":
-        from cfot.plant.process import main as plant_main
+        from cfot.plant_process import main as plant_main
 
-        return plant_main(options, connection)
+        return plant_main(config, options, connection)
     if args.command == "coordinator":
         from cfot.coordinator.process import main as coordinator_main
 
-        return coordinator_main(options, connection)
+        return coordinator_main(config, options, connection)
     from cfot.agents.process import main as agent_main
 
-    return agent_main(options, connection, args.id)
+    return agent_main(config, options, connection, args.id)
 
 
 def _router(args: argparse.Namespace) -> int:
@@ -112,14 +127,12 @@ def _router(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from cfot.launch import LaunchError, launch
-    from cfot.transport import build, config_from_scenario
+    from cfot.simulation import build
 
-    try:
-        scenario = load_scenario(args.scenario)
-        config = config_from_scenario(scenario, configuration=args.config, plant=args.plant)  # refuses a bad file before anything starts
-    except ScenarioError as err:
-        print(f"cfot: {err}", file=sys.stderr)
+    config = _config(args)  # refuses a bad file before anything starts
+    if config is None:
         return 2
+    scenario = config.scenario
     out = Path(args.out or f"runs/{scenario.name}-{args.config}-{args.plant}-distributed")
     out.mkdir(parents=True, exist_ok=True)
     results_file = out / "results.npz"
@@ -137,8 +150,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"cfot run: the plant exited with code {code} without writing {results_file}", file=sys.stderr)
         return 3
     results = dict(np.load(results_file))
-    transport = build(config)  # for the force limits the figures draw
-    return _report(results, scenario, config, transport.force_limits, out, args, {"clock": args.clock, "distributed": True})
+    sim = build(config)  # for the force limits the figures draw
+    return _report(results, scenario, config, sim.force_limits, out, args, {"clock": args.clock, "distributed": True})
 
 
 def _study(args: argparse.Namespace) -> int:
@@ -155,9 +168,9 @@ def _study(args: argparse.Namespace) -> int:
 
 def _scenario_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="rotterdam", help=f"a builtin scenario ({', '.join(builtin_scenarios())}) or a TOML file")
-    p.add_argument("--config", choices=("constant", "towline"), default="constant", help="constant configuration or towline model")
+    p.add_argument("--config", choices=CONFIGURATIONS, default="constant", help="constant configuration or towline model")
     p.add_argument("--run", default="cfot", help="run id: the Zenoh key namespace cfot/<run>/")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="lockstep (reproducible) or realtime")
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (reproducible) or realtime")
     p.add_argument("--time-scale", type=float, default=1.0, help="realtime: simulated seconds per wall second")
     p.add_argument("--deadline", type=float, default=10.0, help="s a lockstep wait lasts before a message counts as lost")
     p.add_argument("--startup", type=float, default=60.0, help="s the plant waits for every participant to join")
@@ -168,15 +181,15 @@ def parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="run the transport system in one process")
     sim.add_argument("--scenario", default="rotterdam", help=f"a builtin scenario ({', '.join(builtin_scenarios())}) or a TOML file")
-    sim.add_argument("--config", choices=("constant", "towline"), default="constant", help="constant configuration or towline model")
-    sim.add_argument("--plant", choices=("ideal", "coupled"), default="ideal", help="the paper's ideal plant or the coupled catenary plant")
+    sim.add_argument("--config", choices=CONFIGURATIONS, default="constant", help="constant configuration or towline model")
+    sim.add_argument("--plant", choices=PLANT_KINDS, default="ideal", help="the paper's ideal plant or the coupled catenary plant")
     sim.add_argument("--out", help="output directory (default runs/<scenario>-<config>-<plant>)")
     sim.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_simulate)
     runp = sub.add_parser("run", help="run the transport system with every vessel its own process (the main job)")
     _scenario_flags(runp)
-    runp.add_argument("--plant", choices=("ideal", "coupled"), default="ideal", help="the paper's ideal plant or the coupled catenary plant")
+    runp.add_argument("--plant", choices=PLANT_KINDS, default="ideal", help="the paper's ideal plant or the coupled catenary plant")
     runp.add_argument("--out", help="output directory (default runs/<scenario>-<config>-<plant>-distributed)")
     runp.add_argument("--router", action="store_true", help="start a Zenoh router process too; the others join it as clients")
     runp.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
@@ -186,7 +199,7 @@ def parser() -> argparse.ArgumentParser:
         _scenario_flags(part)
         add_connection_arguments(part)
         if name == "plant":
-            part.add_argument("--plant", choices=("ideal", "coupled"), default="ideal")
+            part.add_argument("--plant", choices=PLANT_KINDS, default="ideal", help="the paper's ideal plant or the coupled catenary plant")
             part.add_argument("--out", help="directory for results.npz")
         if name == "agent":
             part.add_argument("--id", type=int, required=True, help="the ASV's index, 1..N")

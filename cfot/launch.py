@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from cfot.settings import ProcessOptions
+from cfot.config import ProcessOptions
 
 
 class LaunchError(RuntimeError):

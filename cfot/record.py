@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from cfot.settings import World
-from cfot.summary import body_offsets
 from cfot.plant.simulator import PlantStep
+from cfot.summary import body_offsets
+from cfot.world import World
 
 
 class Recorder:

@@ -33,11 +33,11 @@ Decisions:
    absolutely as in (26), so that following the path at speed costs nothing: the
    0 deg cases then keep the seed, and their error is that of the seed (zero).
 2. The reference is indexed by time, as everywhere in this project (see
-   ``plant.reference``): step k tracks the path points at arc lengths
+   ``cfot.plant.reference``): step k tracks the path points at arc lengths
    s0 + speed dt (k + l), l = 1..H, with yaw the leg's heading, body velocity
    [speed, 0, 0], at rest once past the end. ``reference="closest"`` starts the
    window at the path point closest to the ASV instead (Section 3.2.2).
-3. Plain corners, not ``plant.reference.make_reference``: that one starts and ends at
+3. Plain corners, not ``cfot.plant.reference.make_reference``: that one starts and ends at
    rest and rejects a 180 deg turn, which the study needs. The reference yaw steps at
    the corner (+alpha, so 180 deg turns to starboard), and the references of Scenario 1
    leave at full speed in a direction the ASV is not heading: neither is dynamically

@@ -23,6 +23,7 @@ that cannot be delivered (NOTES, "What made the trial pass").
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import casadi as ca
 import numpy as np
@@ -64,6 +65,24 @@ class Allocation:
     angle: np.ndarray  # [H, M]
     force: np.ndarray  # [H, 3] Gamma F, what the object receives
     residual: float  # max |Gamma F - tau*|
+
+
+class Allocator(Protocol):
+    """Turns the force the object needs into towline tensions and a formation (ConstantAllocation, TowlineAllocation)."""
+
+    horizon: int
+
+    def allocate(self, tau: np.ndarray) -> Allocation:
+        """The tensions and geometry that deliver ``tau`` [H, 3] (as nearly as the bounds let them) over the horizon."""
+        ...
+
+    def shift(self) -> None:
+        """Carry what the allocation keeps (its geometry, its warm start) to the next step."""
+        ...
+
+    def envelope(self) -> tuple[np.ndarray, np.ndarray]:
+        """The box [lower, upper] of object forces [3] the allocation can deliver, for the object's MPC."""
+        ...
 
 
 class ConstantAllocation:

@@ -14,7 +14,7 @@ and its own words (z^s, z^(s-1)) exactly as the ASVs do (``cfot.optim.admm``). W
 every ASV has converged (or the iteration cap is reached) z^s is final: the ASVs do
 step 3 only and apply their plan, without solving for an iteration s+1 that nobody
 would use (the paper's order: step 1 comes again only if step 4 says so). No clock and
-no socket: the process shell (or ``cfot.transport`` in one process) moves the words and
+no socket: the process shell (or ``cfot.simulation`` in one process) moves the words and
 replies.
 """
 
@@ -24,12 +24,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cfot.coordinator.allocation import Allocation, Allocator
+from cfot.coordinator.object_mpc import ObjectController, ReferenceClock, formation_poses
 from cfot.optim.admm import AdmmSettings, Residuals, residuals
 from cfot.optim.avoidance import Encounter, forecast
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import Plan, shifted
-from cfot.coordinator.allocation import Allocation
-from cfot.coordinator.object_mpc import ObjectController, ReferenceClock, formation_poses
 from cfot.plant.reference import Reference
 
 
@@ -54,7 +54,7 @@ class Coordinator:
     def __init__(
         self,
         controller: ObjectController,
-        allocation,
+        allocation: Allocator,
         reference: Reference,
         encounters: list[Encounter],
         moving_obstacles: tuple = (),

@@ -3,7 +3,7 @@
 The object tracks its reference w*(k+l), indexed by time but held back when the object
 falls behind (``ReferenceClock``), with the force penalised relative to the
 feed-forward M nu_dot + C(nu) nu + D(nu) nu along the reference; tau* lies in a box
-inside what the towlines can deliver (``coordinator.allocation.force_envelope``), not
+inside what the towlines can deliver (``cfot.coordinator.allocation.force_envelope``), not
 in Table 2's [15, 15, 2] (NOTES). (16)-(17) are half-planes around the obstacles.
 In the negotiation the QP carries, per ASV, the consensus term
 rho/2 |eta_i + u_i - h_i(eta*)|^2 with the formation map h_i linearised in yaw.

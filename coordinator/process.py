@@ -1,6 +1,6 @@
 """``cfot coordinator``: the object's MPC, the allocation and the negotiation, over Zenoh.
 
-A thin shell around ``coordinator.negotiation.Coordinator``: on each PlantState it
+A thin shell around ``cfot.coordinator.negotiation.Coordinator``: on each PlantState it
 opens the step (CoordinatorPlan, iteration 0), gathers the agents' AsvPredictions of
 each iteration, and answers with the next CoordinatorPlan, until the stopping rule or
 the cap makes a plan final (``stop``) and it sends the ObjectCommand to the plant. A
@@ -16,32 +16,25 @@ import time
 
 import numpy as np
 
-from cfot.optim.admm import AdmmSettings, Residuals
-from cfot.optim.exchange import AsvReply, plan_payload, reply_of, stand_in
+from cfot.config import Config, ProcessOptions
+from cfot.optim.admm import Residuals
+from cfot.optim.exchange import AsvReply, stand_in
 from cfot.optim.mpc import Plan
-from cfot.settings import ProcessOptions, scenario_world, settings
-from cfot.coordinator.allocation import AllocationSettings
-from cfot.coordinator.object_mpc import ObjectSettings
-from cfot.coordinator.setup import build_coordinator
-from cfot.plant.scenario import load_scenario
 from cfot.protocol.errors import ReceiveTimeout
 from cfot.protocol.keys import plant_state_key, prediction_selector
 from cfot.protocol.messages import ObjectCommand
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.wire import plan_payload, reply_of
+from cfot.world import build_coordinator, build_world
 
 log = logging.getLogger("cfot.coordinator")
 
 
-def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
-    scenario = load_scenario(options.scenario)
-    w = scenario_world(scenario)
-    coordinator = build_coordinator(
-        w,
-        options.configuration,
-        settings(scenario, "object", ObjectSettings()),
-        settings(scenario, "admm", AdmmSettings()),
-        settings(scenario, "allocation", AllocationSettings()),
-    )
+def main(config: Config, options: ProcessOptions, connection: ConnectionSettings) -> int:
+    """The coordinator of ``config`` until the plant's last word; 0 then."""
+    scenario = config.scenario
+    w = build_world(config)
+    coordinator = build_coordinator(w)
     n = w.geometry.n_asv
     timeout = options.round_timeout(scenario.dt)
     # Realtime: the negotiation must end well inside the plant's tick.

@@ -69,7 +69,7 @@ class DiscreteModel:
     """The discrete map of one hull at sample time ``dt``, with its Jacobians.
 
     The map and the horizon roll-out with Jacobians are CasADi functions, compiled to C
-    once per machine (see ``plant.compiled``); where no C compiler is found they run in
+    once per machine (see ``cfot.plant.compiled``); where no C compiler is found they run in
     CasADi's virtual machine, about six times slower, with a warning.
     """
 

@@ -16,6 +16,7 @@ sub-steps (default 200 per second: the fastest line mode, ASV mass 26 kg on
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -33,6 +34,16 @@ class PlantStep:
     object_force: np.ndarray  # [3] the force the object received (mean over the sample for the coupled plant)
     tension: np.ndarray | None = None  # [M] horizontal tensions at the end of the sample (coupled)
     span: np.ndarray | None = None  # [M]
+
+
+class Plant(Protocol):
+    """The water over one sample: what ``cfot simulate`` and ``cfot plant`` integrate (IdealPlant, CoupledPlant)."""
+
+    kind: str  # one of PLANT_KINDS
+
+    def step(self, object_state: np.ndarray, asv_states: np.ndarray, object_force: np.ndarray, asv_tau: np.ndarray, asv_tow: np.ndarray) -> PlantStep:
+        """The states one sample on, from the object's allocated force [3] and each ASV's own-motion input and tow force [N, 3]."""
+        ...
 
 
 class IdealPlant:

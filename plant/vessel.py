@@ -13,7 +13,7 @@ the linear damping of the paper, or the 2004 paper's linear-plus-quadratic one.
 
 The dynamics are written once, over scalar operations, so that the same text builds a
 NumPy evaluation (vectorised over a batch of vessels) and a CasADi expression (for the
-exact Jacobians of the discrete map, see ``plant.discrete``).
+exact Jacobians of the discrete map, see ``cfot.plant.discrete``).
 """
 
 from __future__ import annotations

@@ -108,7 +108,7 @@ class InvalidMessage(ProtocolError):
 
 
 class RejectedMessage(InvalidMessage):
-    """Raised by :func:`protocol.codec.decode` on bytes that are not a valid message."""
+    """Raised by :func:`cfot.protocol.codec.decode` on bytes that are not a valid message."""
 
 
 class KeyFormatError(ProtocolError, ValueError):

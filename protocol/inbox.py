@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cfot.protocol.codec import decode
-from cfot.protocol.errors import RejectedMessage, Reject
+from cfot.protocol.errors import Reject, RejectedMessage
 from cfot.protocol.messages import Kind, Message
 
 LOG_INTERVAL = 5.0  # s, the least time between two log lines for one reason

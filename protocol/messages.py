@@ -1,6 +1,6 @@
 """The message vocabulary: the header, one payload dataclass per kind, and the Message.
 
-A kind is one declaration: a frozen dataclass of :func:`protocol.schema.wire` fields,
+A kind is one declaration: a frozen dataclass of :func:`cfot.protocol.schema.wire` fields,
 registered with :func:`message_kind` (its number, the topic it travels on, who
 publishes it, who listens). Encoding, validation and the README tables follow from it.
 """
@@ -52,7 +52,7 @@ class Kind(enum.IntEnum):
 
 
 class Role(enum.StrEnum):
-    """The participant roles (see :data:`protocol.keys.ROLES`)."""
+    """The participant roles (see :data:`cfot.protocol.keys.ROLES`)."""
 
     PLANT = "plant"
     COORDINATOR = "coordinator"

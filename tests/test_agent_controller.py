@@ -5,18 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cfot.config import config_from_scenario
 from cfot.optim.exchange import shifted_word
-from cfot.transport import build, config_from_scenario, initial_states, negotiate, open_step
 from cfot.plant.scenario import load_scenario
+from cfot.simulation import build, initial_states, negotiate, open_step
 
 
 @pytest.fixture(scope="module")
 def agreed():
     """Rotterdam's first step negotiated to its end: (ASV 1's controller, its final word)."""
-    transport = build(config_from_scenario(load_scenario("rotterdam")))
-    obj, asvs, _ = initial_states(transport)
-    words = negotiate(transport, open_step(transport, 0.0, obj, asvs, [None] * len(asvs)))
-    asv = transport.asvs[0]
+    sim = build(config_from_scenario(load_scenario("rotterdam")))
+    obj, asvs, _ = initial_states(sim)
+    words = negotiate(sim, open_step(sim, 0.0, obj, asvs, [None] * len(asvs)))
+    asv = sim.asvs[0]
     asv.command(words[0])
     return asv, words[0]
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from cfot.optim.qp import SolverError
 from cfot.coordinator.allocation import AllocationSettings, ConstantAllocation, TowlineAllocation, force_envelope
+from cfot.optim.qp import SolverError
 from cfot.plant.catenary import MODEL_SCALE
 from cfot.plant.formation import TowGeometry
 

@@ -20,10 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cfot.config import ProcessOptions, config_from_scenario
 from cfot.launch import LaunchError, commands, launch
-from cfot.optim.exchange import plan_payload
-from cfot.settings import ProcessOptions
-from cfot.transport import build, config_from_scenario, initial_states, run
 from cfot.plant.scenario import load_scenario
 from cfot.protocol import keys
 from cfot.protocol.keys import plant_state_key
@@ -31,6 +29,8 @@ from cfot.protocol.loopback import client_config, loopback_config, open_when_lis
 from cfot.protocol.messages import PlantState
 from cfot.protocol.participant import Participant
 from cfot.protocol.session import open_session
+from cfot.simulation import build, initial_states, run
+from cfot.wire import plan_payload
 
 pytestmark = pytest.mark.slow
 CHANNEL = str(Path(__file__).parent / "scenarios" / "channel.toml")
@@ -204,9 +204,9 @@ def lone_agent(tmp_path, run: str):
     options = ProcessOptions(run=run, deadline=10.0, startup=60.0, out=str(tmp_path))
     argv = commands(options, 3)
     port = int(argv["coordinator"][argv["coordinator"].index("--listen") + 1].rsplit(":", 1)[1])
-    transport = build(config_from_scenario(load_scenario("rotterdam")))
-    obj, asvs, _ = initial_states(transport)
-    words = transport.coordinator.begin(0.0, obj, asvs)
+    sim = build(config_from_scenario(load_scenario("rotterdam")))
+    obj, asvs, _ = initial_states(sim)
+    words = sim.coordinator.begin(0.0, obj, asvs)
     agent = subprocess.Popen(argv["agent/1"], stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         with open_session(loopback_config(port)) as session, Participant(session, run, "plant") as plant, \

@@ -7,9 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from cfot.config import config_from_scenario
 from cfot.optim.exchange import positions_ahead, stand_in
-from cfot.transport import build, config_from_scenario, initial_states, open_step
 from cfot.plant.scenario import load_scenario
+from cfot.simulation import build, initial_states, open_step
 
 STEPS = 28  # Rotterdam: steps 16, 26 and 27 take two iterations, the others one
 
@@ -17,29 +18,29 @@ STEPS = 28  # Rotterdam: steps 16, 26 and 27 take two iterations, the others one
 @pytest.fixture(scope="module")
 def negotiated():
     """Each iteration of Rotterdam's first steps: (step, the coordinator's residuals, the ASVs' own, final)."""
-    transport = build(config_from_scenario(load_scenario("rotterdam")))
-    obj, asvs, _ = initial_states(transport)
-    coord, sc, plant = transport.coordinator, transport.config.scenario, transport.plant
+    sim = build(config_from_scenario(load_scenario("rotterdam")))
+    obj, asvs, _ = initial_states(sim)
+    coord, sc, plant = sim.coordinator, sim.config.scenario, sim.plant
     others = [None] * len(asvs)
     rows = []
     for k in range(STEPS):
-        replies = open_step(transport, k * sc.dt, obj, asvs, others)
+        replies = open_step(sim, k * sc.dt, obj, asvs, others)
         theirs, finals = [], []
         while True:
             words, final = coord.iterate(replies)
             finals.append(final)
             if final:
-                theirs.append([asv.conclude(words[i]) for i, asv in enumerate(transport.asvs)])
+                theirs.append([asv.conclude(words[i]) for i, asv in enumerate(sim.asvs)])
                 break
-            replies = [asv.respond(words[i]) for i, asv in enumerate(transport.asvs)]
+            replies = [asv.respond(words[i]) for i, asv in enumerate(sim.asvs)]
             theirs.append([r.residuals for r in replies])
         record = coord.finish()
         rows += [(k, ours, mine, final) for ours, mine, final in zip(record.residuals, theirs, finals, strict=True)]
-        commands = [asv.command(words[i]) for i, asv in enumerate(transport.asvs)]
-        others = [positions_ahead(asv.prediction.states[:, :2]) for asv in transport.asvs]  # as cfot.transport.run
+        commands = [asv.command(words[i]) for i, asv in enumerate(sim.asvs)]
+        others = [positions_ahead(asv.prediction.states[:, :2]) for asv in sim.asvs]  # as cfot.simulation.run
         step = plant.step(obj, asvs, record.object_force, np.array([c[0] for c in commands]), np.array([c[1] for c in commands]))
         obj, asvs = step.object_state, step.asv_states
-    return rows, transport
+    return rows, sim
 
 
 def test_the_coordinator_finds_each_asvs_own_residuals_bitwise(negotiated):
@@ -49,8 +50,8 @@ def test_the_coordinator_finds_each_asvs_own_residuals_bitwise(negotiated):
 
 
 def test_the_words_are_final_exactly_when_every_asv_has_converged_or_at_the_cap(negotiated):
-    rows, transport = negotiated
-    cap = transport.coordinator.max_iterations
+    rows, sim = negotiated
+    cap = sim.coordinator.max_iterations
     steps = sorted({k for k, *_ in rows})
     assert steps == list(range(STEPS))
     for k in steps:
@@ -61,34 +62,34 @@ def test_the_words_are_final_exactly_when_every_asv_has_converged_or_at_the_cap(
     assert any(len([1 for kk, *_ in rows if kk == k]) > 1 for k in steps), "no step took two iterations: the test shows little"
 
 
-def first_replies(transport):
+def first_replies(sim):
     """The ASVs' replies to the opening words of Rotterdam's first step."""
-    obj, asvs, _ = initial_states(transport)
-    return open_step(transport, 0.0, obj, asvs, [None] * len(asvs))
+    obj, asvs, _ = initial_states(sim)
+    return open_step(sim, 0.0, obj, asvs, [None] * len(asvs))
 
 
 def test_a_stand_in_reply_does_not_hold_up_the_rule():
-    transport = build(config_from_scenario(load_scenario("rotterdam")))
-    replies = first_replies(transport)
+    sim = build(config_from_scenario(load_scenario("rotterdam")))
+    replies = first_replies(sim)
     far = dataclasses.replace(replies[0].prediction, states=replies[0].prediction.states + 100.0)  # nowhere near its word
     replies[0] = stand_in(dataclasses.replace(replies[0], prediction=far))
-    transport.coordinator.iterate(replies)
-    ours = transport.coordinator.finish().residuals[-1]
+    sim.coordinator.iterate(replies)
+    ours = sim.coordinator.finish().residuals[-1]
     assert (ours[0].primal, ours[0].dual) == (0.0, 0.0)
     assert ours[1].primal > 0.0 and ours[2].primal > 0.0
 
 
 def test_the_cap_makes_the_words_final_converged_or_not():
     config = config_from_scenario(load_scenario("rotterdam"))
-    transport = build(dataclasses.replace(config, admm=dataclasses.replace(config.admm, max_iterations=1, eps_abs=1e-12, eps_rel=0.0)))
-    _, final = transport.coordinator.iterate(first_replies(transport))
-    assert final and not all(r.converged for r in transport.coordinator.finish().residuals[-1])
+    sim = build(dataclasses.replace(config, admm=dataclasses.replace(config.admm, max_iterations=1, eps_abs=1e-12, eps_rel=0.0)))
+    _, final = sim.coordinator.iterate(first_replies(sim))
+    assert final and not all(r.converged for r in sim.coordinator.finish().residuals[-1])
 
 
 def test_a_round_of_stand_ins_only_makes_the_words_final():
     """Nobody answered (all quiet): the words are as good as they will get, so they are final at once
     rather than after another round's deadline; each ASV applies its plan when it hears them."""
-    transport = build(config_from_scenario(load_scenario("rotterdam")))
-    replies = [stand_in(r) for r in first_replies(transport)]
-    _, final = transport.coordinator.iterate(replies)
-    assert final and transport.coordinator.finish().iterations == 1
+    sim = build(config_from_scenario(load_scenario("rotterdam")))
+    replies = [stand_in(r) for r in first_replies(sim)]
+    _, final = sim.coordinator.iterate(replies)
+    assert final and sim.coordinator.finish().iterations == 1

@@ -16,8 +16,9 @@ import uuid
 import numpy as np
 import pytest
 
-from cfot.transport import build, config_from_scenario, run
+from cfot.config import config_from_scenario
 from cfot.plant.scenario import load_scenario
+from cfot.simulation import build, run
 
 pytestmark = pytest.mark.slow
 

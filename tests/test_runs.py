@@ -7,15 +7,17 @@ and every claim is checked on the recorded results.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from cfot.summary import body_offsets, clearances, hull_gap, summarise
-from cfot.transport import build, config_from_scenario, run
+from cfot.config import config_from_scenario
 from cfot.plant.reference import cross_track_error
 from cfot.plant.scenario import load_scenario
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, wrap_angle
-from pathlib import Path
+from cfot.simulation import build, run
+from cfot.summary import body_offsets, clearances, hull_gap, summarise
 
 pytestmark = pytest.mark.slow
 
@@ -28,27 +30,27 @@ CASES = [("rotterdam", "constant"), ("rotterdam", "towline"), (str(HERE / "chann
 def outcome(request):
     name, configuration = request.param
     scenario = load_scenario(name)
-    transport = build(config_from_scenario(scenario, configuration=configuration))
-    results = run(transport)
-    return configuration, transport, results
+    sim = build(config_from_scenario(scenario, configuration=configuration))
+    results = run(sim)
+    return configuration, sim, results
 
 
-def waypoints(transport):
-    return transport.config.scenario.waypoints_array()
+def waypoints(sim):
+    return sim.config.scenario.waypoints_array()
 
 
 def test_the_object_reaches_the_last_waypoint(outcome):
     """The run ends with the object within 0.5 m of the last waypoint, at rest."""
-    _, transport, r = outcome
+    _, sim, r = outcome
     assert bool(r["reached_goal"])
-    assert np.hypot(*(r["object_state"][-1, :2] - waypoints(transport)[-1])) < 0.5
+    assert np.hypot(*(r["object_state"][-1, :2] - waypoints(sim)[-1])) < 0.5
 
 
 def test_every_clearance_holds_at_every_step(outcome):
     """Object 2.51 m and ASVs 0.6275 m from every obstacle's edge; ASVs 0.6275 m apart."""
-    _, transport, r = outcome
+    _, sim, r = outcome
     c = clearances(r)
-    scenario = transport.config.scenario
+    scenario = sim.config.scenario
     present = {"static": len(scenario.static_array()) > 0, "moving": bool(scenario.moving_obstacles)}
     for who, limit in (("object", OBJECT_LIMITS.safety_distance), ("asv", ASV_LIMITS.safety_distance)):
         for kind in ("static", "moving"):
@@ -58,17 +60,17 @@ def test_every_clearance_holds_at_every_step(outcome):
                 continue
             assert value is not None, f"the {kind} obstacles are missing from the results"
             assert value >= limit, f"{who} came {value:.3f} m from a {kind} obstacle's edge"
-    summary = summarise(r, waypoints(transport))
+    summary = summarise(r, waypoints(sim))
     assert summary["asv_separation_min_m"] >= ASV_LIMITS.safety_distance
 
 
 def test_the_transport_gives_way_to_the_agv(outcome):
     """The AGV has right of way: at their closest approach the object is astern of it, never ahead of its bow."""
-    _, transport, r = outcome
-    if not transport.config.scenario.moving_obstacles:
-        assert transport.config.scenario.name != "rotterdam", "Rotterdam lost its AGV"
+    _, sim, r = outcome
+    if not sim.config.scenario.moving_obstacles:
+        assert sim.config.scenario.name != "rotterdam", "Rotterdam lost its AGV"
         pytest.skip("this scenario has no moving obstacle, so there is no traffic to give way to")
-    agv = transport.config.scenario.moving_obstacles[0]
+    agv = sim.config.scenario.moving_obstacles[0]
     track = r["moving_obstacles"][0]
     moving = (r["t"] >= agv.depart) & (r["t"] < agv.arrival)
     rel = r["object_state"][:, :2] - track
@@ -80,8 +82,8 @@ def test_the_transport_gives_way_to_the_agv(outcome):
 
 
 def test_median_cross_track_error_is_small(outcome):
-    _, transport, r = outcome
-    assert np.median(cross_track_error(r["object_state"][:, :2], waypoints(transport))) < 0.2
+    _, sim, r = outcome
+    assert np.median(cross_track_error(r["object_state"][:, :2], waypoints(sim))) < 0.2
 
 
 def test_asv_thrust_velocities_and_tensions_within_table_2(outcome):
@@ -104,8 +106,8 @@ def test_object_force_within_what_the_towlines_deliver(outcome):
     The towline allocation meets Gamma F = tau* through a penalty of weight 1e6, to a
     few micronewtons: 1e-4 N of slack, not more.
     """
-    _, transport, r = outcome
-    lo, hi = transport.force_limits
+    _, sim, r = outcome
+    lo, hi = sim.force_limits
     assert np.all(r["object_tau"] >= lo - 1e-4)
     assert np.all(r["object_tau"] <= hi + 1e-4)
 
@@ -117,7 +119,7 @@ def test_no_asv_touches_the_hull(outcome):
 
 def test_formation_and_iterations(outcome):
     """Constant: every ASV within 2 eps_con of its offset, median <= 3 iterations; towline: spans and angles in range."""
-    config, transport, r = outcome
+    config, sim, r = outcome
     if config == "constant":
         error = np.hypot(*(body_offsets(r["object_state"], r["asv_state"]) - r["formation_offset"]).transpose(2, 0, 1))
         assert error[:, 1:].max() <= 2 * 0.01
@@ -131,13 +133,13 @@ def test_formation_and_iterations(outcome):
 
 def test_recorded_states_follow_the_plant_model(outcome):
     """Integrating the ideal plant's model from the recorded state and input gives the next recorded state."""
-    _, transport, r = outcome
+    _, sim, r = outcome
     K = r["admm_iterations"].shape[0]
     for k in range(0, K, 7):
-        nxt = transport.object_model.step(r["object_state"][k], r["object_tau"][k])
+        nxt = sim.object_model.step(r["object_state"][k], r["object_tau"][k])
         np.testing.assert_allclose(nxt, r["object_state"][k + 1], atol=1e-9)
         for i in range(r["asv_state"].shape[0]):
-            nxt = transport.asv_model.step(r["asv_state"][i, k], r["asv_tau"][i, k])
+            nxt = sim.asv_model.step(r["asv_state"][i, k], r["asv_tau"][i, k])
             np.testing.assert_allclose(nxt, r["asv_state"][i, k + 1], atol=1e-9)
 
 

@@ -9,6 +9,8 @@ import math
 import numpy as np
 import pytest
 
+from cfot.plant.discrete import DiscreteModel
+from cfot.plant.vessel import CYBERSHIP_II, Hull
 from cfot.study import (
     CSV_COLUMNS,
     CSV_NAME,
@@ -22,8 +24,6 @@ from cfot.study import (
     scenario2_case,
     tracking_qp,
 )
-from cfot.plant.discrete import DiscreteModel
-from cfot.plant.vessel import CYBERSHIP_II, Hull
 
 ANGLES = (0.0, 90.0, 180.0)
 SETTINGS = StudySettings(angles_deg=ANGLES)

@@ -1,7 +1,7 @@
 """What the coordinator and the ASVs tell each other during a negotiation (plain data).
 
-In one process these objects are handed over directly; across processes the protocol
-package carries the same fields (``protocol.messages``).
+In one process these objects are handed over directly; across processes the process
+shells carry the same fields as protocol messages (``cfot.wire``).
 """
 
 from __future__ import annotations
@@ -50,62 +50,6 @@ def positions_ahead(positions: np.ndarray) -> np.ndarray:
     """Another ASV's positions over the next step's horizon, l = 1..H [H, 2], from its plan
     of this step over k..k+H [H+1, 2] (the last position held)."""
     return advanced(positions, 1)[1:]
-
-
-# ---------------------------------------------------------------- on the wire
-# The same words and replies as protocol payloads (protocol.messages), both ways.
-
-
-def plan_payload(words: list[CoordinatorWord], stop: bool):
-    from cfot.protocol.messages import CoordinatorPlan
-
-    return CoordinatorPlan(
-        object_states=words[0].object_states,
-        expected=np.stack([w.expected for w in words]),
-        tow_forces=np.stack([w.tow for w in words]),
-        formation_offsets=np.stack([w.offset for w in words]),
-        stop=stop,
-    )
-
-
-def words_of(plan) -> list[CoordinatorWord]:
-    """The coordinator's words to each ASV, from a CoordinatorPlan payload."""
-    return [
-        CoordinatorWord(
-            expected=np.array(plan.expected[i]),
-            tow=np.array(plan.tow_forces[i]),
-            object_states=np.array(plan.object_states),
-            offset=np.array(plan.formation_offsets[i]),
-        )
-        for i in range(plan.expected.shape[0])
-    ]
-
-
-def prediction_payload(asv: int, reply: AsvReply):
-    """An AsvPrediction for ASV ``asv`` (1-based); residuals of the first iteration are zero, not converged."""
-    from cfot.protocol.messages import AsvPrediction
-
-    res = reply.residuals
-    return AsvPrediction(
-        asv=asv,
-        states=reply.prediction.states,
-        inputs=reply.prediction.inputs,
-        dual=reply.scaled_dual,
-        primal_residual=0.0 if res is None else res.primal,
-        dual_residual=0.0 if res is None else res.dual,
-        primal_tolerance=0.0 if res is None else res.primal_tolerance,
-        dual_tolerance=0.0 if res is None else res.dual_tolerance,
-        converged=False if res is None else res.converged,
-    )
-
-
-def reply_of(prediction, first: bool) -> AsvReply:
-    """An AsvReply from an AsvPrediction payload (``first``: the step's first iteration, no residuals yet)."""
-    residuals = None
-    if not first:
-        residuals = Residuals(prediction.primal_residual, prediction.dual_residual, prediction.primal_tolerance, prediction.dual_tolerance)
-    plan = Plan(states=np.array(prediction.states), inputs=np.array(prediction.inputs), slack=np.zeros(0))
-    return AsvReply(plan, np.array(prediction.dual), residuals)
 
 
 def stand_in(last: AsvReply, steps: int = 0) -> AsvReply:

@@ -1,5 +1,8 @@
 """``cfot plant``: the water, as a process. It owns the clock of a distributed run.
 
+A thin shell around the plant (``cfot.plant.simulator``); it lives beside the other
+shells of the application, not in ``cfot.plant``, which knows nothing of the wire.
+
 Each step it publishes the measured states (PlantState), waits for the N agents'
 AsvCommands and the coordinator's ObjectCommand, and integrates one sample:
 - ``lockstep``: it advances when every command of the step has arrived, or when the
@@ -19,26 +22,25 @@ from pathlib import Path
 
 import numpy as np
 
-from cfot.optim.admm import AdmmSettings
-from cfot.record import Recorder
-from cfot.settings import ProcessOptions, arrived, build_plant, initial_states, rest_offsets, scenario_world, settings, step_limit
-from cfot.coordinator.allocation import AllocationSettings
-from cfot.plant.scenario import load_scenario
+from cfot.config import Config, ProcessOptions
 from cfot.protocol.errors import ReceiveTimeout
 from cfot.protocol.keys import command_selector, sender_name
 from cfot.protocol.messages import AsvCommand, PlantState
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.record import Recorder
+from cfot.world import arrived, build_plant, build_world, initial_states, rest_offsets, step_limit
 
 log = logging.getLogger("cfot.plant")
 
 
-def main(options: ProcessOptions, connection: ConnectionSettings) -> int:
-    scenario = load_scenario(options.scenario)
-    w = scenario_world(scenario)
-    plant = build_plant(w, options.plant)
-    admm = settings(scenario, "admm", AdmmSettings())
+def main(config: Config, options: ProcessOptions, connection: ConnectionSettings) -> int:
+    """The plant of ``config`` until the run's end; 0 if the object reached the goal."""
+    scenario = config.scenario
+    w = build_world(config)
+    plant = build_plant(w)
+    admm = config.admm
     n = w.geometry.n_asv
-    offsets = rest_offsets(w, options.configuration, settings(scenario, "allocation", AllocationSettings()).nominal_span)
+    offsets = rest_offsets(w)
     obj, asvs = initial_states(w, offsets)
     recorder = Recorder(w, obj, asvs, offsets)
     dt = scenario.dt

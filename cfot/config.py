@@ -1,0 +1,134 @@
+"""One run's configuration: a scenario file made into one validated object.
+
+``cfot simulate``, ``cfot run`` and every standalone process (``cfot plant``,
+``cfot coordinator``, ``cfot agent``) build their configuration here, the same way, so
+that a process refuses exactly what ``cfot simulate`` refuses, with the same message,
+before it opens a session. A scenario's optional tables each override one settings
+class (``[run]``, ``[asv]``, ``[object]``, ``[admm]``, ``[allocation]``,
+``[reference]``); a key no class has, or a value of the wrong kind, is refused,
+naming the file and the key.
+
+Also here: the choice lists a run is made of (configurations, clocks; the plant kinds
+and damping models are the plant's own), and the options each process of a
+distributed run is told on its command line (``ProcessOptions``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from cfot.agents.controller import AsvSettings
+from cfot.coordinator.allocation import AllocationSettings
+from cfot.coordinator.object_mpc import ObjectSettings
+from cfot.optim.admm import AdmmSettings
+from cfot.plant.reference import ReferenceSettings
+from cfot.plant.scenario import Scenario, ScenarioError, load_scenario, override
+from cfot.plant.simulator import PLANT_KINDS
+from cfot.plant.vessel import DAMPING_KINDS
+
+#: The paper's two configurations: "constant" (straight massless lines at fixed offsets)
+#: and "towline" (the side lines sized by the elastic catenary, Eqs. (6)-(7)).
+CONFIGURATIONS: tuple[str, ...] = ("constant", "towline")
+
+#: How a distributed run keeps time: "lockstep" (the plant waits for every command:
+#: reproducible) or "realtime" (a tick every Ts / time_scale of wall time).
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+
+#: The optional tables a scenario file may hold, each the field of ``Config`` it overrides.
+TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "reference")
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """How a run starts and ends, and what the water is."""
+
+    goal_tolerance: float = 0.5  # m: the run ends when the object is this close to the last waypoint, at rest
+    goal_speed: float = 0.05  # m/s: "at rest"
+    extra_time: float = 200.0  # s beyond the reference's duration before the run fails
+    object_scale: float = 2.0  # the object is CyberShip II Froude-scaled by this length factor
+    damping: str = "linear"  # one of DAMPING_KINDS: "linear" (the paper's) or "nonlinear" (Skjetne et al. 2004)
+    coupled_substeps: int = 200  # RK4 sub-steps per sample of the coupled plant
+
+    def __post_init__(self) -> None:
+        if self.damping not in DAMPING_KINDS:
+            raise ValueError(f"run.damping must be one of {DAMPING_KINDS}, got {self.damping!r}")
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything a run is made of: the scenario, the two choices, and every settings class."""
+
+    scenario: Scenario
+    configuration: str = "constant"  # one of CONFIGURATIONS
+    plant: str = "ideal"  # one of PLANT_KINDS
+    run: RunSettings = field(default_factory=RunSettings)
+    asv: AsvSettings = field(default_factory=AsvSettings)
+    object: ObjectSettings = field(default_factory=ObjectSettings)
+    admm: AdmmSettings = field(default_factory=AdmmSettings)
+    allocation: AllocationSettings = field(default_factory=AllocationSettings)
+    reference: ReferenceSettings = field(default_factory=ReferenceSettings)
+
+    def __post_init__(self) -> None:
+        if self.configuration not in CONFIGURATIONS:
+            raise ValueError(f"configuration must be one of {CONFIGURATIONS}, got {self.configuration!r}")
+        if self.plant not in PLANT_KINDS:
+            raise ValueError(f"plant must be one of {PLANT_KINDS}, got {self.plant!r}")
+        if self.object.horizon != self.asv.horizon:
+            raise ValueError(f"the object's horizon ({self.object.horizon}) must equal the ASVs' ({self.asv.horizon})")
+
+
+def config_from_scenario(scenario: Scenario, configuration: str = "constant", plant: str = "ideal") -> Config:
+    """The configuration of ``scenario``: its optional tables applied to the defaults, all of it checked.
+
+    Raises ScenarioError naming the file and what is wrong (an unknown table, an unknown
+    or ill-typed key, settings that contradict each other).
+    """
+    for name in scenario.tables:
+        if name not in TABLES:
+            raise ScenarioError(f"{scenario.source}: [{name}]: unknown table; valid tables are {', '.join(TABLES)}")
+    try:
+        base = Config(scenario=scenario, configuration=configuration, plant=plant)
+        updates = {name: override(getattr(base, name), table, name) for name, table in scenario.tables.items()}
+        return replace(base, **updates)
+    except ValueError as err:  # ScenarioError too: override names the table and the key, not the file
+        raise ScenarioError(f"{scenario.source}: {err}") from err
+
+
+def load_config(source: str | Path, configuration: str = "constant", plant: str = "ideal") -> Config:
+    """The configuration of a builtin scenario's name or a TOML file's path (ScenarioError if unusable)."""
+    return config_from_scenario(load_scenario(source), configuration, plant)
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    """What each process of a distributed run is told on its command line, beside its scenario."""
+
+    run: str = "cfot"  # run id: the key namespace cfot/<run>/...
+    scenario: str = "rotterdam"  # builtin name or TOML file
+    configuration: str = "constant"  # one of CONFIGURATIONS
+    plant: str = "ideal"  # one of PLANT_KINDS (the plant process only)
+    clock: str = "lockstep"  # one of CLOCKS
+    time_scale: float = 1.0  # realtime: simulated seconds per wall second
+    deadline: float = 10.0  # s: the longest a lockstep wait lasts before a message is taken as lost
+    startup: float = 60.0  # s: how long the plant waits for every participant to join
+    out: str | None = None  # the plant writes results.npz here
+
+    def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        for name in ("time_scale", "deadline", "startup"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+
+    def config(self) -> Config:
+        """The run's configuration, from the scenario and the choices these options name."""
+        return load_config(self.scenario, self.configuration, self.plant)
+
+    def round_timeout(self, dt: float) -> float:
+        """How long a participant waits for one message of a negotiation round."""
+        if self.clock == "lockstep":
+            return self.deadline
+        return 0.25 * dt / self.time_scale

@@ -1,0 +1,131 @@
+"""What every participant derives alike from a run's configuration: the models, the
+reference, the start, the end, and the parts each process builds.
+
+The plant, the coordinator and each agent build their parts from the same
+configuration (``cfot.config``), in their own processes; this module is the one place
+those shared parts are made, so that ``cfot simulate`` and the distributed processes
+cannot drift apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cfot.agents.controller import AsvController
+from cfot.config import Config, RunSettings
+from cfot.coordinator.allocation import ConstantAllocation, TowlineAllocation
+from cfot.coordinator.negotiation import Coordinator
+from cfot.coordinator.object_mpc import ObjectController
+from cfot.optim.avoidance import Encounter, plan_encounters
+from cfot.plant.catenary import MODEL_SCALE, Catenary
+from cfot.plant.discrete import DiscreteModel
+from cfot.plant.formation import TowGeometry
+from cfot.plant.reference import Reference, make_reference
+from cfot.plant.scenario import Scenario
+from cfot.plant.simulator import CoupledPlant, IdealPlant, Plant
+from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, Hull, froude_scaled
+
+#: The allocation of each configuration (cfot.config.CONFIGURATIONS).
+ALLOCATIONS = {"constant": ConstantAllocation, "towline": TowlineAllocation}
+
+
+@dataclass
+class World:
+    """The models and the reference of a run, as every participant sees them."""
+
+    config: Config
+    asv_model: DiscreteModel
+    object_model: DiscreteModel
+    reference: Reference
+    encounters: list[Encounter]
+    geometry: TowGeometry
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.config.scenario
+
+    @property
+    def run(self) -> RunSettings:
+        return self.config.run
+
+    @property
+    def moving_obstacles(self) -> tuple:
+        return self.config.scenario.moving_obstacles
+
+
+def build_world(config: Config) -> World:
+    scenario, run = config.scenario, config.run
+    hull_asv = Hull(CYBERSHIP_II, run.damping)
+    hull_obj = Hull(froude_scaled(CYBERSHIP_II, run.object_scale, "object"), run.damping)
+    path = make_reference(scenario.waypoints_array(), scenario.speed, scenario.dt, config.reference)
+    statics = scenario.static_array()
+    return World(
+        config=config,
+        asv_model=DiscreteModel(hull_asv, scenario.dt),
+        object_model=DiscreteModel(hull_obj, scenario.dt),
+        reference=path,
+        encounters=plan_encounters(path.path, statics[:, :2], statics[:, 2]),
+        geometry=TowGeometry(),
+    )
+
+
+def rest_offsets(w: World) -> np.ndarray:
+    """Where the ASVs start, at rest: the constant offsets, or the side lines at their nominal span."""
+    g, span = w.geometry, w.config.allocation.nominal_span
+    if w.config.configuration == "constant":
+        return g.constant_offsets()
+    return np.array([g.side_offset_from_spans(span, span, 1), g.side_offset_from_spans(span, span, -1), g.lead_offset()])
+
+
+def initial_states(w: World, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """At rest, in formation at ``offsets`` [N, 2], the object on the first waypoint heading along the first leg."""
+    ref = w.reference
+    obj = np.array([ref.position[0, 0], ref.position[0, 1], ref.yaw[0], 0.0, 0.0, 0.0])
+    c, s = np.cos(obj[2]), np.sin(obj[2])
+    asvs = np.array([[obj[0] + c * o[0] - s * o[1], obj[1] + s * o[0] + c * o[1], obj[2], 0, 0, 0] for o in offsets])
+    return obj, asvs
+
+
+def arrived(w: World, time: float, object_state: np.ndarray) -> bool:
+    """The run's end: the reference is over and the object is at rest near the last waypoint."""
+    goal = w.scenario.waypoints_array()[-1]
+    return (
+        time >= w.reference.duration
+        and np.hypot(*(object_state[:2] - goal)) <= w.run.goal_tolerance
+        and np.hypot(object_state[3], object_state[4]) <= w.run.goal_speed
+    )
+
+
+def step_limit(w: World) -> int:
+    """Steps after which a run that has not arrived fails."""
+    return int(np.ceil((w.reference.duration + w.run.extra_time) / w.scenario.dt))
+
+
+def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
+    """ASV 3's line: the side lines' make, long enough to span its 1.255 m without sagging much."""
+    return Catenary(length=geometry.lead_distance - 0.004, weight_per_length=side.weight_per_length, axial_stiffness=side.axial_stiffness)
+
+
+def build_plant(w: World) -> Plant:
+    """The plant the configuration names (``Config.plant``, one of PLANT_KINDS)."""
+    if w.config.plant == "ideal":
+        return IdealPlant(w.object_model, w.asv_model)
+    return CoupledPlant(w.object_model, w.asv_model, w.geometry, MODEL_SCALE, lead_line(w.geometry, MODEL_SCALE), w.run.coupled_substeps)
+
+
+def build_coordinator(w: World) -> Coordinator:
+    """The coordinator: the object's MPC, the configuration's allocation and the negotiation."""
+    config = w.config
+    allocation = ALLOCATIONS[config.configuration](w.geometry, MODEL_SCALE, config.allocation, config.object.horizon)
+    lo, hi = allocation.envelope()
+    controller = ObjectController(w.object_model, lo, hi, config.object, config.admm, OBJECT_LIMITS)
+    return Coordinator(controller, allocation, w.reference, w.encounters, w.moving_obstacles, config.admm, w.geometry.n_asv)
+
+
+def build_agent(w: World, index: int) -> AsvController:
+    """ASV ``index`` (0-based) of the formation."""
+    if not 0 <= index < w.geometry.n_asv:
+        raise ValueError(f"ASV index {index} is outside the formation of {w.geometry.n_asv}")
+    return AsvController(index, w.asv_model, w.config.asv, w.config.admm, ASV_LIMITS)
