@@ -8,6 +8,12 @@ Plain data in, plain data out: no clock, no socket. Each time step:
     conclude(plan)                          step 3 alone, for the final plan
     command(plan) -> (tau, tow)             what to apply once the negotiation stops
 
+The model is linearised along a seed that follows the last applied plan under a
+stabilising feedback (``DiscreteModel.tracking_seed``), not along the plan's inputs
+played open-loop: the ASV is directionally unstable, and after it was pushed off its
+plan the open-loop seed diverged, the QP built on it planned against a model of motion
+the ASV would not make, and the negotiation stayed at its iteration cap for good.
+
 The ASV tracks w_i = h_i(the coordinator's last plan), not the fixed path: tracking the
 path put the ASVs at the edge of their formation box and stalled the negotiation
 (NOTES). Its input is penalised relative to the feed-forward that moving with the
@@ -27,7 +33,7 @@ from cfot.optim.admm import AdmmSettings, Residuals, residuals
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
-from cfot.plant.discrete import DiscreteModel
+from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
 
 
@@ -74,6 +80,8 @@ class AsvController:
         self.R = settings.input_scale / np.asarray(limits.force_max, float) ** 2
         self.rho = np.asarray(admm.rho, float)
         self._inputs = np.zeros((H, 3))  # the last plan's inputs, the seed of the next step
+        self._seed_states: np.ndarray | None = None  # [H, 6] the last plan's states x(0..H-1) of the next step
+        self._seed_gains: np.ndarray | None = None  # [H, 3, 6] the feedback that holds the seed to them
         self._dual = np.zeros((H, 3))
         self._qp: HorizonQP | None = None
         self._word: CoordinatorWord | None = None
@@ -110,7 +118,10 @@ class AsvController:
         """
         s, lim = self.settings, self.limits
         state = np.asarray(state, float)
-        lin = self.model.linearise(state, self._inputs)
+        seed = self._inputs
+        if self._seed_states is not None:
+            seed = self.model.tracking_seed(state, self._seed_states, self._inputs, self._seed_gains)
+        lin = self.model.linearise(state, seed)
         predicted_xy = lin.states[1:, :2]
         if self._prediction is not None:
             # The last plan, shifted, is a better guess of where the ASV will be.
@@ -213,6 +224,10 @@ class AsvController:
             plan = Plan(states=advanced(plan.states, elapsed), inputs=advanced(plan.inputs, elapsed), slack=plan.slack)
         self._prediction = plan
         self._inputs = shifted(plan.inputs, plan.inputs[-1])
+        self._seed_states = advanced(plan.states, 1)[: self.horizon]
+        lin = self._qp.lin
+        ahead = Linearisation(states=lin.states, inputs=lin.inputs, A=advanced(lin.A, elapsed + 1), B=advanced(lin.B, elapsed + 1))
+        self._seed_gains = tracking_gains(ahead, np.concatenate([self.Q, self.settings.velocity_weights()]), self.R)
         tow = word.tow[0]
         lo = np.asarray(self.limits.force_min) - tow
         hi = np.asarray(self.limits.force_max) - tow

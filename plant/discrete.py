@@ -6,6 +6,15 @@ symbolically in CasADi, gives the exact Jacobians A = d x+/d x and B = d x+/d ta
 the *discrete* map along a seed trajectory: (8) is then
 
     x(k+l+1) ~ x_seed(k+l+1) + A_l (x(k+l) - x_seed(k+l)) + B_l (tau(k+l) - tau_seed(k+l)).
+
+The vessels are directionally unstable (NOTES: 0.65 /s for the ASV at 0.5 m/s), so an
+open-loop seed (last step's inputs, shifted) rolled out from a state a little off the
+last plan diverges from it: a yaw-rate error of 0.003 rad/s becomes 1.5 rad of heading
+in ten samples, and the linearisation along that roll-out no longer describes the
+motion the MPC will plan. ``tracking_seed`` rolls the seed out with a stabilising
+feedback to the last plan instead (pre-stabilised predictions, Rossiter, Kouvaritakis
+and Rice 1998): the seed stays near the last plan and the model is linearised where the
+vessel will go.
 """
 
 from __future__ import annotations
@@ -108,6 +117,33 @@ class DiscreteModel:
         xn, A, B = self._step_jac(np.asarray(x, float), np.asarray(tau, float))
         return np.asarray(xn).ravel(), np.asarray(A), np.asarray(B)
 
+    def _tracking_function(self, horizon: int) -> ca.Function:
+        key = ("tracking", horizon)
+        fn = self._horizons.get(key)
+        if fn is None:
+            x, target, tau0 = ca.SX.sym("x", 6), ca.SX.sym("target", 6), ca.SX.sym("tau0", 3)
+            gain = ca.SX.sym("gain", 3, 6)
+            error = target - x
+            error[2] = ca.atan2(ca.sin(error[2]), ca.cos(error[2]))
+            tau = tau0 + ca.mtimes(gain, error)
+            xn = _casadi_step(self.hull, x, tau, self.dt, self.substeps)
+            one = ca.Function("tracking", [x, target, tau0, ca.vec(gain)], [xn, tau])
+            fn = compiled(one.mapaccum(f"tracking{horizon}", horizon))
+            self._horizons[key] = fn
+        return fn
+
+    def tracking_seed(self, x0: np.ndarray, states: np.ndarray, inputs: np.ndarray, gains: np.ndarray) -> np.ndarray:
+        """Seed inputs [H, 3] that hold the model near ``states`` [H, 6] (x(0..H-1)) from ``x0``.
+
+        tau(l) = inputs(l) + gains(l) (states(l) - x(l)) along the roll-out, heading error
+        wrapped; ``gains`` [H, 3, 6] (``tracking_gains``).
+        """
+        inputs = np.asarray(inputs, float)
+        horizon = inputs.shape[0]
+        gains_vec = np.asarray(gains, float).transpose(0, 2, 1).reshape(horizon, 18)  # column-major per gain
+        _, tau = self._tracking_function(horizon)(np.asarray(x0, float), np.asarray(states, float).T, inputs.T, gains_vec.T)
+        return np.asarray(tau).T
+
     def _horizon_function(self, horizon: int) -> ca.Function:
         fn = self._horizons.get(horizon)
         if fn is None:
@@ -127,6 +163,25 @@ class DiscreteModel:
         B = np.asarray(B).reshape(6, horizon, 3).transpose(1, 0, 2)
         states = np.vstack([np.asarray(x0, float)[None, :], X])
         return Linearisation(states=states, inputs=seed_inputs, A=A, B=B)
+
+
+def tracking_gains(lin: Linearisation, state_weight: np.ndarray, input_weight: np.ndarray) -> np.ndarray:
+    """Time-varying LQR gains K(l) [H, 3, 6] along ``lin`` (the Riccati recursion backwards over its horizon).
+
+    tau(l) = tau_seed(l) - K(l) (x(l) - x_seed(l)) minimises the sum over the horizon of
+    |x - x_seed|^2 (``state_weight`` [6]) and |tau - tau_seed|^2 (``input_weight`` [3]).
+    """
+    A, B = lin.A, lin.B
+    Q, R = np.diag(np.asarray(state_weight, float)), np.diag(np.asarray(input_weight, float))
+    H = A.shape[0]
+    K = np.empty((H, B.shape[2], A.shape[1]))
+    P = Q
+    for l in range(H - 1, -1, -1):
+        BtP = B[l].T @ P
+        K[l] = np.linalg.solve(R + BtP @ B[l], BtP @ A[l])
+        P = Q + A[l].T @ P @ (A[l] - B[l] @ K[l])
+        P = 0.5 * (P + P.T)
+    return K
 
 
 def prediction_matrices(lin: Linearisation) -> tuple[np.ndarray, np.ndarray]:
