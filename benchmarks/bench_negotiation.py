@@ -47,7 +47,7 @@ def bench(scenario_name: str, configuration: str) -> None:
     alloc = sim.coordinator.allocation
     alloc.allocate = timed(bucket, "allocation", alloc.allocate)
 
-    def progress(k: int, fraction: float) -> None:
+    def progress(_done) -> None:
         per_step.append(dict(bucket))
         bucket.clear()
 

@@ -1,9 +1,14 @@
 """The ``cfot`` command.
 
-    cfot simulate [--scenario NAME|FILE] [--config constant|towline] [--plant ideal|coupled] [--out DIR]
-    cfot run      (the same, plus --clock lockstep|realtime, --time-scale, --router): every vessel its own process
+    cfot run      [--scenario NAME|FILE] [--config ...] [--plant ...] [--out DIR] [--clock ...] [--router]
+                  the main job: every vessel its own process, over Zenoh
+    cfot simulate [--scenario NAME|FILE] [--config ...] [--plant ...] [--out DIR]: the same in one process
     cfot plant | coordinator | agent --id I   one participant of a distributed run (with the Zenoh flags)
+    cfot router   a Zenoh router in a process of its own
     cfot study linearization [--out DIR]
+
+Every bad argument, unusable path or refused scenario gives one line ``cfot: ...``
+naming it, and exit code 2, before anything is created or started.
 """
 
 from __future__ import annotations
@@ -11,6 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import os
 import sys
 from pathlib import Path
 
@@ -21,49 +28,107 @@ from cfot.plant.scenario import ScenarioError, builtin_scenarios
 from cfot.plant.simulator import PLANT_KINDS
 from cfot.protocol.session import add_connection_arguments
 
+LOG_LEVELS = ("debug", "info", "warning", "error")
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
-def _config(args: argparse.Namespace) -> Config | None:
-    """The run's configuration from the command line's scenario and choices; None (said why) if refused.
+
+class UsageError(Exception):
+    """A bad argument or an unusable path: the one line to print."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors as one line ``cfot: ...`` (exit 2) instead of usage and a line."""
+
+    def error(self, message: str) -> None:
+        command = self.prog.removeprefix("cfot").strip()
+        raise UsageError(f"{command + ': ' if command else ''}{message}")
+
+
+def _seconds(text: str) -> float:
+    """A positive, finite number (of seconds, or of simulated seconds per second)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive, finite number, got {text!r}")
+    return value
+
+
+def _config(args: argparse.Namespace) -> Config:
+    """The run's configuration from the command line's scenario and choices (UsageError if refused).
 
     Every command builds it the same way, before it creates or opens anything.
     """
     try:
         return load_config(args.scenario, args.config, getattr(args, "plant", "ideal"))
     except ScenarioError as err:
-        print(f"cfot: {err}", file=sys.stderr)
-        return None
+        raise UsageError(str(err)) from None
+
+
+def _out_dir(text: str | None, default: str) -> Path:
+    """The output directory, checked before anything is written: creatable, or a writable directory."""
+    out = Path(text or default)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    ancestor = out
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise UsageError(f"--out {out}: {ancestor} is not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {out}: {ancestor} cannot be written")
+    return out
+
+
+def _make_out(out: Path) -> None:
+    """Create the checked output directory (UsageError naming it if the system refuses)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".cfot-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise UsageError(f"--out {out}: cannot be written ({err.strerror or err})") from None
+
+
+def _progress_bar(desc: str, quiet: bool):
+    """A bar of the reference done, with the step, ADMM iterations, step time and reused
+    predictions; silent with --quiet or when standard error is not a terminal."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=100, unit="%", desc=desc, disable=True if quiet else None, mininterval=0.5, file=sys.stderr)
+
+    def update(p) -> None:
+        bar.n = round(100 * p.fraction)
+        bar.set_postfix(step=p.step, iterations=p.iterations, ms=f"{1e3 * p.step_seconds:.1f}", reused=p.reused, refresh=False)
+        bar.refresh()
+
+    return bar, update
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from cfot.simulation import build, run
 
     config = _config(args)
-    if config is None:
-        return 2
     scenario = config.scenario
-    out = Path(args.out or f"runs/{scenario.name}-{args.config}-{args.plant}")
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(args.out, f"runs/{scenario.name}-{args.config}-{args.plant}")
+    _make_out(out)
     sim = build(config)
-    with tqdm(total=100, unit="%", desc=f"{scenario.name} ({args.config}, {args.plant})", disable=args.quiet, mininterval=0.5) as bar:
-
-        def progress(k: int, fraction: float) -> None:
-            bar.n = round(100 * fraction)
-            bar.set_postfix(step=k, refresh=False)
-            bar.refresh()
-
-        results = run(sim, progress)
+    bar, update = _progress_bar(f"{scenario.name} ({args.config}, {args.plant})", args.quiet)
+    with bar:
+        results = run(sim, update)
     np.savez_compressed(out / "results.npz", **results)
-    return _report(results, scenario, config, sim.force_limits, out, args)
+    return _report(results, config, out, args)
 
 
-def _report(results, scenario, config, force_limits, out: Path, args: argparse.Namespace, meta: dict | None = None) -> int:
-    """summary.json, the figures and a line of figures for a finished run; 0 if it reached the goal."""
+def _report(results, config: Config, out: Path, args: argparse.Namespace, meta: dict | None = None) -> int:
+    """summary.json, the figures and a line of figures for a run; 0 if it reached the goal."""
     from cfot.figures import Limits, write_figures
     from cfot.summary import summarise
 
-    lo, hi = force_limits
+    scenario = config.scenario
+    lo, hi = results["object_force_lower"], results["object_force_upper"]
     towline = config.configuration == "towline"
     span_range = (config.allocation.span_min, config.allocation.span_max) if towline else None
     angle_range = tuple(np.degrees([config.allocation.angle_min, config.allocation.angle_max])) if towline else None
@@ -73,8 +138,11 @@ def _report(results, scenario, config, force_limits, out: Path, args: argparse.N
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if not args.no_figures:
         write_figures(results, out, limits, title=f"{scenario.name}, {config.configuration} configuration, {config.plant} plant")
+    how = "reached" if summary["reached_goal"] else "did NOT reach"
+    if not summary["complete"]:
+        how = f"stopped after {summary['steps']} steps ({summary['stop_reason']}): did not reach"
     print(
-        f"{'reached' if summary['reached_goal'] else 'did NOT reach'} the goal in {summary['duration_s']:.0f} s "
+        f"{how} the goal in {summary['duration_s']:.0f} s "
         f"({summary['final_distance_to_goal_m']:.3f} m from it); median cross-track {summary['cross_track_error_m']['median']:.3f} m; "
         f"ADMM iterations median {summary['admm_iterations']['median']:.0f}; step median {summary['step_ms']['median']:.1f} ms. "
         f"Results in {out}/"
@@ -82,7 +150,7 @@ def _report(results, scenario, config, force_limits, out: Path, args: argparse.N
     return 0 if summary["reached_goal"] else 1
 
 
-def _options(args: argparse.Namespace, out: str | None = None):
+def _options(args: argparse.Namespace, out: str | None = None, progress: bool = False):
     from cfot.config import ProcessOptions
 
     return ProcessOptions(
@@ -95,28 +163,43 @@ def _options(args: argparse.Namespace, out: str | None = None):
         deadline=args.deadline,
         startup=args.startup,
         out=out if out is not None else getattr(args, "out", None),
+        progress=progress,
+        log_level=args.log_level,
     )
 
 
 def _participant(args: argparse.Namespace) -> int:
-    from cfot.protocol.session import ConnectionSettings
+    from cfot.protocol.errors import ConfigError, SessionError
+    from cfot.protocol.session import ConnectionSettings, zenoh_config
+    from cfot.world import build_world
 
     config = _config(args)  # refused, as cfot simulate refuses it, before a session is opened
-    if config is None:
-        return 2
-    options = _options(args)
-    connection = ConnectionSettings.from_args(args)
-    if args.command == "plant":
-        from cfot.plant_process import main as plant_main
+    n = build_world(config).geometry.n_asv
+    if args.command == "agent" and not 1 <= args.id <= n:
+        raise UsageError(f"agent: --id must be 1..{n}, got {args.id}")
+    if args.command == "plant" and args.out:
+        _make_out(_out_dir(args.out, args.out))
+    try:
+        connection = ConnectionSettings.from_args(args)
+        zenoh_config(connection)  # every endpoint and the config file checked now, not at the session's opening
+    except ConfigError as err:
+        raise UsageError(f"{args.command}: {err}") from None
+    options = _options(args, progress=getattr(args, "progress", False))
+    try:
+        if args.command == "plant":
+            from cfot.plant_process import main as plant_main
 
-        return plant_main(config, options, connection)
-    if args.command == "coordinator":
-        from cfot.coordinator.process import main as coordinator_main
+            return plant_main(config, options, connection)
+        if args.command == "coordinator":
+            from cfot.coordinator.process import main as coordinator_main
 
-        return coordinator_main(config, options, connection)
-    from cfot.agents.process import main as agent_main
+            return coordinator_main(config, options, connection)
+        from cfot.agents.process import main as agent_main
 
-    return agent_main(config, options, connection, args.id)
+        return agent_main(config, options, connection, args.id)
+    except SessionError as err:  # Zenoh refused: a port in use, an endpoint it cannot reach
+        print(f"cfot: {args.command}: {err}", file=sys.stderr)
+        return 1
 
 
 def _router(args: argparse.Namespace) -> int:
@@ -130,35 +213,58 @@ def _run(args: argparse.Namespace) -> int:
     from cfot.simulation import build
 
     config = _config(args)  # refuses a bad file before anything starts
-    if config is None:
-        return 2
     scenario = config.scenario
-    out = Path(args.out or f"runs/{scenario.name}-{args.config}-{args.plant}-distributed")
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(args.out, f"runs/{scenario.name}-{args.config}-{args.plant}-distributed")
+    _make_out(out)
     results_file = out / "results.npz"
     results_file.unlink(missing_ok=True)
     options = _options(args, out=str(out))
+    bar, update = _progress_bar(f"{scenario.name} ({args.config}, {args.plant}, distributed)", args.quiet)
     try:
-        code = launch(options, n_asv=3, router=args.router, log_dir=out / "logs")
+        with bar:
+            outcome = launch(options, n_asv=3, router=args.router, log_dir=out / "logs", on_progress=update)
     except LaunchError as err:
         print(f"cfot run: {err}; every process it started is stopped", file=sys.stderr)
+        _report_partial(results_file, config, out, args)
         return 3
-    except KeyboardInterrupt:
-        print("cfot run: interrupted; every process it started is stopped", file=sys.stderr)
-        return 130
+    if outcome.stopped:
+        print(f"cfot run: {outcome.stopped}; every participant is stopped", file=sys.stderr)
+        _report_partial(results_file, config, out, args)
+        return outcome.exit_code or 1
     if not results_file.exists():
-        print(f"cfot run: the plant exited with code {code} without writing {results_file}", file=sys.stderr)
+        print(f"cfot run: the plant exited with code {outcome.plant_code} without writing {results_file}", file=sys.stderr)
         return 3
+    results = _with_force_limits(results_file, config, build)
+    return _report(results, config, out, args, {"clock": args.clock, "distributed": True})
+
+
+def _with_force_limits(results_file: Path, config: Config, build) -> dict:
+    """The plant's results with the object's force limits (the coordinator's, which the plant does not know)."""
     results = dict(np.load(results_file))
-    sim = build(config)  # for the force limits the figures draw
-    return _report(results, scenario, config, sim.force_limits, out, args, {"clock": args.clock, "distributed": True})
+    results["object_force_lower"], results["object_force_upper"] = build(config).force_limits
+    np.savez_compressed(results_file, **results)
+    return results
+
+
+def _report_partial(results_file: Path, config: Config, out: Path, args: argparse.Namespace) -> None:
+    """Whatever the plant recorded of a run stopped early: summary and figures, marked incomplete."""
+    from cfot.simulation import build
+
+    if not results_file.exists():
+        print(f"cfot run: nothing was recorded ({results_file} was not written)", file=sys.stderr)
+        return
+    results = _with_force_limits(results_file, config, build)
+    if results["admm_iterations"].shape[0] == 0:
+        print(f"cfot run: the run was stopped before its first step; {results_file} holds the start only", file=sys.stderr)
+        return
+    _report(results, config, out, args, {"clock": args.clock, "distributed": True})
 
 
 def _study(args: argparse.Namespace) -> int:
     from cfot.study import run_linearization_study
 
-    out = Path(args.out or "runs/linearization")
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(args.out, "runs/linearization")
+    _make_out(out)
     table = run_linearization_study(out)
     for a, e1, e2 in zip(table["angles_deg"], table["scenario1"], table["scenario2"]):
         print(f"{a:5.0f} deg  scenario 1: {e1:.4f} m  scenario 2: {e2:.4f} m")
@@ -166,48 +272,76 @@ def _study(args: argparse.Namespace) -> int:
     return 0
 
 
-def _scenario_flags(p: argparse.ArgumentParser) -> None:
+def _scenario_flags(p: argparse.ArgumentParser, plant: bool = True) -> None:
     p.add_argument("--scenario", default="rotterdam", help=f"a builtin scenario ({', '.join(builtin_scenarios())}) or a TOML file")
     p.add_argument("--config", choices=CONFIGURATIONS, default="constant", help="constant configuration or towline model")
+    if plant:
+        p.add_argument("--plant", choices=PLANT_KINDS, default="ideal", help="the paper's ideal plant or the coupled catenary plant")
+
+
+def _log_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-level", choices=LOG_LEVELS, default="info", help="the least severe log lines written (default info)")
+
+
+def _process_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="cfot", help="run id: the Zenoh key namespace cfot/<run>/")
     p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (reproducible) or realtime")
-    p.add_argument("--time-scale", type=float, default=1.0, help="realtime: simulated seconds per wall second")
-    p.add_argument("--deadline", type=float, default=10.0, help="s a lockstep wait lasts before a message counts as lost")
-    p.add_argument("--startup", type=float, default=60.0, help="s the plant waits for every participant to join")
+    p.add_argument("--time-scale", type=_seconds, default=1.0, help="realtime: simulated seconds per wall second (positive)")
+    p.add_argument("--deadline", type=_seconds, default=10.0, help="s a lockstep wait lasts before a message counts as lost")
+    p.add_argument("--startup", type=_seconds, default=60.0, help="s the plant waits for every participant to join")
+
+
+DESCRIPTIONS = {
+    "run": "The main job: the plant, the coordinator and each ASV as separate processes talking over Zenoh "
+    "(peer to peer on loopback, or around a router with --router). Writes results.npz, summary.json, the "
+    "figures and each process's log into --out. SIGINT, SIGTERM and SIGHUP stop every process, keeping what was recorded.",
+    "simulate": "The same transport in one process: the controllers hand their words over directly. Writes what "
+    "cfot run writes, without the logs.",
+    "plant": "The plant of a distributed run as a process of its own: it owns the clock, integrates the vessels "
+    "and writes results.npz into --out.",
+    "coordinator": "The coordinator of a distributed run: the object's MPC, the allocation and the ADMM negotiation.",
+    "agent": "ASV --id of a distributed run: its MPC and its side of the negotiation.",
+    "router": "A Zenoh router in a process of its own, for participants that join as clients (--mode client --connect ...).",
+    "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle.",
+}
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cfot", description="Cooperative floating object transport with distributed MPC")
-    sub = p.add_subparsers(dest="command", required=True)
-    sim = sub.add_parser("simulate", help="run the transport system in one process")
-    sim.add_argument("--scenario", default="rotterdam", help=f"a builtin scenario ({', '.join(builtin_scenarios())}) or a TOML file")
-    sim.add_argument("--config", choices=CONFIGURATIONS, default="constant", help="constant configuration or towline model")
-    sim.add_argument("--plant", choices=PLANT_KINDS, default="ideal", help="the paper's ideal plant or the coupled catenary plant")
-    sim.add_argument("--out", help="output directory (default runs/<scenario>-<config>-<plant>)")
-    sim.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
-    sim.add_argument("--quiet", action="store_true", help="no progress bar")
-    sim.set_defaults(func=_simulate)
-    runp = sub.add_parser("run", help="run the transport system with every vessel its own process (the main job)")
+    p = _Parser(prog="cfot", description="Cooperative floating object transport: ASVs towing a floating object, negotiating by distributed MPC and ADMM.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    runp = sub.add_parser("run", help="every vessel its own process (the main job)", description=DESCRIPTIONS["run"])
     _scenario_flags(runp)
-    runp.add_argument("--plant", choices=PLANT_KINDS, default="ideal", help="the paper's ideal plant or the coupled catenary plant")
+    _process_flags(runp)
     runp.add_argument("--out", help="output directory (default runs/<scenario>-<config>-<plant>-distributed)")
     runp.add_argument("--router", action="store_true", help="start a Zenoh router process too; the others join it as clients")
     runp.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
+    runp.add_argument("--quiet", action="store_true", help="no progress bar (there is none when standard error is not a terminal)")
+    _log_flag(runp)
     runp.set_defaults(func=_run)
+    sim = sub.add_parser("simulate", help="the transport system in one process", description=DESCRIPTIONS["simulate"])
+    _scenario_flags(sim)
+    sim.add_argument("--out", help="output directory (default runs/<scenario>-<config>-<plant>)")
+    sim.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar (there is none when standard error is not a terminal)")
+    _log_flag(sim)
+    sim.set_defaults(func=_simulate)
     for name, text in (("plant", "the plant process (owns the clock)"), ("coordinator", "the coordinator process"), ("agent", "an ASV agent process")):
-        part = sub.add_parser(name, help=text)
-        _scenario_flags(part)
+        part = sub.add_parser(name, help=text, description=DESCRIPTIONS[name])
+        _scenario_flags(part, plant=name == "plant")
+        _process_flags(part)
         add_connection_arguments(part)
+        _log_flag(part)
         if name == "plant":
-            part.add_argument("--plant", choices=PLANT_KINDS, default="ideal", help="the paper's ideal plant or the coupled catenary plant")
             part.add_argument("--out", help="directory for results.npz")
+            part.add_argument("--progress", action="store_true", help="write a line of progress per step on standard output (for cfot run)")
         if name == "agent":
             part.add_argument("--id", type=int, required=True, help="the ASV's index, 1..N")
         part.set_defaults(func=_participant)
-    router = sub.add_parser("router", help="a Zenoh router in a process of its own")
-    router.add_argument("--listen", action="append", help="endpoint to listen on (repeatable)")
+    router = sub.add_parser("router", help="a Zenoh router in a process of its own", description=DESCRIPTIONS["router"])
+    router.add_argument("--listen", action="append", help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+    _log_flag(router)
     router.set_defaults(func=_router)
-    study = sub.add_parser("study", help="studies of the method")
+    study = sub.add_parser("study", help="studies of the method", description=DESCRIPTIONS["study"])
     study.add_argument("name", choices=("linearization",), help="linearization: Appendix A's linearisation errors")
     study.add_argument("--out", help="output directory (default runs/linearization)")
     study.set_defaults(func=_study)
@@ -215,9 +349,13 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    args = parser().parse_args(argv)
-    return args.func(args)
+    try:
+        args = parser().parse_args(argv)
+        logging.basicConfig(level=getattr(args, "log_level", "info").upper(), format=LOG_FORMAT)
+        return args.func(args)
+    except UsageError as err:
+        print(f"cfot: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

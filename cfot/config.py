@@ -114,6 +114,8 @@ class ProcessOptions:
     deadline: float = 10.0  # s: the longest a lockstep wait lasts before a message is taken as lost
     startup: float = 60.0  # s: how long the plant waits for every participant to join
     out: str | None = None  # the plant writes results.npz here
+    progress: bool = False  # the plant writes a line of progress per step on standard output (for cfot run's bar)
+    log_level: str = "info"  # the least severe log lines each process writes
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:

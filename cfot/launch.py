@@ -4,21 +4,31 @@ Peer to peer over loopback: each process listens on a port of its own and connec
 to every other's (no router, no multicast scouting); with ``router=True`` a Zenoh
 router process is started too and the others join it as clients. The launcher
 watches its children: when the plant finishes it collects results.npz; when any
-other process dies first, or on Ctrl-C, it stops every process it started.
+process dies first it names it at once (exit code or signal, the end of its log) and
+stops the others; on SIGINT, SIGTERM or SIGHUP it stops every process it started,
+the plant writing what it had recorded. Each child is told the launcher's pid
+(``CFOT_LAUNCHER_PID``) and stops by itself if the launcher dies, even by SIGKILL
+(``cfot.stopping``). The plant reports each step on its standard output, for the
+launcher's progress bar.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from cfot.config import ProcessOptions
+from cfot.record import PROGRESS_PREFIX, Progress
+from cfot.stopping import LAUNCHER_ENV, StopRequests
 
 
 class LaunchError(RuntimeError):
@@ -52,6 +62,7 @@ def _common(options: ProcessOptions) -> list[str]:
         "--time-scale", repr(options.time_scale),
         "--deadline", repr(options.deadline),
         "--startup", repr(options.startup),
+        "--log-level", options.log_level,
     ]  # fmt: skip
 
 
@@ -85,42 +96,110 @@ def commands(options: ProcessOptions, n_asv: int, router: bool = False) -> dict[
     return out
 
 
-def launch(options: ProcessOptions, n_asv: int, router: bool = False, log_dir: Path | None = None) -> int:
-    """Start everyone, wait for the plant; return its exit code. Raises LaunchError naming a dead participant."""
+#: The plant's exit codes at the end of a run: the goal reached, or not by the time limit.
+PLANT_FINISHED = {0: "reached the goal", 3: "did not reach the goal"}
+STOP_GRACE = 4.0  # s a participant told to stop (SIGTERM) has before it is killed
+POLL = 0.05  # s between two looks at the children
+
+
+@dataclass
+class Outcome:
+    """How a launched run ended: the plant's exit code, and why it was stopped early (None: it was not)."""
+
+    plant_code: int
+    stopped: str | None = None
+    exit_code: int = 0  # the launcher's, when stopped
+
+
+def launch(
+    options: ProcessOptions,
+    n_asv: int,
+    router: bool = False,
+    log_dir: Path | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
+) -> Outcome:
+    """Start everyone, wait for the plant; return how it ended.
+
+    Raises LaunchError, at once, naming a participant that dies before the run's end
+    (its exit code or signal, and the end of its log). On SIGINT, SIGTERM or SIGHUP it
+    tells every participant to stop (the plant writes what it recorded) and returns
+    with ``stopped`` set. Each participant is told the launcher's pid and stops by
+    itself if the launcher dies. ``on_progress`` is called after each step the plant
+    reports (in a reader thread).
+    """
     children: list[Child] = []
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    try:
-        for name, argv in commands(options, n_asv, router).items():
-            stderr = None
-            if log_dir is not None:
-                log_dir.mkdir(parents=True, exist_ok=True)
-                stderr = open(log_dir / f"{name.replace('/', '')}.log", "w")
-            children.append(Child(name, subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stderr=stderr, start_new_session=True)))
-        plant = next(c for c in children if c.name == "plant")
-        while True:
-            code = plant.process.poll()
-            if code is not None:
-                break
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
+    argvs = commands(options, n_asv, router)
+    argvs["plant"] = argvs["plant"] + ["--progress"]
+    with StopRequests() as stop:
+        try:
+            for name, argv in argvs.items():
+                stderr = None
+                if log_dir is not None:
+                    log_dir.mkdir(parents=True, exist_ok=True)
+                    stderr = open(log_dir / f"{name.replace('/', '')}.log", "w")
+                stdout = subprocess.PIPE if name == "plant" else subprocess.DEVNULL
+                process = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, start_new_session=True)
+                children.append(Child(name, process))
+            plant = next(c for c in children if c.name == "plant")
+            reader = threading.Thread(target=_read_progress, args=(plant.process.stdout, on_progress), name="cfot-progress", daemon=True)
+            reader.start()
+            while stop.reason is None:
+                code = plant.process.poll()
+                if code is not None:
+                    if code not in PLANT_FINISHED:
+                        raise LaunchError(_death(plant, code, log_dir))
+                    break
+                for child in children:
+                    rc = child.process.poll()
+                    if child is not plant and rc is not None and rc != 0:  # 0 only after the plant's last word
+                        raise LaunchError(_death(child, rc, log_dir))
+                time.sleep(POLL)
+            if stop.reason is not None:
+                stop_all(children, STOP_GRACE)
+                reader.join(1.0)
+                return Outcome(plant.process.returncode, stop.reason, stop.exit_code)
+            reader.join(5.0)
+            deadline = time.monotonic() + 15.0
             for child in children:
-                if child is plant or child.name == "router":
+                if child.name == "router":
                     continue
-                rc = child.process.poll()
-                if rc is not None and rc != 0:  # 0 only after the plant's last word
-                    raise LaunchError(f"{child.name} (pid {child.process.pid}) exited with code {rc} before the run ended{_tail(log_dir, child)}")
-            time.sleep(0.05)
-        deadline = time.monotonic() + 15.0
-        for child in children:
-            if child.name == "router":
-                continue
-            try:
-                rc = child.process.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                raise LaunchError(f"{child.name} (pid {child.process.pid}) did not stop after the run ended") from None
-            if child is not plant and rc != 0:
-                raise LaunchError(f"{child.name} exited with code {rc}")
-        return code
-    finally:
-        stop(children)
+                try:
+                    rc = child.process.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    raise LaunchError(f"{child.name} (pid {child.process.pid}) did not stop within 15 s of the run's end{_tail(log_dir, child)}") from None
+                if child is not plant and rc != 0:
+                    raise LaunchError(_death(child, rc, log_dir, after_end=True))
+            return Outcome(code)
+        finally:
+            stop_all(children, STOP_GRACE)
+
+
+def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = False) -> str:
+    """What to say of a participant that ended as it should not have."""
+    how = f"was killed by {_signal_name(-code)}" if code < 0 else f"exited with code {code}"
+    when = "after the run ended" if after_end else "before the run ended"
+    return f"{child.name} (pid {child.process.pid}) {how} {when}{_tail(log_dir, child)}"
+
+
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return f"signal {number}"
+
+
+def _read_progress(stream, on_progress: Callable[[Progress], None] | None) -> None:
+    """The plant's lines of progress, as they come, until it closes its standard output."""
+    for line in stream:
+        text = line.decode(errors="replace").strip()
+        if not text.startswith(PROGRESS_PREFIX.strip()) or on_progress is None:
+            continue
+        try:
+            fields = json.loads(text[len(PROGRESS_PREFIX.strip()) :])
+            on_progress(Progress(**fields))
+        except (ValueError, TypeError):
+            continue
 
 
 def _tail(log_dir: Path | None, child: Child, lines: int = 6) -> str:
@@ -135,7 +214,7 @@ def _tail(log_dir: Path | None, child: Child, lines: int = 6) -> str:
     return f"; the end of {path}:\n  " + "\n  ".join(text) if text else ""
 
 
-def stop(children: list[Child], grace: float = 3.0) -> None:
+def stop_all(children: list[Child], grace: float = 3.0) -> None:
     """Terminate every child still running (SIGTERM, then SIGKILL after ``grace`` s)."""
     for child in children:
         if child.process.poll() is None:
@@ -149,6 +228,9 @@ def stop(children: list[Child], grace: float = 3.0) -> None:
             child.process.wait()
 
 
+stop = stop_all  # the name the benchmarks use
+
+
 def _signal(child: Child, sig: int) -> None:
     try:
         os.killpg(child.process.pid, sig)
@@ -157,18 +239,14 @@ def _signal(child: Child, sig: int) -> None:
 
 
 def router_main(listen: list[str]) -> int:
-    """A Zenoh router in this process (``cfot router``), until SIGTERM."""
-    import json
-
+    """A Zenoh router in this process (``cfot router``), until SIGINT, SIGTERM or SIGHUP (or its launcher is gone)."""
     import zenoh
 
     config = zenoh.Config()
     config.insert_json5("mode", '"router"')
     config.insert_json5("listen/endpoints", json.dumps(listen))
     config.insert_json5("scouting/multicast/enabled", "false")
-    stopping = []
-    signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
-    with zenoh.open(config):
-        while not stopping:
+    with StopRequests() as stop, zenoh.open(config):
+        while stop.reason is None:
             time.sleep(0.1)
     return 0

@@ -11,109 +11,191 @@ AsvCommands and the coordinator's ObjectCommand, and integrates one sample:
 - ``realtime``: it advances every Ts / time_scale of wall time with whatever has
   arrived, as on water.
 At the end (the object at rest at the goal, or the time limit) it publishes a
-PlantState with ``done`` and writes results.npz into ``--out``.
+PlantState with ``done`` and writes results.npz into ``--out``. Stopped before the end
+(SIGINT, SIGTERM, SIGHUP, its launcher gone, a participant that never joined or a
+coordinator never heard from) it does the same with what it has: the last state with
+``done``, so that the others stop too, and the steps recorded so far, marked
+incomplete (``complete`` false, ``stop_reason``).
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from cfot.config import Config, ProcessOptions
-from cfot.protocol.errors import ReceiveTimeout
+from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import command_selector, sender_name
 from cfot.protocol.messages import AsvCommand, PlantState
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
-from cfot.record import Recorder
+from cfot.record import PROGRESS_PREFIX, Recorder
+from cfot.stopping import StopRequests
 from cfot.world import arrived, build_plant, build_world, initial_states, rest_offsets, step_limit
 
 log = logging.getLogger("cfot.plant")
 
+LOG_EVERY = 50  # steps between two INFO lines of progress
+
+
+class _Stop(Exception):
+    """The run cannot go on: the reason, and the exit code."""
+
+    def __init__(self, reason: str, code: int) -> None:
+        super().__init__(reason)
+        self.code = code
+
 
 def main(config: Config, options: ProcessOptions, connection: ConnectionSettings) -> int:
-    """The plant of ``config`` until the run's end; 0 if the object reached the goal."""
-    scenario = config.scenario
+    """The plant of ``config`` until the run's end; 0 if the object reached the goal, 3 if not.
+
+    Stopped early (a signal, its launcher gone, a participant that never joined or went
+    quiet), it still writes what it recorded, marked incomplete, and exits non-zero.
+    """
     w = build_world(config)
-    plant = build_plant(w)
-    admm = config.admm
-    n = w.geometry.n_asv
     offsets = rest_offsets(w)
     obj, asvs = initial_states(w, offsets)
     recorder = Recorder(w, obj, asvs, offsets)
-    dt = scenario.dt
-    period = dt / options.time_scale
-    with open_session(zenoh_config(connection)) as session, Participant(session, options.run, "plant") as me:
-        # The agents' and the coordinator's commands, in one queue.
-        commands = me.subscribe(command_selector(options.run))
-        presence = me.watch(lambda key, alive: log.warning("%s %s", key, "joined" if alive else "left"))
-        me.declare_alive()
-        everyone = ["coordinator"] + [sender_name("agent", i) for i in range(1, n + 1)]
+    reached, reason, code = False, "", 0
+    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "plant") as me:
+        stop.on_stop(me.interrupt)
         try:
-            presence.wait_for(everyone, options.startup)
-            me.wait_matching(PlantState, options.startup)
-        except ReceiveTimeout as err:
-            log.error("not every participant joined: %s", err)
-            return 1
-        last_tau = np.zeros((n, 3))
-        last_tow = np.zeros((n, 3))
-        last_object = None
-        reached = False
-        limit = step_limit(w)
-        tick = time.monotonic()
-        for k in range(limit + 1):
-            t = k * dt
-            done = reached or k == limit
-            me.publish(
-                PlantState(
-                    time=t,
-                    object_state=obj,
-                    asv_states=asvs,
-                    obstacle_positions=scenario.moving_positions(np.array([t]))[:, 0] if scenario.moving_obstacles else np.zeros((0, 2)),
-                    done=done,
-                ),
-                step=k,
-            )
-            if done:
-                break
-            # Lockstep: the coordinator may wait out a deadline in every round of the negotiation.
-            # Realtime: a tick every period; the first step, which carries every process's
-            # one-off start-up costs, is waited for as in lockstep and starts the clock.
-            ticking = options.clock == "realtime" and k > 0
-            tick += period
-            deadline = tick if ticking else time.monotonic() + options.deadline * (admm.max_iterations + 2)
-            got, object_command = _gather(commands, k, n, deadline, not ticking)
-            if not ticking:
-                tick = time.monotonic()
-            for i in range(n):
-                if i in got:
-                    last_tau[i], last_tow[i] = got[i].tau, got[i].tow
-                else:
-                    log.warning("step %d: no command from agent/%d: applying its last", k, i + 1)
-            if object_command is not None:
-                last_object = object_command
-            elif last_object is None:
-                log.error("step %d: no word from the coordinator, and none before", k)
-                return 1
-            else:
-                log.warning("step %d: no object command: applying the last", k)
-            oc = last_object
-            step = plant.step(obj, asvs, oc.tau, last_tau.copy(), last_tow.copy())
-            obj, asvs = step.object_state, step.asv_states
-            recorder.step(
-                t + dt, step, last_tau.copy(), last_tow.copy(), oc.towline_tension, oc.towline_span, oc.towline_angle,
-                oc.formation_offsets, oc.iterations, oc.step_seconds, oc.reused_predictions if object_command is not None else np.zeros(n),
-            )
-            reached = arrived(w, t + dt, obj)
-            if ticking:
-                time.sleep(max(0.0, tick - time.monotonic()))
+            reached = _run(w, options, me, recorder, obj, asvs)
+            code = 0 if reached else 3
+        except Interrupted as err:
+            reason, code = str(err), stop.exit_code or 1
+            log.warning("stopping at step %d: %s", recorder.steps, reason)
+            _last_word(me, w, recorder)
+        except _Stop as err:
+            reason, code = str(err), err.code
+            log.error("stopping at step %d: %s", recorder.steps, reason)
+            _last_word(me, w, recorder)
     if options.out:
         out = Path(options.out)
         out.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / "results.npz", **recorder.results(reached, w.run.damping))
-    return 0 if reached else 3
+        np.savez_compressed(out / "results.npz", **recorder.results(reached, w.run.damping, reason))
+        log.info("results of %d steps%s written to %s", recorder.steps, "" if not reason else " (incomplete)", out / "results.npz")
+    return code
+
+
+def _last_word(me: Participant, w, recorder: Recorder) -> None:
+    """Tell the others the run is over (a PlantState with ``done``, at the last state recorded)."""
+    t = recorder.t[-1]
+    scenario = w.scenario
+    try:
+        me.publish(
+            PlantState(
+                time=t,
+                object_state=recorder.obj[-1],
+                asv_states=recorder.asv[-1],
+                obstacle_positions=scenario.moving_positions(np.array([t]))[:, 0] if scenario.moving_obstacles else np.zeros((0, 2)),
+                done=True,
+            ),
+            step=recorder.steps,
+        )
+    except Exception as err:  # the others stop by their own timeouts
+        log.warning("could not tell the others the run is over: %s", err)
+
+
+def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: np.ndarray, asvs: np.ndarray) -> bool:
+    """The run's steps until its end; whether the object reached the goal."""
+    scenario, plant, admm = w.scenario, build_plant(w), w.config.admm
+    n = w.geometry.n_asv
+    dt = scenario.dt
+    period = dt / options.time_scale
+    # The agents' and the coordinator's commands, in one queue.
+    commands = me.subscribe(command_selector(options.run))
+    presence = me.watch(lambda key, alive: log.info("%s %s", key.rpartition("alive/")[2], "joined" if alive else "left"))
+    me.declare_alive()
+    everyone = ["coordinator"] + [sender_name("agent", i) for i in range(1, n + 1)]
+    try:
+        presence.wait_for(everyone, options.startup)
+        me.wait_matching(PlantState, options.startup)
+    except ReceiveTimeout as err:
+        raise _Stop(f"not every participant joined: {err}", 1) from None
+    log.info("everyone joined: %s; %s clock, %d steps at most", ", ".join(everyone), options.clock, step_limit(w))
+    last_tau = np.zeros((n, 3))
+    last_tow = np.zeros((n, 3))
+    last_object = None
+    reached = False
+    limit = step_limit(w)
+    tick = time.monotonic()
+    for k in range(limit + 1):
+        t = k * dt
+        done = reached or k == limit
+        me.publish(
+            PlantState(
+                time=t,
+                object_state=obj,
+                asv_states=asvs,
+                obstacle_positions=scenario.moving_positions(np.array([t]))[:, 0] if scenario.moving_obstacles else np.zeros((0, 2)),
+                done=done,
+            ),
+            step=k,
+        )
+        if done:
+            log.info("done at step %d: %s", k, "the object reached the goal" if reached else "the time limit, the goal not reached")
+            return reached
+        # Lockstep: the coordinator may wait out a deadline in every round of the negotiation.
+        # Realtime: a tick every period; the first step, which carries every process's
+        # one-off start-up costs, is waited for as in lockstep and starts the clock.
+        ticking = options.clock == "realtime" and k > 0
+        tick += period
+        deadline = tick if ticking else time.monotonic() + options.deadline * (admm.max_iterations + 2)
+        got, object_command = _gather(commands, k, n, deadline, not ticking)
+        if not ticking:
+            tick = time.monotonic()
+        for i in range(n):
+            if i in got:
+                last_tau[i], last_tow[i] = got[i].tau, got[i].tow
+            else:
+                log.warning("step %d: no command from agent/%d: applying its last", k, i + 1)
+        if object_command is not None:
+            last_object = object_command
+        elif last_object is None:
+            raise _Stop(f"step {k}: no word from the coordinator, and none before", 1)
+        else:
+            log.warning("step %d: no object command: applying the last", k)
+        oc = last_object
+        step = plant.step(obj, asvs, oc.tau, last_tau.copy(), last_tow.copy())
+        obj, asvs = step.object_state, step.asv_states
+        fresh = object_command is not None
+        recorder.step(
+            t + dt, step, last_tau.copy(), last_tow.copy(), oc.towline_tension, oc.towline_span, oc.towline_angle,
+            oc.formation_offsets, oc.iterations, oc.step_seconds, oc.reused_predictions if fresh else np.zeros(n),
+            residuals=(oc.primal_residuals, oc.dual_residuals, oc.primal_tolerances, oc.dual_tolerances) if fresh else None,
+        )
+        reused = int(oc.reused_predictions.sum()) if fresh else 0
+        _report(options, k, t + dt, w.reference.duration, oc.iterations, oc.step_seconds, reused, recorder)
+        reached = arrived(w, t + dt, obj)
+        if ticking:
+            time.sleep(max(0.0, tick - time.monotonic()))
+    return reached
+
+
+def _report(options: ProcessOptions, k: int, t: float, duration: float, iterations: int, seconds: float, reused: int, recorder: Recorder) -> None:
+    """The step's progress: a JSON line on standard output for the launcher's bar, and a log line now and then."""
+    if options.progress:
+        line = {"step": k, "fraction": min(1.0, t / duration) if duration > 0 else 1.0, "iterations": int(iterations), "step_seconds": float(seconds), "reused": reused}
+        try:
+            sys.stdout.write(PROGRESS_PREFIX + json.dumps(line) + "\n")
+            sys.stdout.flush()
+        except OSError:  # the reader (the launcher) is gone: the run goes on, unreported
+            sys.stdout = open(os.devnull, "w")
+    if k == 0:
+        log.info("first step done: %d ADMM iterations, %.1f ms", iterations, 1e3 * seconds)
+    elif (k + 1) % LOG_EVERY == 0:
+        last = recorder.iterations[-LOG_EVERY:]
+        ms = 1e3 * np.array(recorder.seconds[-LOG_EVERY:])
+        log.info(
+            "step %d (t = %.0f s): ADMM iterations median %.0f, max %d; step median %.1f ms, max %.1f ms over the last %d steps",
+            k + 1, t, np.median(last), max(last), np.median(ms), ms.max(), len(last),
+        )
 
 
 def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool):

@@ -1,12 +1,36 @@
-"""What a run records, step by step, into results.npz's arrays (shared by every way of running)."""
+"""What a run records, step by step, into results.npz's arrays (shared by every way of running).
+
+``cfot simulate`` and the plant of ``cfot run`` record through the same Recorder, so
+that both write the same arrays: the trajectory, what was commanded and negotiated,
+the residual history of the step that took the most iterations, and whether the run
+is complete (a run stopped early is written too, with ``complete`` false and
+``stop_reason`` saying why).
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from cfot.plant.simulator import PlantStep
 from cfot.summary import body_offsets
 from cfot.world import World
+
+
+#: Starts each line of progress the plant process writes on its standard output (``--progress``).
+PROGRESS_PREFIX = "cfot-progress "
+
+
+@dataclass(frozen=True)
+class Progress:
+    """How far a run is, after one of its steps: what a progress bar shows."""
+
+    step: int  # the step just done, 0-based
+    fraction: float  # of the reference done, 0..1
+    iterations: int  # ADMM iterations of that step
+    step_seconds: float  # wall time of its negotiation
+    reused: int  # predictions that stood in for missing ones in that step
 
 
 class Recorder:
@@ -19,6 +43,8 @@ class Recorder:
         self.tau, self.tow, self.object_tau = [], [], []
         self.tension, self.span, self.angle = [], [], []
         self.iterations, self.seconds, self.reused = [], [], []
+        self.hardest: tuple[int, tuple[np.ndarray, ...]] | None = None  # (iterations, residual history) of the hardest step
+        self.hardest_step = -1
 
     def step(
         self,
@@ -33,11 +59,16 @@ class Recorder:
         iterations: int,
         seconds: float,
         reused: np.ndarray | None = None,
+        residuals: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> None:
         """One step: the plant's outcome at ``time`` and what was commanded and negotiated for it.
 
         With a coupled plant the lines' tensions and spans are the plant's (what the
-        lines really did) and the angles follow the ASVs' actual positions.
+        lines really did) and the angles follow the ASVs' actual positions. ``reused``
+        [N]: the iterations in which each ASV's last prediction stood in for a missing
+        one (zeros if not given); ``residuals``: the step's history per iteration (the
+        largest primal and dual residual of the ASVs, the smallest tolerances), kept
+        for the step with the most iterations (the first of them).
         """
         self.t.append(time)
         self.obj.append(plant.object_state.copy())
@@ -57,10 +88,18 @@ class Recorder:
         self.offsets.append(np.array(offsets_next, float))
         self.iterations.append(int(iterations))
         self.seconds.append(float(seconds))
-        if reused is not None:
-            self.reused.append(np.array(reused, float))
+        self.reused.append(np.zeros(len(plant.asv_states)) if reused is None else np.array(reused, float))
+        if residuals is not None and len(residuals[0]) and (self.hardest is None or int(iterations) > self.hardest[0]):
+            self.hardest = (int(iterations), tuple(np.array(r, float) for r in residuals))
+            self.hardest_step = len(self.iterations) - 1
 
-    def results(self, reached: bool, damping: str) -> dict[str, np.ndarray]:
+    @property
+    def steps(self) -> int:
+        """The steps recorded."""
+        return len(self.iterations)
+
+    def results(self, reached: bool, damping: str, stop_reason: str = "") -> dict[str, np.ndarray]:
+        """The arrays of results.npz; ``stop_reason`` (not empty): the run was stopped before its end."""
         sc = self.world.scenario
         K = len(self.iterations)
         M = self.world.geometry.n_lines
@@ -85,6 +124,25 @@ class Recorder:
             "damping": np.array(damping),
             "reached_goal": np.array(reached),
         }
-        if self.reused:
-            out["reused_predictions"] = np.array(self.reused).reshape(K, -1)
+        out["reused_predictions"] = np.array(self.reused).reshape(K, -1)
+        out["complete"] = np.array(not stop_reason)
+        out["stop_reason"] = np.array(stop_reason)
+        if self.hardest is not None:
+            primal, dual, primal_tol, dual_tol = self.hardest[1]
+            out["residual_history_step"] = np.array(self.hardest_step)
+            out["residual_history_primal"] = primal
+            out["residual_history_dual"] = dual
+            out["primal_tolerance"] = primal_tol
+            out["dual_tolerance"] = dual_tol
         return out
+
+
+def residual_history(per_iteration) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A step's residuals per iteration, per ASV (``StepRecord.residuals``) as the four arrays
+    a run records: the largest primal and dual residual, the smallest primal and dual tolerance."""
+    return (
+        np.array([max(r.primal for r in it) for it in per_iteration], float),
+        np.array([max(r.dual for r in it) for it in per_iteration], float),
+        np.array([min(r.primal_tolerance for r in it) for it in per_iteration], float),
+        np.array([min(r.dual_tolerance for r in it) for it in per_iteration], float),
+    )

@@ -21,7 +21,7 @@ from cfot.plant.discrete import DiscreteModel
 from cfot.plant.formation import TowGeometry
 from cfot.plant.reference import Reference
 from cfot.plant.simulator import Plant
-from cfot.record import Recorder
+from cfot.record import Progress, Recorder, residual_history
 from cfot.world import World, arrived, build_agent, build_coordinator, build_plant, build_world, rest_offsets, step_limit
 from cfot.world import initial_states as start_states
 
@@ -100,10 +100,10 @@ def negotiate(sim: Simulation, replies: list[AsvReply]) -> list[CoordinatorWord]
         replies = [asv.respond(word) for asv, word in zip(asvs, words, strict=True)]
 
 
-def run(sim: Simulation, progress: Callable[[int, float], None] | None = None) -> dict[str, np.ndarray]:
+def run(sim: Simulation, progress: Callable[[Progress], None] | None = None) -> dict[str, np.ndarray]:
     """Run the scenario to the goal (or the time limit); return results.npz's arrays.
 
-    ``progress(k, fraction)`` is called after every step with the fraction of the reference done.
+    ``progress`` is called after every step (the fraction is that of the reference done).
     """
     cfg = sim.config
     sc = cfg.scenario
@@ -113,7 +113,6 @@ def run(sim: Simulation, progress: Callable[[int, float], None] | None = None) -
     limit_steps = step_limit(sim.world)
 
     recorder = Recorder(sim.world, obj, asvs, offsets0)
-    hardest = (-1, -1, None)
     others_prev = [None] * N
     reached = False
     coord = sim.coordinator
@@ -128,25 +127,19 @@ def run(sim: Simulation, progress: Callable[[int, float], None] | None = None) -
         tow = np.array([c[1] for c in commands])
         for i, asv in enumerate(sim.asvs):
             others_prev[i] = positions_ahead(asv.prediction.states[:, :2])
-        if record.iterations > hardest[1]:
-            hardest = (k, record.iterations, record.residuals)
         step = sim.plant.step(obj, asvs, record.object_force, tau, tow)
         obj, asvs = step.object_state, step.asv_states
-        recorder.step(t + dt, step, tau, tow, record.tension, record.span, record.angle, record.offsets_next, record.iterations, seconds)
+        recorder.step(
+            t + dt, step, tau, tow, record.tension, record.span, record.angle, record.offsets_next, record.iterations, seconds,
+            residuals=residual_history(record.residuals),
+        )
         if progress is not None:
-            progress(k, coord.clock.index / max(len(sim.reference.t) - 1, 1))
+            progress(Progress(k, coord.clock.index / max(len(sim.reference.t) - 1, 1), record.iterations, seconds, 0))
         if arrived(sim.world, t + dt, obj):
             reached = True
             break
 
     results = recorder.results(reached, cfg.run.damping)
     results["object_force_lower"], results["object_force_upper"] = sim.force_limits
-    k_hard, _, history = hardest
-    if history:
-        results["residual_history_step"] = np.array(k_hard)
-        results["residual_history_primal"] = np.array([max(r.primal for r in it) for it in history])
-        results["residual_history_dual"] = np.array([max(r.dual for r in it) for it in history])
-        results["primal_tolerance"] = np.array([min(r.primal_tolerance for r in it) for it in history])
-        results["dual_tolerance"] = np.array([min(r.dual_tolerance for r in it) for it in history])
     return results
 

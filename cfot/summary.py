@@ -107,6 +107,8 @@ def summarise(results: Mapping[str, np.ndarray], waypoints: np.ndarray, meta: Ma
         },
         "damping": str(results["damping"]),
     }
+    summary["complete"] = bool(results.get("complete", True))
+    summary["stop_reason"] = str(results.get("stop_reason", ""))
     if "reused_predictions" in results:
         summary["reused_predictions"] = int(np.sum(results["reused_predictions"]))
     if meta:

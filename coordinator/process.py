@@ -20,10 +20,12 @@ from cfot.config import Config, ProcessOptions
 from cfot.optim.admm import Residuals
 from cfot.optim.exchange import AsvReply, stand_in
 from cfot.optim.mpc import Plan
-from cfot.protocol.errors import ReceiveTimeout
+from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import plant_state_key, prediction_selector
 from cfot.protocol.messages import ObjectCommand
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.record import residual_history
+from cfot.stopping import StopRequests
 from cfot.wire import plan_payload, reply_of
 from cfot.world import build_coordinator, build_world
 
@@ -35,69 +37,87 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     scenario = config.scenario
     w = build_world(config)
     coordinator = build_coordinator(w)
-    n = w.geometry.n_asv
     timeout = options.round_timeout(scenario.dt)
     # Realtime: the negotiation must end well inside the plant's tick.
     budget = 0.5 * scenario.dt / options.time_scale if options.clock == "realtime" else None
-    with open_session(zenoh_config(connection)) as session, Participant(session, options.run, "coordinator") as me:
-        me.watch(lambda key, alive: log.warning("%s %s", key, "joined" if alive else "left"))
-        states = me.subscribe(plant_state_key(options.run))
-        predictions = me.subscribe(prediction_selector(options.run))
-        me.declare_alive()  # after subscribing: the plant starts once everyone is alive
-        last: list[tuple[int, AsvReply] | None] = [None] * n
+    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "coordinator") as me:
+        stop.on_stop(me.interrupt)
+        try:
+            return _negotiate(coordinator, w, options, me, timeout, budget)
+        except Interrupted as err:
+            log.warning("stopping: %s", err)
+            return stop.exit_code or 1
+
+
+def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout: float, budget: float | None) -> int:
+    """Every step's negotiation until the plant's last word (0), or until it goes quiet (1)."""
+    n = w.geometry.n_asv
+    me.watch(lambda key, alive: log.info("%s %s", key.rpartition("alive/")[2], "joined" if alive else "left"))
+    states = me.subscribe(plant_state_key(options.run))
+    predictions = me.subscribe(prediction_selector(options.run))
+    me.declare_alive()  # after subscribing: the plant starts once everyone is alive
+    last: list[tuple[int, AsvReply] | None] = [None] * n
+    while True:
+        try:
+            message = states.receive_latest(options.startup + options.deadline)
+        except ReceiveTimeout as err:
+            log.error("the plant went quiet: %s", err)
+            return 1
+        state = message.payload
+        if state.done:
+            log.info("the plant's last word at step %d: done", message.header.step)
+            return 0
+        k = message.header.step
+        started = time.perf_counter()
+        words = coordinator.begin(state.time, state.object_state, state.asv_states)
+        me.publish(plan_payload(words, False), step=k, iteration=0, computing_next=True)
+        coordinator.prepare()  # the object QP, while the agents solve against the opening words
+        reused = np.zeros(n)
+        s = 1
         while True:
-            try:
-                message = states.receive_latest(options.startup + options.deadline)
-            except ReceiveTimeout as err:
-                log.error("the plant went quiet: %s", err)
-                return 1
-            state = message.payload
-            if state.done:
-                return 0
-            k = message.header.step
-            started = time.perf_counter()
-            words = coordinator.begin(state.time, state.object_state, state.asv_states)
-            me.publish(plan_payload(words, False), step=k, iteration=0, computing_next=True)
-            coordinator.prepare()  # the object QP, while the agents solve against the opening words
-            reused = np.zeros(n)
-            s = 1
-            while True:
-                if budget is not None and time.perf_counter() - started > budget and s > 1:
-                    # Realtime: the tick will not wait. The latest plan, answered already, is final.
-                    me.publish(plan_payload(words, True), step=k, iteration=s - 1)
-                    break
-                got = _gather(predictions, k, s, n, timeout)
-                replies = []
-                for i in range(n):
-                    if i in got:
-                        reply = reply_of(got[i], first=(s == 1))
-                        last[i] = (k, reply)
-                    else:
-                        reused[i] += 1
-                        reply = stand_in(last[i][1], k - last[i][0]) if last[i] else _from_word(words[i], state.asv_states[i])
-                        log.warning("step %d iteration %d: no prediction from agent/%d, reusing its last", k, s, i + 1)
-                    replies.append(reply)
-                words, final = coordinator.iterate(replies)
-                if final:  # z^s: the agents do step 3 only and apply their plan
-                    me.publish(plan_payload(words, True), step=k, iteration=s)
-                    break
-                me.publish(plan_payload(words, False), step=k, iteration=s)
-                s += 1
-            record = coordinator.finish()
-            me.publish(
-                ObjectCommand(
-                    tau=record.object_force,
-                    towline_tension=record.tension,
-                    towline_span=record.span,
-                    towline_angle=record.angle,
-                    formation_offsets=record.offsets_next,
-                    iterations=record.iterations,
-                    step_seconds=time.perf_counter() - started,
-                    reused_predictions=reused,
-                ),
-                step=k,
-                iteration=record.iterations,
-            )
+            if budget is not None and time.perf_counter() - started > budget and s > 1:
+                # Realtime: the tick will not wait. The latest plan, answered already, is final.
+                me.publish(plan_payload(words, True), step=k, iteration=s - 1)
+                break
+            got = _gather(predictions, k, s, n, timeout)
+            replies = []
+            for i in range(n):
+                if i in got:
+                    reply = reply_of(got[i], first=(s == 1))
+                    last[i] = (k, reply)
+                else:
+                    reused[i] += 1
+                    reply = stand_in(last[i][1], k - last[i][0]) if last[i] else _from_word(words[i], state.asv_states[i])
+                    log.warning("step %d iteration %d: no prediction from agent/%d, reusing its last", k, s, i + 1)
+                replies.append(reply)
+            words, final = coordinator.iterate(replies)
+            if final:  # z^s: the agents do step 3 only and apply their plan
+                me.publish(plan_payload(words, True), step=k, iteration=s)
+                break
+            me.publish(plan_payload(words, False), step=k, iteration=s)
+            s += 1
+        record = coordinator.finish()
+        primal, dual, primal_tol, dual_tol = residual_history(record.residuals)
+        if k == 0:
+            log.info("first step negotiated: %d ADMM iterations", record.iterations)
+        me.publish(
+            ObjectCommand(
+                tau=record.object_force,
+                towline_tension=record.tension,
+                towline_span=record.span,
+                towline_angle=record.angle,
+                formation_offsets=record.offsets_next,
+                iterations=record.iterations,
+                step_seconds=time.perf_counter() - started,
+                reused_predictions=reused,
+                primal_residuals=primal,
+                dual_residuals=dual,
+                primal_tolerances=primal_tol,
+                dual_tolerances=dual_tol,
+            ),
+            step=k,
+            iteration=record.iterations,
+        )
 
 
 def _gather(subscription, step: int, iteration: int, n: int, timeout: float) -> dict:

@@ -193,7 +193,7 @@ class _Checker:
     def keys(self, table: Mapping, key: str, allowed: Sequence[str], required: Sequence[str]) -> None:
         for name in table:
             if name not in allowed:
-                raise self.fail(f"{key}.{name}" if key else name, "unknown key")
+                raise self.fail(f"{key}.{name}" if key else name, f"unknown key; valid keys are {', '.join(allowed)}")
         for name in required:
             if name not in table:
                 raise self.fail(key, f"missing required key {name!r}")
@@ -263,7 +263,7 @@ def parse_scenario(data: Mapping, source: str) -> Scenario:
     check = _Checker(source)
     for key, value in data.items():
         if key not in _TOP_LEVEL_KEYS and not isinstance(value, Mapping):
-            raise check.fail(key, "unknown key (only tables may be added to a scenario)")
+            raise check.fail(key, f"unknown key; valid keys are {', '.join(_TOP_LEVEL_KEYS)} (and the optional tables)")
     check.keys({k: v for k, v in data.items() if k in _TOP_LEVEL_KEYS}, "", _TOP_LEVEL_KEYS, _REQUIRED_KEYS)
 
     name = data["name"]

@@ -123,5 +123,9 @@ class SessionError(ProtocolError):
     """Zenoh refused to open a session or to declare an entity."""
 
 
+class Interrupted(SessionError):
+    """The participant was told to stop (``Participant.interrupt``) while it waited, or before."""
+
+
 class ReceiveTimeout(ProtocolError, TimeoutError):
     """Nothing arrived within the bound a caller gave (the message says what and how long)."""

@@ -368,6 +368,10 @@ class ObjectCommand(Payload):
     reused_predictions: np.ndarray = wire(
         Array(("N",)), "", "per ASV (row i-1): iterations of step k in which its last prediction stood in for a missing one"
     )
+    primal_residuals: np.ndarray = wire(Array(("S",)), "", "per iteration: the largest primal residual r of the ASVs")
+    dual_residuals: np.ndarray = wire(Array(("S",)), "", "per iteration: the largest dual residual s of the ASVs")
+    primal_tolerances: np.ndarray = wire(Array(("S",)), "", "per iteration: the smallest primal tolerance eps_pri of the ASVs")
+    dual_tolerances: np.ndarray = wire(Array(("S",)), "", "per iteration: the smallest dual tolerance eps_dual of the ASVs")
 
 
 @message_kind(

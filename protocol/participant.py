@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterable
 import zenoh
 
 from cfot.protocol.codec import encode, message_key
-from cfot.protocol.errors import ReceiveTimeout, Reject, SessionError
+from cfot.protocol.errors import Interrupted, ReceiveTimeout, Reject, SessionError
 from cfot.protocol.inbox import Inbox
 from cfot.protocol.keys import ROOT, alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
 from cfot.protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
@@ -40,6 +40,7 @@ ALARM_IDLE = 1.0  # s, the longest an alarm thread sleeps with no wait armed
 ALARM_MIN_IDLE = 0.01  # s, the shortest
 CLOSE_TRIES = 100  # undeclaring a subscription a reader still waits on: tries, 10 ms apart
 MATCHING_POLL = 0.005  # s, how often wait_matching looks at the matching status
+INTERRUPT_POLL = 0.1  # s, how often a wait for liveliness looks whether the participant was interrupted
 ENCODING = zenoh.Encoding("application/msgpack").with_schema("cfot")
 
 _log = logging.getLogger(__name__)
@@ -140,6 +141,7 @@ class Subscription:
                     raise SessionError(f"subscription to {self.selector!r} ended: {error}") from error
                 if self._closed:
                     raise SessionError(f"subscription to {self.selector!r} is closed")
+                self._alarm.check()
                 if not _is_wake(sample):
                     self._take(sample)
                     return True
@@ -169,6 +171,7 @@ class Subscription:
             raise ValueError(f"receive on {self.selector!r}: the timeout must be a finite number of seconds, not {timeout!r}")
         if self._closed:
             raise SessionError(f"subscription to {self.selector!r} is closed")
+        self._alarm.check()
         deadline = time.monotonic() + timeout
         while True:
             self._pull()
@@ -239,11 +242,30 @@ class _Alarm:
         self._idle = ALARM_IDLE
         self._thread: threading.Thread | None = None
         self._closed = False
+        self.interrupted: str | None = None  # why the participant was told to stop
+
+    def check(self) -> None:
+        """Raise Interrupted if the participant was told to stop."""
+        if self.interrupted is not None:
+            raise Interrupted(self.interrupted)
+
+    def interrupt(self, reason: str) -> None:
+        """End every wait now, and every later one at once, with Interrupted(reason). Any thread."""
+        with self._changed:
+            if self.interrupted is None:
+                self.interrupted = reason
+            waiting = list(self._deadlines)
+        for subscription in waiting:
+            try:
+                subscription.wake()
+            except Exception:  # a closed session: its reader fails on its own
+                _log.exception("could not wake the reader of %s", subscription.selector)
 
     def arm(self, subscription: Subscription, deadline: float) -> None:
         with self._changed:
             if self._closed:
                 raise SessionError("the participant is closed")
+            self.check()
             self._deadlines[subscription] = deadline
             self._idle = min(max(deadline - time.monotonic(), ALARM_MIN_IDLE), ALARM_IDLE)
             if self._thread is None:
@@ -314,9 +336,11 @@ class Presence:
         session: zenoh.Session,
         run: str,
         on_change: Callable[[str, bool], None] | None = None,
+        alarm: _Alarm | None = None,
     ) -> None:
         self.run = check_run_id(run)
         self._on_change = on_change
+        self._alarm = alarm  # the participant's: its interrupt ends wait_for too
         self._alive: set[str] = set()
         self._changed = threading.Condition()
         try:
@@ -354,6 +378,8 @@ class Presence:
         deadline = time.monotonic() + timeout
         with self._changed:
             while True:
+                if self._alarm is not None:
+                    self._alarm.check()
                 missing = wanted - self._alive if alive else wanted & self._alive
                 if not missing:
                     return
@@ -364,7 +390,7 @@ class Presence:
                         f"{', '.join(sorted(missing))} not {state} in run {self.run!r} "
                         f"within {timeout:.3f} s"
                     )
-                self._changed.wait(remaining)
+                self._changed.wait(min(remaining, INTERRUPT_POLL))
 
     def close(self) -> None:
         self._subscriber.undeclare()
@@ -473,6 +499,7 @@ class Participant:
             publisher = self._publisher(key, payload_type is Heartbeat)
         deadline = time.monotonic() + timeout
         while not publisher.matching_status.matching:
+            self._alarm.check()
             if time.monotonic() >= deadline:
                 raise ReceiveTimeout(f"no subscriber matched {key} within {timeout:.3f} s")
             time.sleep(MATCHING_POLL)
@@ -531,10 +558,15 @@ class Participant:
             if on_change is not None:
                 on_change(key, alive)
 
-        presence = Presence(self.session, self.run, changed)
+        presence = Presence(self.session, self.run, changed, alarm=self._alarm)
         with self._lock:
             self._presences.append(presence)
         return presence
+
+    def interrupt(self, reason: str) -> None:
+        """Tell the participant to stop: every wait of its subscriptions and presences, now
+        or later, raises Interrupted(reason). Safe from any thread (a signal's watcher)."""
+        self._alarm.interrupt(reason)
 
     def close(self) -> None:
         """Undeclare everything this participant declared (idempotent)."""

@@ -31,7 +31,7 @@ import numpy as np
 from cfot.protocol.errors import InvalidMessage, KeyFormatError, Reject
 from cfot.protocol.keys import MAX_ASVS
 
-SCHEMA_VERSION = 2  # the version this build writes and the only one it accepts (2: AsvCommand.positions)
+SCHEMA_VERSION = 3  # the version this build writes and the only one it accepts (2: AsvCommand.positions; 3: ObjectCommand residuals)
 
 MAX_PAYLOAD_BYTES = 1 << 20  # bytes, the largest encoded message accepted (1 MiB)
 MAX_ARRAY_ELEMENTS = 1 << 16  # elements in one array
@@ -57,6 +57,7 @@ DIMENSIONS: dict[str, Dimension] = {
         Dimension("N", 1, MAX_ASVS, "number of ASVs"),
         Dimension("M", 0, 64, "number of towlines"),
         Dimension("Q", 0, 64, "number of moving obstacles"),
+        Dimension("S", 0, 256, "ADMM iterations of a step"),
     )
 }
 
