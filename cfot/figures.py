@@ -598,7 +598,8 @@ def _fig18_asv_forces(run, limits: Limits, fig) -> None:
             _limit_lines(ax, -limits.asv_thrust[c], limits.asv_thrust[c], "limits")
             ax.set_ylabel(f"{_asv_label(i)} {name} ({unit})", fontsize=8)
             ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7)
+    handles, labels = axes[0, 0].get_legend_handles_labels()  # the same in every panel
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
 
