@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cfot.plant.vessel import OBJECT_LIMITS
+
 BUILTIN_DIR: Path = Path(__file__).parent / "scenarios"
 """Where the builtin scenarios ``<name>.toml`` live; read at each call, so a test can move it."""
 
@@ -253,12 +255,47 @@ def _moving(check: _Checker, table: Mapping, key: str) -> MovingObstacle:
     return MovingObstacle(start=start, end=end, speed=speed, depart=depart, radius=radius)
 
 
+def start_overlaps(
+    start: tuple[float, float], static: Sequence[StaticObstacle], moving: Sequence[MovingObstacle]
+) -> list[tuple[str, float]]:
+    """The obstacles that overlap the object's start disc at t = 0, as (key, gap in m).
+
+    The start disc is centred on the first waypoint with the object's safety distance
+    (``OBJECT_LIMITS.safety_distance``, 2.51 m, which also covers the object's hull) as
+    its radius; a moving obstacle counts where it is at t = 0, its ``start``. The gap is
+    the distance from the obstacle's edge to the first waypoint (negative: the waypoint
+    is inside the disc itself).
+    """
+    safety = OBJECT_LIMITS.safety_distance
+    here = np.asarray(start, float)
+    found = []
+    discs = [(f"static_obstacles[{i}]", o.position, o.radius) for i, o in enumerate(static)]
+    discs += [(f"moving_obstacles[{i}]", o.position(0.0), o.radius) for i, o in enumerate(moving)]
+    for key, centre, radius in discs:
+        gap = float(np.hypot(*(np.asarray(centre, float) - here))) - radius
+        if gap < safety:
+            found.append((key, gap))
+    return found
+
+
+def _refuse_start_inside(
+    check: _Checker, start: tuple[float, float], static: Sequence[StaticObstacle], moving: Sequence[MovingObstacle]
+) -> None:
+    for key, gap in start_overlaps(start, static, moving):
+        raise check.fail(
+            key,
+            f"the transport starts inside it: its edge is {gap:.2f} m from the first waypoint {list(start)}, "
+            f"less than the object's safety distance {OBJECT_LIMITS.safety_distance} m",
+        )
+
+
 def parse_scenario(data: Mapping, source: str) -> Scenario:
     """Validate a parsed TOML document and build its ``Scenario``.
 
     Raises ``ScenarioError`` for the first error found, in this order: unknown
     top-level keys, missing required keys, then the values (name, dt, speed,
-    waypoints, static obstacles, moving obstacles, optional tables).
+    waypoints, static obstacles, moving obstacles), then an obstacle that overlaps
+    the object's start disc (``start_overlaps``), then the optional tables.
     """
     check = _Checker(source)
     for key, value in data.items():
@@ -280,6 +317,7 @@ def parse_scenario(data: Mapping, source: str) -> Scenario:
         _moving(check, table, f"moving_obstacles[{i}]")
         for i, table in enumerate(check.tables(data.get("moving_obstacles", []), "moving_obstacles"))
     )
+    _refuse_start_inside(check, waypoints[0], static, moving)
     tables = {
         table: {key: check.table_value(value, f"{table}.{key}") for key, value in values.items()}
         for table, values in data.items()

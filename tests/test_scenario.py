@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -351,3 +352,29 @@ def test_scenario_built_in_code_freezes_its_tables():
     with pytest.raises(TypeError):
         s.tables["mpc"]["horizon"] = 4
     assert s.source == "<builtin>" and s.static_array().shape == (0, 3)
+
+
+# The object's start disc: the first waypoint and the object's safety distance, 2.51 m.
+START_INSIDE = [
+    ("static on the waypoint", ["static_obstacles", 1], {"position": [-25.0, 60.0], "radius": 0.6}, "static_obstacles[1]"),
+    ("static edge 2.4 m away", ["static_obstacles", 0], {"position": [-25.0, 63.0], "radius": 0.6}, "static_obstacles[0]"),
+    ("moving waiting there at t=0", ["moving_obstacles", 0],
+     {"start": [-23.0, 61.0], "end": [40.0, -15.0], "speed": 0.35, "depart": 150.0, "radius": 0.6}, "moving_obstacles[0]"),
+]
+
+
+@pytest.mark.parametrize("path, table, key", [c[1:] for c in START_INSIDE], ids=[c[0] for c in START_INSIDE])
+def test_a_transport_starting_inside_an_obstacle_is_refused(path, table, key):
+    """An obstacle that overlaps the object's start disc at t = 0 is refused, by its key."""
+    data = copy.deepcopy(valid_data())
+    data[path[0]][path[1]] = table
+    with pytest.raises(ScenarioError, match=rf"x\.toml: {re.escape(key)}: the transport starts inside it"):
+        parse_scenario(data, "x.toml")
+
+
+def test_an_obstacle_just_outside_the_start_disc_is_accepted():
+    """Edge 2.52 m from the first waypoint (safety 2.51 m); a moving obstacle that only passes the start later."""
+    data = copy.deepcopy(valid_data())
+    data["static_obstacles"][0] = {"position": [-25.0, 63.12], "radius": 0.6}
+    data["moving_obstacles"][0] = {"start": [-40.0, 60.0], "end": [-10.0, 60.0], "speed": 0.35, "depart": 0.0, "radius": 0.6}
+    parse_scenario(data, "x.toml")
