@@ -6,6 +6,7 @@
     cfot plant | coordinator | agent --id I   one participant of a distributed run (with the Zenoh flags)
     cfot router   a Zenoh router in a process of its own
     cfot study linearization [--out DIR]
+    cfot study campaign --count N --seed S [--config constant|towline] [--jobs J] [--out DIR] [--max-leg M]
 
 Every bad argument, unusable path or refused scenario gives one line ``cfot: ...``
 naming it, and exit code 2, before anything is created or started.
@@ -52,6 +53,16 @@ def _seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a positive, finite number, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
     return value
 
 
@@ -260,8 +271,30 @@ def _report_partial(results_file: Path, config: Config, out: Path, args: argpars
     _report(results, config, out, args, {"clock": args.clock, "distributed": True})
 
 
+def _campaign(args: argparse.Namespace) -> int:
+    """``cfot study campaign``: seeded harbours run in parallel (cfot.campaign)."""
+    from collections import Counter
+
+    from cfot.campaign.generate import GeneratorSettings
+    from cfot.campaign.runner import run_campaign
+
+    out = _out_dir(args.out, f"runs/campaign-{args.seed}-{args.config}")
+    settings = GeneratorSettings(leg_length=(min(10.0, args.max_leg), args.max_leg))
+
+    def progress(done: int, total: int, row: dict) -> None:
+        print(f"[{done}/{total}] seed {row['seed']}: {row['outcome']} {row.get('violations') or ''}", file=sys.stderr, flush=True)
+
+    result = run_campaign(args.count, args.seed, out, args.config, args.jobs, settings, progress)
+    counts = Counter(row["outcome"] for row in result.rows)
+    print(f"{', '.join(f'{o} {c}' for o, c in sorted(counts.items()))} of {len(result.rows)} in {result.wall_s:.0f} s. Results in {out}/")
+    return 0
+
+
 def _study(args: argparse.Namespace) -> int:
     from cfot.study import run_linearization_study
+
+    if args.name == "campaign":
+        return _campaign(args)
 
     out = _out_dir(args.out, "runs/linearization")
     _make_out(out)
@@ -302,7 +335,7 @@ DESCRIPTIONS = {
     "coordinator": "The coordinator of a distributed run: the object's MPC, the allocation and the ADMM negotiation.",
     "agent": "ASV --id of a distributed run: its MPC and its side of the negotiation.",
     "router": "A Zenoh router in a process of its own, for participants that join as clients (--mode client --connect ...).",
-    "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle.",
+    "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle. campaign: seeded harbours (routes, obstacles, traffic) run in parallel, with a table of outcomes.",
 }
 
 
@@ -342,8 +375,13 @@ def parser() -> argparse.ArgumentParser:
     _log_flag(router)
     router.set_defaults(func=_router)
     study = sub.add_parser("study", help="studies of the method", description=DESCRIPTIONS["study"])
-    study.add_argument("name", choices=("linearization",), help="linearization: Appendix A's linearisation errors")
-    study.add_argument("--out", help="output directory (default runs/linearization)")
+    study.add_argument("name", choices=("linearization", "campaign"), help="linearization: Appendix A's linearisation errors; campaign: seeded harbours")
+    study.add_argument("--out", help="output directory (default runs/linearization, runs/campaign-<seed>-<config>)")
+    study.add_argument("--count", type=_positive_int, default=200, help="campaign: scenarios to run (after the feasibility filter)")
+    study.add_argument("--seed", type=int, default=0, help="campaign: its seed; scenario i has the seed S*100000+i")
+    study.add_argument("--config", choices=CONFIGURATIONS, default="constant", help="campaign: the configuration")
+    study.add_argument("--jobs", type=_positive_int, default=None, help="campaign: worker processes (default: os.cpu_count())")
+    study.add_argument("--max-leg", type=_seconds, default=80.0, help="campaign: longest leg drawn (m), to bound runs")
     study.set_defaults(func=_study)
     return p
 

@@ -32,11 +32,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cfot.config import RunSettings
 from cfot.plant.formation import TowGeometry
 from cfot.plant.reference import cross_track_error
 from cfot.plant.scenario import Scenario, start_overlaps
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
-from cfot.settings import RunSettings
 
 REASONS = ("start", "goal", "gate")
 

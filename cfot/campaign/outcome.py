@@ -56,7 +56,7 @@ class Limits:
 
     @classmethod
     def of(cls, config) -> "Limits":
-        """The limits of a ``TransportConfig``."""
+        """The limits of a ``Config``."""
         return cls(config.configuration, config.run.goal_tolerance, float(max(config.asv.formation_tolerance)), config.admm.max_iterations)
 
 
