@@ -137,6 +137,13 @@ class _Route:
         self.length = np.hypot(d[:, 0], d[:, 1])
         self.direction = d / self.length[:, None]
 
+    def nearest_leg(self, points: np.ndarray) -> np.ndarray:
+        """The index of the leg nearest to each point [P, 2]: [P]."""
+        rel = points[:, None, :] - self.w[None, :-1, :]  # [P, L, 2]
+        along = np.clip(np.einsum("pld,ld->pl", rel, self.direction), 0.0, self.length)
+        gap = rel - along[..., None] * self.direction
+        return np.argmin(np.hypot(gap[..., 0], gap[..., 1]), axis=1)
+
     def point(self, leg: int, fraction: float, lateral: float = 0.0) -> np.ndarray:
         """A point ``fraction`` along ``leg``, ``lateral`` m to its starboard."""
         d = self.direction[leg]
@@ -206,8 +213,7 @@ def _moving(rng: np.random.Generator, s: GeneratorSettings, route: _Route, speed
             angle = math.radians(rng.uniform(-15.0, 15.0))
         course = _rotate(route.direction[leg], angle)
         # When the reference passes the meeting point (on this leg, not another pass near it).
-        near_leg = np.argmin([np.hypot(*(reference.position - route.point(j, 0.5)).T) for j in range(legs)], axis=0)
-        on_leg = np.nonzero(near_leg == leg)[0]
+        on_leg = np.nonzero(route.nearest_leg(reference.position) == leg)[0]
         if on_leg.size == 0:
             continue
         k = on_leg[np.argmin(np.hypot(*(reference.position[on_leg] - meet).T))]
