@@ -44,7 +44,8 @@ def write_summary(path: Path, result, meta: dict) -> None:
         f"# Campaign: seed {meta['seed']}, {n} scenarios, {meta['configuration']} configuration, ideal plant",
         "",
         f"Run with {meta['jobs']} worker processes in {result.wall_s:.0f} s of wall time "
-        f"(load average at the end {', '.join(f'{x:.2f}' for x in os.getloadavg())}). "
+        f"(load average over 1, 5, 15 min at the start {', '.join(f'{x:.2f}' for x in meta['load_start'])}, "
+        f"at the end {', '.join(f'{x:.2f}' for x in os.getloadavg())}, on {os.cpu_count()} cores). "
         f"Generator: `{meta['settings']}`.",
         f"{result.drawn} scenarios drawn, {result.drawn - n} discarded as impossible"
         + (": " + ", ".join(f"{k} {v}" for k, v in sorted(result.discarded.items())) if result.discarded else "")
@@ -92,7 +93,7 @@ def write_figure(path: Path, rows: list[dict], title: str) -> None:
     import matplotlib.pyplot as plt
 
     colours = {"reached": "tab:green", "failed": "tab:red", "held": "tab:orange"}
-    fig, (bars, scatter) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (bars, scatter, broken) = plt.subplots(1, 3, figsize=(16, 4.6))
     counts = Counter(row["outcome"] for row in rows)
     bars.bar(OUTCOMES, [counts.get(o, 0) for o in OUTCOMES], color=[colours[o] for o in OUTCOMES])
     bars.set_ylabel("scenarios")
@@ -108,6 +109,13 @@ def write_figure(path: Path, rows: list[dict], title: str) -> None:
     scatter.set_ylabel("smallest clearance minus safety distance (m)")
     scatter.set_title("worst margin of each run")
     scatter.legend()
+    violations = Counter(v for row in rows for v in (row.get("violations") or "").split(";") if v)
+    names = [v for v in VIOLATIONS if violations.get(v)] + sorted(v for v in violations if v not in VIOLATIONS)
+    broken.barh(range(len(names)), [violations[v] for v in names], color="tab:red")
+    broken.set_yticks(range(len(names)), [v if len(v) < 40 else v[:37] + "..." for v in names], fontsize=8)
+    broken.invert_yaxis()
+    broken.set_xlabel("runs")
+    broken.set_title("runs with each violation")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

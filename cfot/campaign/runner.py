@@ -151,14 +151,19 @@ def run_campaign(
     out = Path(out)
     failed_dir = out / FAILED_DIR
     failed_dir.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
+    started, load = time.perf_counter(), os.getloadavg()
     seeds, discarded, drawn = draw_kept(seed, count, settings)
     rows = []
     # spawn: each worker imports cfot afresh, with no thread or solver state copied from the parent
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(run_one, s, settings, configuration) for s in seeds]
+        futures = {pool.submit(run_one, s, settings, configuration): s for s in seeds}
         for future in as_completed(futures):
-            row, text = future.result()
+            try:
+                row, text = future.result()
+            except Exception as err:  # the worker itself died (run_one catches what a run raises)
+                s = futures[future]
+                row = {"seed": s, "outcome": "failed", "violations": f"error: worker: {type(err).__name__}: {err}".replace("\n", " ")}
+                text = scenario_toml(generate(s, settings).scenario, [f"Campaign scenario, seed {s}; its worker died: {row['violations']}"])
             rows.append(row)
             if row["outcome"] != "reached":
                 (failed_dir / f"{row['seed']}.toml").write_text(text)
@@ -166,7 +171,7 @@ def run_campaign(
                 progress(len(rows), len(seeds), row)
     result = CampaignResult(rows, discarded, drawn, time.perf_counter() - started)
     write_csv(out / CSV_NAME, rows)
-    meta = {"count": count, "seed": seed, "configuration": configuration, "jobs": jobs, "settings": settings}
+    meta = {"count": count, "seed": seed, "configuration": configuration, "jobs": jobs, "settings": settings, "load_start": load}
     write_summary(out / "summary.md", result, meta)
     write_figure(out / "outcomes.png", rows, f"campaign seed {seed}, {configuration} configuration, {len(rows)} scenarios")
     return result
