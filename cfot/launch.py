@@ -28,7 +28,7 @@ from pathlib import Path
 
 from cfot.config import ProcessOptions
 from cfot.record import PROGRESS_PREFIX, Progress
-from cfot.stopping import LAUNCHER_ENV, StopRequests
+from cfot.stopping import LAUNCHER_ENV, SIGNALS, StopRequests
 
 
 class LaunchError(RuntimeError):
@@ -155,8 +155,9 @@ def launch(
                     if child is not plant and rc is not None and rc != 0:  # 0 only after the plant's last word
                         raise LaunchError(_death(child, rc, log_dir))
                 time.sleep(POLL)
-            if stop.reason is not None:
-                stop_all(children, STOP_GRACE)
+            if stop.reason is not None:  # passed on as it came, so that the plant records the same reason
+                forwarded = stop.exit_code - 128 if stop.exit_code - 128 in SIGNALS else signal.SIGTERM
+                stop_all(children, STOP_GRACE, forwarded)
                 reader.join(1.0)
                 return Outcome(plant.process.returncode, stop.reason, stop.exit_code)
             reader.join(5.0)
@@ -214,11 +215,11 @@ def _tail(log_dir: Path | None, child: Child, lines: int = 6) -> str:
     return f"; the end of {path}:\n  " + "\n  ".join(text) if text else ""
 
 
-def stop_all(children: list[Child], grace: float = 3.0) -> None:
-    """Terminate every child still running (SIGTERM, then SIGKILL after ``grace`` s)."""
+def stop_all(children: list[Child], grace: float = 3.0, sig: int = signal.SIGTERM) -> None:
+    """Stop every child still running (``sig``, then SIGKILL after ``grace`` s)."""
     for child in children:
         if child.process.poll() is None:
-            _signal(child, signal.SIGTERM)
+            _signal(child, sig)
     deadline = time.monotonic() + grace
     for child in children:
         try:

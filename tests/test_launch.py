@@ -1,0 +1,184 @@
+"""cfot run as a user meets it: stopped by a signal or by losing its launcher, it leaves
+no participant behind and keeps what was recorded; a participant that dies is named at
+once; it writes what cfot simulate writes; a bad argument is one line and exit code 2,
+with nothing created."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+CLI = [sys.executable, "-m", "cfot.cli"]
+
+
+def participants(run: str) -> list[int]:
+    """The pids of the live (not zombie) processes of run ``run`` (each has ``--run <run>`` on its command line)."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
+            continue
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+            state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            continue
+        if state != "Z" and b"--run" in argv and argv[argv.index(b"--run") + 1 : argv.index(b"--run") + 2] == [run.encode()]:
+            found.append(int(proc.name))
+    return found
+
+
+def start(tmp_path: Path, run: str, *extra: str) -> tuple[subprocess.Popen, Path]:
+    """cfot run as a process group of its own, realtime x20 (Rotterdam lasts 16 s), until its plant has done a step."""
+    out = tmp_path / run
+    proc = subprocess.Popen(
+        [*CLI, "run", "--out", str(out), "--no-figures", "--run", run, "--clock", "realtime", "--time-scale", "20", *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    log = out / "logs" / "plant.log"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if log.exists() and "first step done" in log.read_text():
+            return proc, out
+        if proc.poll() is not None:
+            pytest.fail(f"cfot run ended before its first step: {proc.communicate()}")
+        time.sleep(0.1)
+    proc.kill()
+    pytest.fail("the run never reached its first step")
+
+
+def gone_within(run: str, seconds: float) -> list[int]:
+    deadline = time.monotonic() + seconds
+    while (left := participants(run)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return left
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP], ids=lambda s: s.name)
+def test_a_signal_to_the_run_stops_every_participant_and_keeps_what_was_recorded(tmp_path, sig):
+    run = f"sig{sig.value}"
+    proc, out = start(tmp_path, run)
+    time.sleep(1.0)
+    os.killpg(proc.pid, sig)  # as a terminal, a container engine or systemd would
+    signalled = time.monotonic()
+    left = gone_within(run, 5.0)
+    assert left == [], f"{len(left)} participants still running {time.monotonic() - signalled:.1f} s after {sig.name}"
+    stdout, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 128 + sig.value, stderr
+    assert f"stopped by {sig.name}" in stderr and "Traceback" not in stderr
+    results = np.load(out / "results.npz")
+    assert not results["complete"] and str(results["stop_reason"]) == f"stopped by {sig.name}"
+    steps = results["admm_iterations"].shape[0]
+    assert 0 < steps < 320 and results["object_state"].shape[0] == steps + 1
+    assert f"stopped after {steps} steps" in stdout, stdout
+
+
+def test_participants_whose_launcher_is_killed_stop_by_themselves(tmp_path):
+    proc, out = start(tmp_path, "orphans")
+    assert len(participants("orphans")) == 6  # the launcher and its five children
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    left = gone_within("orphans", 10.0)
+    assert left == [], f"{len(left)} participants outlived their launcher by 10 s"
+    results = np.load(out / "results.npz")  # the plant kept what it had
+    assert not results["complete"] and "launcher" in str(results["stop_reason"])
+
+
+def test_a_plant_killed_mid_run_is_named_at_once(tmp_path):
+    proc, out = start(tmp_path, "deadplant")
+    plant = next(pid for pid in participants("deadplant") if b"plant" in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[3:4])
+    os.kill(plant, signal.SIGKILL)
+    killed = time.monotonic()
+    _, stderr = proc.communicate(timeout=30)
+    assert time.monotonic() - killed < 2.0, f"the death was reported {time.monotonic() - killed:.1f} s later"
+    assert proc.returncode != 0
+    first = stderr.strip().splitlines()[0]
+    assert first.startswith(f"cfot run: plant (pid {plant}) was killed by SIGKILL"), stderr
+    assert "coordinator" not in first
+    assert gone_within("deadplant", 5.0) == []
+
+
+def test_run_and_simulate_write_the_same_files_and_arrays(tmp_path):
+    sim, run = tmp_path / "sim", tmp_path / "run"
+    for argv in (["simulate", "--quiet", "--out", str(sim)], ["run", "--quiet", "--out", str(run), "--run", "same"]):
+        done = subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr[-2000:]
+    files = {p.name for p in sim.iterdir()}
+    assert {"results.npz", "summary.json", "fig07_trajectories.png", "fig16_residuals.png"} <= files
+    assert {p.name for p in run.iterdir()} == files | {"logs"}
+    a, b = np.load(sim / "results.npz"), np.load(run / "results.npz")
+    assert set(a.files) == set(b.files)
+    for key in ("residual_history_primal", "object_force_lower", "object_force_upper", "reused_predictions"):
+        assert b[key].size > 0, key
+    np.testing.assert_allclose(b["object_state"], a["object_state"], atol=1e-9)  # lockstep repeats simulate
+
+
+def _file(tmp_path: Path) -> str:
+    path = tmp_path / "a-file"
+    path.write_text("not a directory")
+    return str(path)
+
+
+BAD = [
+    ("time scale zero", ["run", "--time-scale", "0"], "--time-scale"),
+    ("time scale negative", ["run", "--time-scale", "-1"], "--time-scale"),
+    ("time scale nan", ["run", "--clock", "lockstep", "--time-scale", "nan"], "--time-scale"),
+    ("deadline infinite", ["run", "--deadline", "inf"], "--deadline"),
+    ("startup zero", ["plant", "--startup", "0"], "--startup"),
+    ("unknown configuration", ["simulate", "--config", "loose"], "--config"),
+    ("out is a file (run)", ["run", "--out", "{file}"], "--out"),
+    ("out is a file (simulate)", ["simulate", "--out", "{file}"], "--out"),
+    ("out under a file", ["run", "--out", "{file}/sub"], "--out"),
+    ("out where nothing can be written", ["run", "--out", "/proc/cfot-cannot-write-here"], "--out"),
+    ("agent outside the formation", ["agent", "--id", "7"], "--id"),
+    ("malformed endpoint", ["coordinator", "--connect", "nonsense"], "--connect"),
+    ("missing scenario file", ["run", "--scenario", "no-such-harbour.toml"], "no-such-harbour.toml"),
+    ("unknown subcommand", ["sail"], "sail"),
+]
+
+
+@pytest.mark.parametrize("argv,named", [(argv, named) for _, argv, named in BAD], ids=[name for name, _, _ in BAD])
+def test_a_bad_argument_is_one_line_naming_it_and_nothing_is_created(tmp_path, argv, named):
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    argv = [a.replace("{file}", _file(tmp_path)) for a in argv]
+    before = sorted(tmp_path.rglob("*"))
+    done = subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=60, cwd=cwd)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and lines[0].startswith("cfot: ") and named in lines[0], done.stderr
+    assert sorted(tmp_path.rglob("*")) == before, "something was created"
+
+
+def test_an_unknown_key_names_the_file_and_the_valid_keys_at_every_level(tmp_path):
+    base = 'name = "x"\ndt = 1.0\nspeed = 0.5\nwaypoints = [[0.0, 0.0], [20.0, 0.0]]\n'
+    cases = {
+        "colour": (base + 'colour = "red"\n', "valid keys are name, dt, speed, waypoints"),
+        "static_obstacles[0].size": (base + "[[static_obstacles]]\nposition = [10.0, 8.0]\nradius = 0.5\nsize = 2\n", "valid keys are position, radius"),
+        "[admm].rho_max": (base + "[admm]\nrho_max = 1.0\n", "valid keys are"),
+        "[lines]": (base + "[lines]\nlength = 1.0\n", "valid tables are run, asv"),
+    }
+    for key, (text, valid) in cases.items():
+        path = tmp_path / "harbour.toml"
+        path.write_text(text)
+        done = subprocess.run([*CLI, "simulate", "--scenario", str(path), "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and str(path) in done.stderr and key in done.stderr and valid in done.stderr, (key, done.stderr)
+
+
+def test_every_subcommand_has_a_description():
+    from cfot.cli import parser
+
+    sub = next(a for a in parser()._actions if a.dest == "command")  # argparse has no public accessor
+    for name, p in sub.choices.items():
+        assert p.description and len(p.description) > 40, name
