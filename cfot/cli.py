@@ -134,8 +134,10 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _report(results, config: Config, out: Path, args: argparse.Namespace, meta: dict | None = None) -> int:
-    """summary.json, the figures and a line of figures for a run; 0 if it reached the goal."""
-    from cfot.figures import Limits, write_figures
+    """summary.json, the figures and a line of figures for a run; 1 if it failed (cfot.outcome), else 0."""
+    from cfot.figures import Limits as FigureLimits
+    from cfot.figures import write_figures
+    from cfot.outcome import Limits, judge
     from cfot.summary import summarise
 
     scenario = config.scenario
@@ -143,22 +145,25 @@ def _report(results, config: Config, out: Path, args: argparse.Namespace, meta: 
     towline = config.configuration == "towline"
     span_range = (config.allocation.span_min, config.allocation.span_max) if towline else None
     angle_range = tuple(np.degrees([config.allocation.angle_min, config.allocation.angle_max])) if towline else None
-    limits = Limits(object_force_min=tuple(lo), object_force_max=tuple(hi), span_range=span_range, angle_range_deg=angle_range)
+    limits = FigureLimits(object_force_min=tuple(lo), object_force_max=tuple(hi), span_range=span_range, angle_range_deg=angle_range)
     info = {"scenario": scenario.name, "configuration": config.configuration, "plant": config.plant, "source": scenario.source}
     summary = summarise(results, scenario.waypoints_array(), info | (meta or {}))
+    verdict = judge(results, scenario.waypoints_array()[-1], Limits.of(config))
+    summary |= {"outcome": verdict.outcome, "violations": list(verdict.violations), "held_reason": verdict.held_reason}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if not args.no_figures:
         write_figures(results, out, limits, title=f"{scenario.name}, {config.configuration} configuration, {config.plant} plant")
     how = "reached" if summary["reached_goal"] else "did NOT reach"
     if not summary["complete"]:
         how = f"stopped after {summary['steps']} steps ({summary['stop_reason']}): did not reach"
+    said = {"reached": "", "held": f"held ({verdict.held_reason}): ", "failed": f"FAILED ({', '.join(verdict.violations)}): "}
     print(
-        f"{how} the goal in {summary['duration_s']:.0f} s "
+        f"{said[verdict.outcome]}{how} the goal in {summary['duration_s']:.0f} s "
         f"({summary['final_distance_to_goal_m']:.3f} m from it); median cross-track {summary['cross_track_error_m']['median']:.3f} m; "
         f"ADMM iterations median {summary['admm_iterations']['median']:.0f}; step median {summary['step_ms']['median']:.1f} ms. "
         f"Results in {out}/"
     )
-    return 0 if summary["reached_goal"] else 1
+    return 1 if verdict.outcome == "failed" else 0
 
 
 def _options(args: argparse.Namespace, out: str | None = None, progress: bool = False):

@@ -17,7 +17,6 @@ from cfot.plant.simulator import PlantStep
 from cfot.summary import body_offsets
 from cfot.world import World
 
-
 #: Starts each line of progress the plant process writes on its standard output (``--progress``).
 PROGRESS_PREFIX = "cfot-progress "
 

@@ -13,10 +13,11 @@ import pytest
 
 from cfot.campaign.feasibility import TransportNeeds, discards
 from cfot.campaign.generate import MOVING_KINDS, STATIC_KINDS, GeneratorSettings, generate, scenario_seed
-from cfot.campaign.outcome import OUTCOMES, Limits, assess, features
+from cfot.campaign.outcome import assess, features
 from cfot.campaign.runner import CSV_COLUMNS, CSV_NAME, draw_kept
 from cfot.campaign.toml import scenario_toml
 from cfot.cli import main
+from cfot.outcome import OUTCOMES, Limits
 from cfot.plant.formation import TowGeometry
 from cfot.plant.scenario import MovingObstacle, Scenario, StaticObstacle, load_scenario
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS

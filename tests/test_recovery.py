@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cfot.optim.exchange import positions_ahead
 from cfot.config import config_from_scenario
+from cfot.optim.exchange import positions_ahead
 from cfot.plant.scenario import load_scenario
 from cfot.simulation import build, initial_states, negotiate, open_step
 

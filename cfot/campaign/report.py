@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cfot.campaign.outcome import OUTCOMES, VIOLATIONS
+from cfot.outcome import OUTCOMES, VIOLATIONS
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
 
 MARGINS = (

@@ -29,8 +29,9 @@ from typing import Callable
 
 from cfot.campaign.feasibility import TransportNeeds, discards
 from cfot.campaign.generate import SEED_STRIDE, GeneratorSettings, generate, scenario_seed
-from cfot.campaign.outcome import Limits, assess, features
+from cfot.campaign.outcome import assess, features
 from cfot.campaign.toml import scenario_toml
+from cfot.outcome import Limits
 from cfot.plant.scenario import parse_scenario
 
 CSV_NAME = "campaign.csv"
