@@ -11,7 +11,7 @@ The vessels are directionally unstable (NOTES: 0.65 /s for the ASV at 0.5 m/s), 
 open-loop seed (last step's inputs, shifted) rolled out from a state a little off the
 last plan diverges from it: a yaw-rate error of 0.003 rad/s becomes 1.5 rad of heading
 in ten samples, and the linearisation along that roll-out no longer describes the
-motion the MPC will plan. ``tracking_seed`` rolls the seed out with a stabilising
+motion the MPC will plan. ``linearise_tracking`` rolls the seed out with a stabilising
 feedback to the last plan instead (pre-stabilised predictions, Rossiter, Kouvaritakis
 and Rice 1998): the seed stays near the last plan and the model is linearised where the
 vessel will go.
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from cfot.plant.compiled import compiled
+from cfot.plant.compiled import BufferedFunction, compiled
 from cfot.plant.vessel import Hull
 
 #: RK4 sub-steps per sample: 10 sub-steps of 0.1 s at Ts = 1 s.
@@ -88,6 +88,7 @@ class DiscreteModel:
     _step: ca.Function = field(init=False, repr=False)
     _step_jac: ca.Function = field(init=False, repr=False)
     _horizons: dict = field(init=False, repr=False, default_factory=dict)
+    _buffered: dict = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.dt > 0:
@@ -117,32 +118,92 @@ class DiscreteModel:
         xn, A, B = self._step_jac(np.asarray(x, float), np.asarray(tau, float))
         return np.asarray(xn).ravel(), np.asarray(A), np.asarray(B)
 
+    def _tracking_step(self) -> ca.Function:
+        """One sample of the held seed: tau = tau0 + K (target - x), heading error wrapped; x+ and its Jacobians there."""
+        x, target, tau0, gain = ca.SX.sym("x", 6), ca.SX.sym("target", 6), ca.SX.sym("tau0", 3), ca.SX.sym("gain", 3, 6)
+        error = target - x
+        error[2] = ca.atan2(ca.sin(error[2]), ca.cos(error[2]))
+        tau = tau0 + ca.mtimes(gain, error)
+        xn, A, B = self._step_jac(x, tau)
+        return ca.Function("tracking", [x, target, tau0, gain], [xn, tau, A, B])
+
     def _tracking_function(self, horizon: int) -> ca.Function:
+        """The gains (Riccati recursion along the given Jacobians), the held roll-out and the
+        Jacobians along it, in one compiled call: (x0, targets, tau0, A, B, q, r) -> (X, tau, A, B, K)."""
         key = ("tracking", horizon)
         fn = self._horizons.get(key)
         if fn is None:
-            x, target, tau0 = ca.SX.sym("x", 6), ca.SX.sym("target", 6), ca.SX.sym("tau0", 3)
-            gain = ca.SX.sym("gain", 3, 6)
-            error = target - x
-            error[2] = ca.atan2(ca.sin(error[2]), ca.cos(error[2]))
-            tau = tau0 + ca.mtimes(gain, error)
-            xn = _casadi_step(self.hull, x, tau, self.dt, self.substeps)
-            one = ca.Function("tracking", [x, target, tau0, ca.vec(gain)], [xn, tau])
-            fn = compiled(one.mapaccum(f"tracking{horizon}", horizon))
+            x0 = ca.MX.sym("x0", 6)
+            targets, tau0 = ca.MX.sym("targets", 6, horizon), ca.MX.sym("tau0", 3, horizon)
+            A_ahead, B_ahead = ca.MX.sym("A", 6, 6 * horizon), ca.MX.sym("B", 6, 3 * horizon)
+            q, r = ca.MX.sym("q", 6), ca.MX.sym("r", 3)
+            K = _riccati_function(horizon)(A_ahead, B_ahead, q, r)
+            X, tau, A, B = self._tracking_step().mapaccum(horizon)(x0, targets, tau0, K)
+            one = ca.Function(f"tracking{horizon}", [x0, targets, tau0, A_ahead, B_ahead, q, r], [X, tau, A, B, K])
+            fn = compiled(one)
             self._horizons[key] = fn
         return fn
+
+    def linearise_tracking(
+        self,
+        x0: np.ndarray,
+        states: np.ndarray,
+        inputs: np.ndarray,
+        ahead: Linearisation,
+        state_weight: np.ndarray,
+        input_weight: np.ndarray,
+    ) -> Linearisation:
+        """Linearise along a seed held near ``states`` [H, 6] (x(0..H-1)) by feedback, from ``x0``.
+
+        The seed's inputs are tau(l) = inputs(l) + K(l) (states(l) - x(l)) along the roll-out,
+        heading error wrapped, with K the time-varying LQR gains of ``tracking_gains`` along
+        ``ahead``'s Jacobians. One compiled call; the same numbers as
+        ``linearise(x0, tracking_seed(x0, states, inputs, tracking_gains(ahead, ...)))``.
+        """
+        inputs = np.asarray(inputs, float)
+        horizon = inputs.shape[0]
+        # Column-major nonzeros: A_ahead [6, 6H] is A_0 .. A_(H-1) side by side, so A[l].T row after row.
+        X, tau, A, B, _ = self._call(
+            ("tracking", horizon),
+            self._tracking_function,
+            x0,
+            states,
+            inputs,
+            np.asarray(ahead.A, float).transpose(0, 2, 1),
+            np.asarray(ahead.B, float).transpose(0, 2, 1),
+            state_weight,
+            input_weight,
+        )
+        return Linearisation(
+            states=np.vstack([np.asarray(x0, float)[None, :], X.reshape(horizon, 6)]),
+            inputs=tau.reshape(horizon, 3),
+            A=A.reshape(horizon, 6, 6).transpose(0, 2, 1),
+            B=B.reshape(horizon, 3, 6).transpose(0, 2, 1),
+        )
+
+    def _call(self, key, build, *args: np.ndarray) -> list[np.ndarray]:
+        """The function ``build(horizon)`` of ``key`` called through its buffer (see ``BufferedFunction``)."""
+        fn = self._buffered.get(key)
+        if fn is None:
+            fn = self._buffered[key] = BufferedFunction(build(key[1]))
+        return fn(*args)
 
     def tracking_seed(self, x0: np.ndarray, states: np.ndarray, inputs: np.ndarray, gains: np.ndarray) -> np.ndarray:
         """Seed inputs [H, 3] that hold the model near ``states`` [H, 6] (x(0..H-1)) from ``x0``.
 
         tau(l) = inputs(l) + gains(l) (states(l) - x(l)) along the roll-out, heading error
-        wrapped; ``gains`` [H, 3, 6] (``tracking_gains``).
+        wrapped; ``gains`` [H, 3, 6] (``tracking_gains``). Uncompiled, step by step: the
+        reference that ``linearise_tracking`` is checked against.
         """
         inputs = np.asarray(inputs, float)
-        horizon = inputs.shape[0]
-        gains_vec = np.asarray(gains, float).transpose(0, 2, 1).reshape(horizon, 18)  # column-major per gain
-        _, tau = self._tracking_function(horizon)(np.asarray(x0, float), np.asarray(states, float).T, inputs.T, gains_vec.T)
-        return np.asarray(tau).T
+        step = self._tracking_step()
+        x = np.asarray(x0, float)
+        out = np.empty_like(inputs)
+        for l in range(inputs.shape[0]):
+            xn, tau, _, _ = step(x, np.asarray(states[l], float), inputs[l], np.asarray(gains[l], float))
+            out[l] = np.asarray(tau).ravel()
+            x = np.asarray(xn).ravel()
+        return out
 
     def _horizon_function(self, horizon: int) -> ca.Function:
         fn = self._horizons.get(horizon)
@@ -157,12 +218,11 @@ class DiscreteModel:
         if seed_inputs.ndim != 2 or seed_inputs.shape[1] != 3:
             raise ValueError(f"seed_inputs must be [H, 3], got shape {seed_inputs.shape}")
         horizon = seed_inputs.shape[0]
-        X, A, B = self._horizon_function(horizon)(np.asarray(x0, float), seed_inputs.T)
-        X = np.asarray(X).T  # [H, 6]: x(1..H)
-        A = np.asarray(A).reshape(6, horizon, 6).transpose(1, 0, 2)
-        B = np.asarray(B).reshape(6, horizon, 3).transpose(1, 0, 2)
-        states = np.vstack([np.asarray(x0, float)[None, :], X])
-        return Linearisation(states=states, inputs=seed_inputs, A=A, B=B)
+        X, A, B = self._call(("seed", horizon), self._horizon_function, x0, seed_inputs)
+        states = np.vstack([np.asarray(x0, float)[None, :], X.reshape(horizon, 6)])
+        return Linearisation(
+            states=states, inputs=seed_inputs, A=A.reshape(horizon, 6, 6).transpose(0, 2, 1), B=B.reshape(horizon, 3, 6).transpose(0, 2, 1)
+        )
 
 
 def tracking_gains(lin: Linearisation, state_weight: np.ndarray, input_weight: np.ndarray) -> np.ndarray:
@@ -182,6 +242,23 @@ def tracking_gains(lin: Linearisation, state_weight: np.ndarray, input_weight: n
         P = Q + A[l].T @ P @ (A[l] - B[l] @ K[l])
         P = 0.5 * (P + P.T)
     return K
+
+
+def _riccati_function(horizon: int) -> ca.Function:
+    """``tracking_gains`` as a CasADi function of (A [6, 6H], B [6, 3H], q [6], r [3]) -> K [3, 6H]."""
+    A, B = ca.SX.sym("A", 6, 6 * horizon), ca.SX.sym("B", 6, 3 * horizon)
+    q, r = ca.SX.sym("q", 6), ca.SX.sym("r", 3)
+    Q, R = ca.diag(q), ca.diag(r)
+    P = Q
+    gains = [None] * horizon
+    for l in range(horizon - 1, -1, -1):
+        A_l, B_l = A[:, 6 * l : 6 * l + 6], B[:, 3 * l : 3 * l + 3]
+        BtP = ca.mtimes(B_l.T, P)
+        K_l = ca.solve(R + ca.mtimes(BtP, B_l), ca.mtimes(BtP, A_l))
+        P = Q + ca.mtimes([A_l.T, P, A_l - ca.mtimes(B_l, K_l)])
+        P = 0.5 * (P + P.T)
+        gains[l] = K_l
+    return ca.Function(f"riccati{horizon}", [A, B, q, r], [ca.horzcat(*gains)])
 
 
 def prediction_matrices(lin: Linearisation) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from cfot.plant.discrete import DiscreteModel, prediction_matrices
+from cfot.plant.discrete import DiscreteModel, _riccati_function, prediction_matrices, tracking_gains
 from cfot.plant.vessel import CYBERSHIP_II, DAMPING_KINDS, Hull, froude_scaled
 
 TS = 1.0  # s, the scenario's sample time
@@ -226,3 +226,63 @@ def test_seed_inputs_shape_is_checked(asv):
     """linearise() refuses seed inputs that are not [H, 3], naming seed_inputs."""
     with pytest.raises(ValueError, match="seed_inputs"):
         asv.linearise(np.zeros(6), np.zeros((H, 2)))
+
+
+def lqr_weights() -> tuple[np.ndarray, np.ndarray]:
+    """The ASV controller's: pose 1/(0.01 m, 0.01 m, 0.005 rad)^2, velocity 1/(0.1, 0.1, 0.05)^2, input 1/force_max^2."""
+    return np.array([1e4, 1e4, 4e4, 100.0, 100.0, 400.0]), np.array([1.0, 1.0, 4.0])
+
+
+def test_tracking_gains_are_the_first_input_of_the_condensed_lqr():
+    """tracking_gains: -K(0) x0 is the first input of the least-squares solution of the
+    finite-horizon LQR (|x(l)|_Q^2 for l = 0..H, |u(l)|_R^2 for l = 0..H-1) condensed by
+    prediction_matrices, along a linearisation of the ASV."""
+    model = DiscreteModel(Hull(CYBERSHIP_II, "linear"), TS)
+    lin = model.linearise(np.array([0.5, 1.0, 0.2, 0.4, 0.05, 0.02]), seed_inputs(np.random.default_rng(21)))
+    q, r = lqr_weights()
+    K = tracking_gains(lin, q, r)
+    S, _ = prediction_matrices(lin)
+    free = np.zeros((H, 6, 6))  # x(l) = Phi(l) x0 + S(l) U
+    phi = np.eye(6)
+    for l in range(H):
+        phi = lin.A[l] @ phi
+        free[l] = phi
+    rows = np.vstack([np.sqrt(q)[:, None] * S[l] for l in range(H)] + [np.diag(np.sqrt(np.tile(r, H)))])
+    rng = np.random.default_rng(22)
+    for _ in range(3):
+        x0 = rng.normal(size=6) * np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.005])
+        rhs = -np.concatenate([np.sqrt(q) * (free[l] @ x0) for l in range(H)] + [np.zeros(3 * H)])
+        U = np.linalg.lstsq(rows, rhs, rcond=None)[0]
+        np.testing.assert_allclose(-K[0] @ x0, U[:3], rtol=1e-7, atol=1e-12)
+
+
+def test_compiled_riccati_equals_numpy_gains():
+    """The CasADi Riccati recursion (the one inside linearise_tracking) equals tracking_gains to 1e-10 (relative)."""
+    model = DiscreteModel(Hull(CYBERSHIP_II, "linear"), TS)
+    lin = model.linearise(np.array([0.5, 1.0, 0.2, 0.4, 0.05, 0.02]), seed_inputs(np.random.default_rng(23)))
+    q, r = lqr_weights()
+    A = lin.A.transpose(1, 0, 2).reshape(6, 6 * H)
+    B = lin.B.transpose(1, 0, 2).reshape(6, 3 * H)
+    K = np.asarray(_riccati_function(H)(A, B, q, r)).reshape(3, H, 6).transpose(1, 0, 2)
+    expected = tracking_gains(lin, q, r)
+    np.testing.assert_allclose(K, expected, rtol=0, atol=1e-10 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "virtual-machine"])
+def test_linearise_tracking_equals_its_steps(compiled):
+    """linearise_tracking (one call: gains, held roll-out, Jacobians) equals linearise along the
+    seed of tracking_seed with tracking_gains, from a state off the plan, in C and in the VM."""
+    hull = Hull(CYBERSHIP_II, "linear")
+    model = DiscreteModel(hull, TS) if compiled else virtual_machine_model(hull)
+    plan = model.linearise(np.array([0.5, 1.0, 0.2, 0.4, 0.05, 0.02]), seed_inputs(np.random.default_rng(24)))
+    q, r = lqr_weights()
+    x0 = plan.states[0] + np.array([0.02, -0.01, 0.05, 0.01, 0.01, 0.005])  # pushed off the plan
+    got = model.linearise_tracking(x0, plan.states[:H], plan.inputs, plan, q, r)
+    seed = model.tracking_seed(x0, plan.states[:H], plan.inputs, tracking_gains(plan, q, r))
+    expected = model.linearise(x0, seed)
+    for name in ("states", "inputs", "A", "B"):
+        np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-9, atol=1e-12)
+    # The feedback holds the seed near the plan where the open-loop inputs drift away.
+    drift_open = np.abs(model.linearise(x0, plan.inputs).states[1:, 2] - plan.states[1:, 2]).max()
+    drift_held = np.abs(got.states[1:, 2] - plan.states[1:, 2]).max()
+    assert drift_held < drift_open
