@@ -33,7 +33,7 @@ from cfot.optim.admm import AdmmSettings, Residuals, residuals
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
-from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
+from cfot.plant.discrete import DiscreteModel, Linearisation
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
 
 
@@ -81,7 +81,7 @@ class AsvController:
         self.rho = np.asarray(admm.rho, float)
         self._inputs = np.zeros((H, 3))  # the last plan's inputs, the seed of the next step
         self._seed_states: np.ndarray | None = None  # [H, 6] the last plan's states x(0..H-1) of the next step
-        self._seed_gains: np.ndarray | None = None  # [H, 3, 6] the feedback that holds the seed to them
+        self._seed_model: Linearisation | None = None  # its Jacobians give the feedback that holds the seed to them
         self._dual = np.zeros((H, 3))
         self._qp: HorizonQP | None = None
         self._word: CoordinatorWord | None = None
@@ -118,10 +118,11 @@ class AsvController:
         """
         s, lim = self.settings, self.limits
         state = np.asarray(state, float)
-        seed = self._inputs
-        if self._seed_states is not None:
-            seed = self.model.tracking_seed(state, self._seed_states, self._inputs, self._seed_gains)
-        lin = self.model.linearise(state, seed)
+        if self._seed_states is None:
+            lin = self.model.linearise(state, self._inputs)
+        else:
+            weights = np.concatenate([self.Q, s.velocity_weights()])
+            lin = self.model.linearise_tracking(state, self._seed_states, self._inputs, self._seed_model, weights, self.R)
         predicted_xy = lin.states[1:, :2]
         if self._prediction is not None:
             # The last plan, shifted, is a better guess of where the ASV will be.
@@ -225,9 +226,9 @@ class AsvController:
         self._prediction = plan
         self._inputs = shifted(plan.inputs, plan.inputs[-1])
         self._seed_states = advanced(plan.states, 1)[: self.horizon]
+        # The gains along these Jacobians are computed in the next prepare(), off the path to the thrusters.
         lin = self._qp.lin
-        ahead = Linearisation(states=lin.states, inputs=lin.inputs, A=advanced(lin.A, elapsed + 1), B=advanced(lin.B, elapsed + 1))
-        self._seed_gains = tracking_gains(ahead, np.concatenate([self.Q, self.settings.velocity_weights()]), self.R)
+        self._seed_model = Linearisation(states=lin.states, inputs=lin.inputs, A=advanced(lin.A, elapsed + 1), B=advanced(lin.B, elapsed + 1))
         tow = word.tow[0]
         lo = np.asarray(self.limits.force_min) - tow
         hi = np.asarray(self.limits.force_max) - tow
