@@ -16,8 +16,10 @@ distributed run is told on its command line (``ProcessOptions``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+
+import numpy as np
 
 from cfot.agents.controller import AsvSettings
 from cfot.coordinator.allocation import AllocationSettings
@@ -50,6 +52,7 @@ class RunSettings:
     object_scale: float = 2.0  # the object is CyberShip II Froude-scaled by this length factor
     damping: str = "linear"  # one of DAMPING_KINDS: "linear" (the paper's) or "nonlinear" (Skjetne et al. 2004)
     coupled_substeps: int = 200  # RK4 sub-steps per sample of the coupled plant
+    max_duration: float = 4 * 3600.0  # s of model time a run may last at most: its records are kept in memory, its realtime run in wall time
 
     def __post_init__(self) -> None:
         if self.damping not in DAMPING_KINDS:
@@ -77,6 +80,14 @@ class Config:
             raise ValueError(f"plant must be one of {PLANT_KINDS}, got {self.plant!r}")
         if self.object.horizon != self.asv.horizon:
             raise ValueError(f"the object's horizon ({self.object.horizon}) must equal the ASVs' ({self.asv.horizon})")
+        legs = np.diff(self.scenario.waypoints_array(), axis=0)
+        length = float(np.hypot(legs[:, 0], legs[:, 1]).sum())
+        duration = length / self.scenario.speed + self.run.extra_time
+        if duration > self.run.max_duration:
+            raise ValueError(
+                f"the route is {length:.0f} m long: at {self.scenario.speed} m/s, with run.extra_time, the run would last up to "
+                f"{duration:.0f} s, longer than a run can hold (run.max_duration = {self.run.max_duration:.0f} s)"
+            )
 
 
 def config_from_scenario(scenario: Scenario, configuration: str = "constant", plant: str = "ideal") -> Config:
@@ -89,9 +100,9 @@ def config_from_scenario(scenario: Scenario, configuration: str = "constant", pl
         if name not in TABLES:
             raise ScenarioError(f"{scenario.source}: [{name}]: unknown table; valid tables are {', '.join(TABLES)}")
     try:
-        base = Config(scenario=scenario, configuration=configuration, plant=plant)
-        updates = {name: override(getattr(base, name), table, name) for name, table in scenario.tables.items()}
-        return replace(base, **updates)
+        defaults = {f.name: f.default_factory() for f in fields(Config) if f.name in TABLES}
+        tables = {name: override(defaults[name], table, name) for name, table in scenario.tables.items()}
+        return Config(scenario=scenario, configuration=configuration, plant=plant, **tables)
     except ValueError as err:  # ScenarioError too: override names the table and the key, not the file
         raise ScenarioError(f"{scenario.source}: {err}") from err
 

@@ -122,3 +122,12 @@ def test_the_configuration_holds_every_table_a_scenario_may_hold():
 def test_process_options_refuse_times_that_are_not_positive_and_finite(field, value):
     with pytest.raises(ValueError, match=field):
         ProcessOptions(**{field: value})
+
+
+def test_a_route_longer_than_a_run_can_hold_is_refused_naming_its_length(tmp_path):
+    path = tmp_path / "long.toml"
+    path.write_text('name = "long"\ndt = 1.0\nspeed = 0.2\nwaypoints = [[0.0, 0.0], [2000.0, 0.0], [2000.0, 1000.0]]\n')
+    with pytest.raises(ScenarioError, match=r"the route is 3000 m long.*longer than a run can hold \(run.max_duration = 14400 s\)"):
+        load_config(path)
+    path.write_text(path.read_text() + "[run]\nmax_duration = 20000.0\n")
+    assert load_config(path).run.max_duration == 20000.0  # a longer run, asked for
