@@ -18,10 +18,11 @@ matplotlib.use("Agg")  # no screen: figures are only written to files
 
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 import numpy as np  # noqa: E402
-from matplotlib.legend_handler import HandlerTuple  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
-from matplotlib.patches import Circle, Patch, Polygon, StepPatch  # noqa: E402
+from matplotlib.patches import Circle, Patch, Polygon  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from cfot.legible import LABEL_BOX, curve_legend, legend_outside, place_labels, same_place, show_coinciding  # noqa: E402
 
 DPI = 120
 ASV_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown")
@@ -166,125 +167,6 @@ def _limit_lines(ax, low: float | None, high: float | None, label: str, style: s
         ax.axhline(value, color="tab:red", ls=style, lw=1.0, label=label if k == 0 else None)
 
 
-def _legend_outside(ax, **kwargs) -> None:
-    """The axis' legend to the right of it, where it covers no data."""
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
-
-
-# ------------------------------------------------- lines drawn on top of each other
-COINCIDENCE_FRACTION = 0.005
-"""Two lines closer than this fraction of their axis' y span look like one line."""
-OVERLAP_SHARE = 0.05
-"""A line that lies on another for this share of its samples gets its own dash and width."""
-_DASHES = ((0, (5.0, 3.0)), (0, (1.5, 1.5)), (0, (6.0, 2.0, 1.5, 2.0)), (0, (2.5, 4.0)))
-
-
-def _curve_values(artist) -> np.ndarray:
-    """The y values a Line2D or a stairs StepPatch draws, one per sample."""
-    if isinstance(artist, StepPatch):
-        return np.asarray(artist.get_data().values, dtype=float)
-    return np.asarray(artist.get_ydata(), dtype=float)
-
-
-def coincidence_tolerance(ax) -> float:
-    """How close (in data units) two lines of ``ax`` must be to be drawn as one."""
-    low, high = ax.get_ylim()
-    return COINCIDENCE_FRACTION * abs(high - low)
-
-
-def _overlap_share(a: np.ndarray, b: np.ndarray, tolerance: float) -> float:
-    """Share of samples at which curves a and b lie within ``tolerance`` of each other."""
-    if a.shape != b.shape or a.size == 0:
-        return 0.0
-    return float(np.mean(np.abs(a - b) <= tolerance))
-
-
-def _show_coinciding(ax, artists: list) -> None:
-    """Make every curve in ``artists`` (in drawing order) visible, or say it coincides.
-
-    Curves equal within the tolerance over the whole run share one legend entry,
-    "A = B"; every curve that lies on another for a fair share of the run is drawn
-    wider the lower it lies, and dashed if it is not the lowest, so that each shows.
-    """
-    ax.autoscale_view()
-    tolerance = coincidence_tolerance(ax)
-    values = [_curve_values(a) for a in artists]
-    n = len(artists)
-    share = np.array([[_overlap_share(values[i], values[j], tolerance) if i != j else 0.0
-                       for j in range(n)] for i in range(n)])
-    # groups of curves equal over the whole run, and clusters that overlap for a while
-    group = list(range(n))
-    cluster = list(range(n))
-
-    def root(parents: list[int], i: int) -> int:
-        while parents[i] != i:
-            i = parents[i]
-        return i
-
-    for i in range(n):
-        for j in range(i + 1, n):
-            if share[i, j] >= 1.0:
-                group[root(group, j)] = root(group, i)
-            if share[i, j] >= OVERLAP_SHARE:
-                cluster[root(cluster, j)] = root(cluster, i)
-    for members in _components(cluster, root):
-        if len(members) < 2:
-            continue
-        base = max(artists[m].get_linewidth() for m in members)
-        for rank, m in enumerate(members):  # lowest first: widest, solid
-            artists[m].set_linewidth(base + 0.8 * (len(members) - 1 - rank))
-            if rank > 0:
-                artists[m].set_linestyle(_DASHES[(rank - 1) % len(_DASHES)])
-    handles, labels = [], []
-    for members in _components(group, root):
-        names = [artists[m].get_label() for m in members]
-        handles.append(tuple(_proxy(artists[m]) for m in members) if len(members) > 1 else artists[members[0]])
-        labels.append(_joined(names))
-    ax._cfot_curve_legend = (handles, labels)  # read by _curve_legend
-    ax._cfot_curves = list(artists)
-
-
-def _proxy(artist) -> Line2D:
-    """A legend sample styled like a curve (a Line2D, which a tuple handle draws reliably)."""
-    colour = artist.get_edgecolor() if isinstance(artist, StepPatch) else artist.get_color()
-    return Line2D([], [], color=colour, lw=artist.get_linewidth(), ls=artist.get_linestyle())
-
-
-def _joined(names: list[str], width: int = 26) -> str:
-    """ "A = B = C", broken into lines of about ``width`` characters after an "=". """
-    lines = [names[0]]
-    for name in names[1:]:
-        if len(lines[-1]) + 3 + len(name) > width:
-            lines[-1] += " ="
-            lines.append(name)
-        else:
-            lines[-1] += f" = {name}"
-    return "\n".join(lines)
-
-
-def _components(parents: list[int], root: Callable) -> list[list[int]]:
-    by_root: dict[int, list[int]] = {}
-    for i in range(len(parents)):
-        by_root.setdefault(root(parents, i), []).append(i)
-    return sorted(by_root.values(), key=lambda members: members[0])
-
-
-def _curve_legend(ax, outside: bool = True, **kwargs) -> None:
-    """Legend of the curves (coinciding ones in one entry) and then of the limit lines."""
-    handles, labels = getattr(ax, "_cfot_curve_legend", ([], []))
-    curves = set(getattr(ax, "_cfot_curves", ()))
-    for handle, label in zip(*ax.get_legend_handles_labels()):
-        if handle not in curves:
-            handles, labels = [*handles, handle], [*labels, label]
-    kwargs.setdefault("handler_map", {tuple: HandlerTuple(ndivide=None, pad=0.3)})
-    widest = max((len(h) for h in handles if isinstance(h, tuple)), default=1)
-    kwargs.setdefault("handlelength", max(2.0, 1.2 * widest))  # room for each merged curve's sample
-    if outside:
-        _legend_outside(ax, handles=handles, labels=labels, **kwargs)
-    else:
-        ax.legend(handles=handles, labels=labels, **kwargs)
-
-
 # ---------------------------------------------------------------- the figures
 def _fig07_trajectories(run, limits: Limits, ax) -> None:
     t, obj, asv = run["t"], run["object_state"], run["asv_state"]
@@ -300,7 +182,7 @@ def _fig07_trajectories(run, limits: Limits, ax) -> None:
     for q in range(movers.shape[0]):
         ax.plot(movers[q, :, 1], movers[q, :, 0], color=OBSTACLE_COLOUR, ls=":", lw=1.2)
     snapshots = np.unique(np.linspace(0, t.size - 1, N_SNAPSHOTS).round().astype(int))
-    labels = []  # placed once the layout is known, by _place_labels
+    labels = []  # placed once the layout is known, by place_labels
     for k in snapshots:
         north, east, yaw = obj[k, :3]
         ax.add_patch(Polygon(_hull_in_map(north, east, yaw, limits.object_length, limits.object_width),
@@ -309,15 +191,15 @@ def _fig07_trajectories(run, limits: Limits, ax) -> None:
             hull = _hull_in_map(*asv[i, k, :3], limits.asv_length, limits.asv_width)
             ax.add_patch(Polygon(hull, fc=_asv_colour(i), ec="black", lw=0.5, alpha=0.6))
         labels.append(ax.annotate(f"t = {t[k]:.0f} s", (east, north), xytext=(0, 0), textcoords="offset points",
-                                  fontsize=8, bbox=_LABEL_BOX))
+                                  fontsize=8, bbox=LABEL_BOX))
     for q in range(movers.shape[0]):
         # an obstacle that has not moved between snapshots is drawn, and labelled, once
-        for ks in _same_place(movers[q, snapshots], snapshots, 0.5 * radii[q]):
+        for ks in same_place(movers[q, snapshots], snapshots, 0.5 * radii[q]):
             centre_en = (movers[q, ks[0], 1], movers[q, ks[0], 0])
             ax.add_patch(Circle(centre_en, radii[q], fc=OBSTACLE_COLOUR, alpha=0.35))
             when = ", ".join(f"{t[k]:.0f}" for k in ks)
             labels.append(ax.annotate(f"{when} s", centre_en, xytext=(0, 0), textcoords="offset points",
-                                      fontsize=7, color=OBSTACLE_COLOUR, bbox=_LABEL_BOX))
+                                      fontsize=7, color=OBSTACLE_COLOUR, bbox=LABEL_BOX))
     handles, _ = ax.get_legend_handles_labels()
     handles += [
         Patch(fc="dimgrey", alpha=0.6, label="static obstacle"),
@@ -332,61 +214,7 @@ def _fig07_trajectories(run, limits: Limits, ax) -> None:
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.grid(alpha=0.3)
-    return lambda renderer: _place_labels(ax, labels, renderer)
-
-
-_LABEL_BOX = dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.75)
-_LABEL_DIRECTIONS = [(np.cos(a), np.sin(a)) for a in np.radians([0, 180, 90, 270, 45, 135, 225, 315,
-                                                                  22.5, 157.5, 202.5, 337.5])]
-_LABEL_DISTANCES = (10.0, 18.0, 30.0, 45.0, 65.0)  # points from the labelled place
-
-
-def _same_place(points_ne: np.ndarray, snapshots: np.ndarray, tolerance: float) -> list[list[int]]:
-    """Snapshots grouped by place: consecutive ones within ``tolerance`` (m) of the first."""
-    groups: list[list[int]] = []
-    start = None
-    for point, k in zip(points_ne, snapshots):
-        if start is not None and np.linalg.norm(point - start) <= tolerance:
-            groups[-1].append(int(k))
-        else:
-            groups.append([int(k)])
-            start = point
-    return groups
-
-
-def _place_labels(ax, labels: list, renderer) -> None:
-    """Move each label beside its point where it overlaps no other text, stays in the axes
-    and covers as little of the drawing as can be: tried outwards from the point."""
-    inside = ax.get_window_extent(renderer).padded(-2.0)
-    legend = ax.get_legend()
-    taken = []
-    if legend is not None:  # fix the legend where it is, lest it move onto a label
-        box = legend.get_window_extent(renderer)
-        legend.set_loc(tuple(ax.transAxes.inverted().transform((box.x0, box.y0))))
-        taken.append(box.padded(2.0))
-    drawn = np.vstack([np.empty((0, 2))] + [
-        line.get_transform().transform(line.get_xydata()) for line in ax.get_lines()] + [
-        patch.get_verts() for patch in ax.patches])
-    hulls = [patch.get_window_extent(renderer) for patch in ax.patches if isinstance(patch, Polygon)]
-    for label in labels:
-        best = None
-        for distance in _LABEL_DISTANCES:
-            for dx, dy in _LABEL_DIRECTIONS:
-                label.set_ha("left" if dx > 0.3 else "right" if dx < -0.3 else "center")
-                label.set_va("bottom" if dy > 0.3 else "top" if dy < -0.3 else "center")
-                label.xyann = (distance * dx, distance * dy)
-                box = label.get_window_extent(renderer).padded(2.0)
-                cost = (1e6 * sum(box.overlaps(other) for other in taken)
-                        + 1e4 * (box.x0 < inside.x0 or box.x1 > inside.x1 or box.y0 < inside.y0 or box.y1 > inside.y1)
-                        + 50.0 * sum(box.overlaps(hull) for hull in hulls)
-                        + box.count_contains(drawn)  # drawn points the label would cover
-                        + 0.05 * distance)
-                if best is None or cost < best[0]:
-                    best = (cost, label.xyann, label.get_ha(), label.get_va())
-        _, label.xyann, ha, va = best
-        label.set_ha(ha)
-        label.set_va(va)
-        taken.append(label.get_window_extent(renderer).padded(2.0))
+    return lambda renderer: place_labels(ax, labels, renderer)
 
 
 def _obstacle_tracks(run) -> list[tuple[str, np.ndarray, float]]:
@@ -415,9 +243,9 @@ def _fig08_clearances(run, limits: Limits, fig) -> None:
                               color=_asv_colour(i), label=_asv_label(i))
         ax.axhline(limits.object_safety, color=OBJECT_COLOUR, ls="--", lw=1.0, label="object safety")
         ax.axhline(limits.asv_safety, color="tab:red", ls="-.", lw=1.0, label="ASV safety")
-        _show_coinciding(ax, curves)
+        show_coinciding(ax, curves)
         ax.set_ylabel(f"to {label}\n(m)")
-        _curve_legend(ax, fontsize=7)
+        curve_legend(ax, fontsize=7)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
 
@@ -427,7 +255,7 @@ def _fig09_tracking_error(run, limits: Limits, ax) -> None:
     ax.plot(run["t"], error, color=OBJECT_COLOUR, label="object to reference path")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("distance to reference path (m)")
-    _legend_outside(ax, fontsize=8)
+    legend_outside(ax, fontsize=8)
     ax.grid(alpha=0.3)
 
 
@@ -450,8 +278,8 @@ def _fig10_formation(run, limits: Limits, fig) -> None:
     ax_distance.set_ylabel("ASV-object distance (m)")
     ax_distance.set_xlabel("time (s)")
     for ax, curves in ((ax_error, errors), (ax_distance, distances)):
-        _show_coinciding(ax, curves)
-        _curve_legend(ax, fontsize=7)
+        show_coinciding(ax, curves)
+        curve_legend(ax, fontsize=7)
         ax.grid(alpha=0.3)
 
 
@@ -460,10 +288,10 @@ def _fig11_heading_difference(run, limits: Limits, ax) -> None:
     for i, states in enumerate(run["asv_state"]):
         difference = np.degrees(_wrap(states[:, 2] - run["object_state"][:, 2]))
         curves += ax.plot(run["t"], difference, color=_asv_colour(i), label=_asv_label(i))
-    _show_coinciding(ax, curves)
+    show_coinciding(ax, curves)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("ASV yaw - object yaw (deg)")
-    _curve_legend(ax, fontsize=8)
+    curve_legend(ax, fontsize=8)
     ax.grid(alpha=0.3)
 
 
@@ -488,9 +316,9 @@ def _fig12_towline_tension(run, limits: Limits, ax) -> None:
         return
     curves = _towline_plot(run, ax, "towline_tension", 1.0, list(range(run["towline_tension"].shape[1])))
     _limit_lines(ax, None, limits.tension_max, "tension limit")
-    _show_coinciding(ax, curves)
+    show_coinciding(ax, curves)
     ax.set_ylabel("tension (N)")
-    _curve_legend(ax, fontsize=8)
+    curve_legend(ax, fontsize=8)
 
 
 def _fig13_towline_span(run, limits: Limits, ax) -> None:
@@ -499,9 +327,9 @@ def _fig13_towline_span(run, limits: Limits, ax) -> None:
     curves = _towline_plot(run, ax, "towline_span", 1.0, list(range(run["towline_span"].shape[1])))
     if limits.span_range is not None:
         _limit_lines(ax, *limits.span_range, "span range")
-    _show_coinciding(ax, curves)
+    show_coinciding(ax, curves)
     ax.set_ylabel("horizontal span (m)")
-    _curve_legend(ax, fontsize=8)
+    curve_legend(ax, fontsize=8)
 
 
 def _fig14_towline_angle(run, limits: Limits, ax) -> None:
@@ -515,9 +343,9 @@ def _fig14_towline_angle(run, limits: Limits, ax) -> None:
     curves = _towline_plot(run, ax, "towline_angle", np.degrees(1.0), side)
     if limits.angle_range_deg is not None:
         _limit_lines(ax, *limits.angle_range_deg, "angle range")
-    _show_coinciding(ax, curves)
+    show_coinciding(ax, curves)
     ax.set_ylabel("towline angle to object\ncentre line (deg)")
-    _curve_legend(ax, fontsize=8)
+    curve_legend(ax, fontsize=8)
 
 
 def _fig15_iterations_time(run, limits: Limits, ax) -> None:
@@ -578,9 +406,9 @@ def _fig17_velocities(run, limits: Limits, fig) -> None:
         _limit_lines(ax, limits.asv_velocity_min[c] * scale, limits.asv_velocity_max[c] * scale, "ASV limits")
         _limit_lines(ax, limits.object_velocity_min[c] * scale, limits.object_velocity_max[c] * scale,
                      "object limits", style=":")
-        _show_coinciding(ax, curves)
+        show_coinciding(ax, curves)
         ax.set_ylabel(f"{name} ({unit})")
-        _curve_legend(ax, fontsize=7)
+        curve_legend(ax, fontsize=7)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
 
@@ -614,7 +442,7 @@ def _fig19_object_force(run, limits: Limits, fig) -> None:
         high = None if limits.object_force_max is None else limits.object_force_max[c]
         _limit_lines(ax, low, high, "limits")
         ax.set_ylabel(f"{name} ({unit})")
-        _legend_outside(ax, fontsize=8)
+        legend_outside(ax, fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
 

@@ -10,7 +10,8 @@ import pytest
 from matplotlib.patches import StepPatch
 
 from cfot import figures
-from cfot.figures import Limits, _distance_to_path, _hull_in_map, coincidence_tolerance, draw_figure, write_figures
+from cfot.figures import Limits, _distance_to_path, _hull_in_map, draw_figure, write_figures
+from cfot.legible import coincidence_tolerance
 
 FIGURE_NAMES = (
     "fig07_trajectories.png",
