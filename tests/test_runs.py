@@ -1,8 +1,8 @@
 """The physical claims of whole runs (issue: "The transport system in one process").
 
-Rotterdam and a second scenario file (other waypoints, obstacle and speed, no moving
-obstacle), each in both configurations, are run once per test session (3-10 s each)
-and every claim is checked on the recorded results.
+Rotterdam and harbours of other kinds (a channel, a vessel crossing from starboard, a
+gate, a hairpin), each in both configurations, are run once per test session (3-20 s
+each) and every claim is checked on the recorded results.
 """
 
 from __future__ import annotations
@@ -23,7 +23,10 @@ pytestmark = pytest.mark.slow
 
 HERE = Path(__file__).parent / "scenarios"
 TOL = 1e-6  # numerical slack on limits that the plant's states meet to rounding
-CASES = [("rotterdam", "constant"), ("rotterdam", "towline"), (str(HERE / "channel.toml"), "constant"), (str(HERE / "channel.toml"), "towline")]
+#: Rotterdam, and harbours of other kinds (tests/scenarios), in both configurations. The
+#: harbours that fail today (test_harbours.py) join when they pass.
+HARBOURS = ("rotterdam", str(HERE / "channel.toml"), str(HERE / "crossing.toml"), str(HERE / "gate.toml"), str(HERE / "hairpin.toml"))
+CASES = [(name, configuration) for name in HARBOURS for configuration in ("constant", "towline")]
 
 
 @pytest.fixture(scope="module", params=CASES, ids=lambda case: f"{Path(case[0]).stem}-{case[1]}")
