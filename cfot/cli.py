@@ -263,9 +263,25 @@ def _with_force_limits(results_file: Path, config: Config, build) -> dict:
 
 
 def _report_partial(results_file: Path, config: Config, out: Path, args: argparse.Namespace) -> None:
-    """Whatever the plant recorded of a run stopped early: summary and figures, marked incomplete."""
-    from cfot.simulation import build
+    """Whatever the plant recorded of a run stopped early: summary and figures, marked incomplete.
 
+    If the plant died before it wrote results.npz, they are built from its journal.
+    """
+    from cfot.record import JOURNAL, replay_journal
+    from cfot.simulation import build
+    from cfot.world import build_world
+
+    journal = out / JOURNAL
+    if not results_file.exists() and journal.exists():  # the plant died: what it had recorded, step by step
+        try:
+            recorder = replay_journal(build_world(config), journal)
+        except (OSError, ValueError) as err:
+            print(f"cfot run: could not read {journal}: {err}", file=sys.stderr)
+            return
+        died = f"the plant died after step {recorder.steps}"
+        np.savez_compressed(results_file, **recorder.results(False, config.run.damping, died))
+        journal.unlink()
+        print(f"cfot run: {results_file} was built from the plant's journal: {recorder.steps} steps, marked incomplete", file=sys.stderr)
     if not results_file.exists():
         print(f"cfot run: nothing was recorded ({results_file} was not written)", file=sys.stderr)
         return

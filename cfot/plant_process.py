@@ -11,7 +11,9 @@ AsvCommands and the coordinator's ObjectCommand, and integrates one sample:
 - ``realtime``: it advances every Ts / time_scale of wall time with whatever has
   arrived, as on water.
 At the end (the object at rest at the goal, or the time limit) it publishes a
-PlantState with ``done`` and writes results.npz into ``--out``. Stopped before the end
+PlantState with ``done`` and writes results.npz into ``--out``. Until then it appends
+every step to ``--out``/results.journal, flushed, so that even if it is killed the
+steps recorded are on disk (``cfot run`` builds results.npz from them). Stopped before the end
 (SIGINT, SIGTERM, SIGHUP, its launcher gone, a participant that never joined or a
 coordinator never heard from) it does the same with what it has: the last state with
 ``done``, so that the others stop too, and the steps recorded so far, marked
@@ -34,7 +36,7 @@ from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import command_selector, sender_name
 from cfot.protocol.messages import AsvCommand, PlantState
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
-from cfot.record import PROGRESS_PREFIX, Recorder
+from cfot.record import JOURNAL, PROGRESS_PREFIX, Recorder
 from cfot.stopping import StopRequests
 from cfot.world import arrived, build_plant, build_world, initial_states, rest_offsets, step_limit
 
@@ -60,7 +62,12 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     w = build_world(config)
     offsets = rest_offsets(w)
     obj, asvs = initial_states(w, offsets)
-    recorder = Recorder(w, obj, asvs, offsets)
+    out = Path(options.out) if options.out else None
+    journal = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        journal = open(out / JOURNAL, "wb")  # every step, flushed: a crash loses at most the step in progress
+    recorder = Recorder(w, obj, asvs, offsets, journal)
     reached, reason, code = False, "", 0
     with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "plant") as me:
         stop.on_stop(me.interrupt)
@@ -75,10 +82,10 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
             reason, code = str(err), err.code
             log.error("stopping at step %d: %s", recorder.steps, reason)
             _last_word(me, w, recorder)
-    if options.out:
-        out = Path(options.out)
-        out.mkdir(parents=True, exist_ok=True)
+    if out is not None:
         np.savez_compressed(out / "results.npz", **recorder.results(reached, w.run.damping, reason))
+        journal.close()
+        (out / JOURNAL).unlink()  # results.npz holds all of it now
         log.info("results of %d steps%s written to %s", recorder.steps, "" if not reason else " (incomplete)", out / "results.npz")
     return code
 

@@ -10,12 +10,18 @@ is complete (a run stopped early is written too, with ``complete`` false and
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
 
+import msgpack
 import numpy as np
 
 from cfot.plant.simulator import PlantStep
 from cfot.summary import body_offsets
 from cfot.world import World
+
+#: The file beside results.npz that a plant appends each step to while it runs (``replay_journal``).
+JOURNAL = "results.journal"
 
 #: Starts each line of progress the plant process writes on its standard output (``--progress``).
 PROGRESS_PREFIX = "cfot-progress "
@@ -33,8 +39,14 @@ class Progress:
 
 
 class Recorder:
-    def __init__(self, w: World, object_state: np.ndarray, asv_states: np.ndarray, offsets: np.ndarray) -> None:
+    """The run's records, step by step; with a ``journal`` (a binary file open for writing)
+    each step is also appended to it and flushed, so that a crash loses at most the step
+    in progress (``replay_journal`` reads it back)."""
+
+    def __init__(self, w: World, object_state: np.ndarray, asv_states: np.ndarray, offsets: np.ndarray, journal: BinaryIO | None = None) -> None:
         self.world = w
+        self._journal = journal
+        self._write({"start": [_plain(object_state), _plain(asv_states), _plain(offsets)]})
         self.t = [0.0]
         self.obj = [np.array(object_state, float)]
         self.asv = [np.array(asv_states, float)]
@@ -88,9 +100,19 @@ class Recorder:
         self.iterations.append(int(iterations))
         self.seconds.append(float(seconds))
         self.reused.append(np.zeros(len(plant.asv_states)) if reused is None else np.array(reused, float))
+        self._write({"step": [
+            time, _plain(plant.object_state), _plain(plant.asv_states), _plain(plant.object_force), _plain(plant.tension), _plain(plant.span),
+            _plain(tau), _plain(tow), _plain(tension), _plain(span), _plain(angle), _plain(offsets_next), int(iterations), float(seconds),
+            _plain(self.reused[-1]), None if residuals is None else [_plain(r) for r in residuals],
+        ]})
         if residuals is not None and len(residuals[0]) and (self.hardest is None or int(iterations) > self.hardest[0]):
             self.hardest = (int(iterations), tuple(np.array(r, float) for r in residuals))
             self.hardest_step = len(self.iterations) - 1
+
+    def _write(self, record: dict) -> None:
+        if self._journal is not None:
+            self._journal.write(msgpack.packb(record))
+            self._journal.flush()
 
     @property
     def steps(self) -> int:
@@ -134,6 +156,34 @@ class Recorder:
             out["primal_tolerance"] = primal_tol
             out["dual_tolerance"] = dual_tol
         return out
+
+
+def _plain(value):
+    """An array as nested lists of floats, for the journal (None stays None)."""
+    return None if value is None else np.asarray(value, float).tolist()
+
+
+def replay_journal(w: World, path: Path) -> Recorder:
+    """The Recorder a journal was written by, as far as it got (a record cut short by a crash is skipped)."""
+    unpacker = msgpack.Unpacker(raw=False)
+    with open(path, "rb") as f:
+        unpacker.feed(f.read())
+    recorder = None
+    try:
+        for record in unpacker:
+            if "start" in record:
+                recorder = Recorder(w, *(np.array(a) for a in record["start"]))
+            elif recorder is not None and "step" in record:
+                time, obj, asvs, force, tension_p, span_p, tau, tow, tension, span, angle, offsets, iterations, seconds, reused, residuals = record["step"]
+                arr = lambda v: None if v is None else np.array(v, float)  # noqa: E731
+                plant = PlantStep(arr(obj), arr(asvs), arr(force), arr(tension_p), arr(span_p))
+                recorder.step(time, plant, arr(tau), arr(tow), arr(tension), arr(span), arr(angle), arr(offsets), iterations, seconds,
+                              arr(reused), None if residuals is None else tuple(arr(r) for r in residuals))
+    except (ValueError, msgpack.UnpackException):  # the last record, cut short
+        pass
+    if recorder is None:
+        raise ValueError(f"{path}: no start record: not a journal of a run")
+    return recorder
 
 
 def residual_history(per_iteration) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

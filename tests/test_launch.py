@@ -107,6 +107,10 @@ def test_a_plant_killed_mid_run_is_named_at_once(tmp_path):
     assert first.startswith(f"cfot run: plant (pid {plant}) was killed by SIGKILL"), stderr
     assert "coordinator" not in first
     assert gone_within("deadplant", 5.0) == []
+    results = np.load(out / "results.npz")  # built from the plant's journal: the steps it had done
+    steps = results["admm_iterations"].shape[0]
+    assert not results["complete"] and "the plant died" in str(results["stop_reason"]) and steps > 0
+    assert np.all(np.isfinite(results["object_state"])) and results["object_state"].shape[0] == steps + 1
 
 
 def test_run_and_simulate_write_the_same_files_and_arrays(tmp_path):

@@ -1,0 +1,38 @@
+"""The journal a plant appends every step to gives back, after a crash, exactly what the
+run had recorded: the same arrays results.npz would have held for those steps."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cfot.config import load_config
+from cfot.optim.exchange import positions_ahead
+from cfot.record import Recorder, replay_journal, residual_history
+from cfot.simulation import build, initial_states, negotiate, open_step
+
+
+def test_a_journal_replays_to_the_same_results_and_survives_a_cut_record(tmp_path):
+    sim = build(load_config("rotterdam", "towline", "coupled"))  # tensions and spans from the plant
+    obj, asvs, offsets = initial_states(sim)
+    path = tmp_path / "results.journal"
+    with open(path, "wb") as journal:
+        recorder = Recorder(sim.world, obj, asvs, offsets, journal)
+        others = [None] * len(asvs)
+        for k in range(4):
+            words = negotiate(sim, open_step(sim, k * 1.0, obj, asvs, others))
+            record = sim.coordinator.finish()
+            commands = [asv.command(words[i]) for i, asv in enumerate(sim.asvs)]
+            others = [positions_ahead(asv.prediction.states[:, :2]) for asv in sim.asvs]
+            tau, tow = np.array([c[0] for c in commands]), np.array([c[1] for c in commands])
+            step = sim.plant.step(obj, asvs, record.object_force, tau, tow)
+            obj, asvs = step.object_state, step.asv_states
+            recorder.step((k + 1) * 1.0, step, tau, tow, record.tension, record.span, record.angle, record.offsets_next,
+                          record.iterations, 0.01, np.array([0.0, 1.0, 0.0]), residual_history(record.residuals))
+    expected = recorder.results(False, "linear", "stopped")
+    replayed = replay_journal(sim.world, path).results(False, "linear", "stopped")
+    assert set(replayed) == set(expected)
+    for key in expected:
+        np.testing.assert_array_equal(replayed[key], expected[key], err_msg=key)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - 7])  # the last step cut short, as by a crash mid-write
+    assert replay_journal(sim.world, path).steps == 3
