@@ -35,6 +35,7 @@ from cfot.config import Config, ProcessOptions
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import command_selector, sender_name
 from cfot.protocol.messages import AsvCommand, PlantState
+from cfot.plant.vessel import ASV_LIMITS
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 from cfot.record import JOURNAL, PROGRESS_PREFIX, Recorder
 from cfot.stopping import StopRequests
@@ -128,6 +129,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     log.info("everyone joined: %s; %s clock, %d steps at most", ", ".join(everyone), options.clock, step_limit(w))
     last_tau = np.zeros((n, 3))
     last_tow = np.zeros((n, 3))
+    refused = np.zeros(n, dtype=int)  # commands over the vessel's limits, per ASV
     last_object = None
     reached = False
     limit = step_limit(w)
@@ -147,6 +149,8 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         )
         if done:
             log.info("done at step %d: %s", k, "the object reached the goal" if reached else "the time limit, the goal not reached")
+            if refused.any():
+                log.warning("commands refused as over the vessels' limits, per ASV: %s", refused.tolist())
             return reached
         # Lockstep: the coordinator may wait out a deadline in every round of the negotiation.
         # Realtime: a tick every period; the first step, which carries every process's
@@ -158,7 +162,11 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         if not ticking:
             tick = time.monotonic()
         for i in range(n):
-            if i in got:
+            if i in got and not _within_limits(got[i]):
+                log.warning("step %d: refused agent/%d's command: thrust %s over Table 2's %s; applying its last", k, i + 1,
+                            np.round(got[i].tau + got[i].tow, 3).tolist(), list(ASV_LIMITS.force_max))
+                refused[i] += 1
+            elif i in got:
                 last_tau[i], last_tow[i] = got[i].tau, got[i].tow
             else:
                 log.warning("step %d: no command from agent/%d: applying its last", k, i + 1)
@@ -203,6 +211,15 @@ def _report(options: ProcessOptions, k: int, t: float, duration: float, iteratio
             "step %d (t = %.0f s): ADMM iterations median %.0f, max %d; step median %.1f ms, max %.1f ms over the last %d steps",
             k + 1, t, np.median(last), max(last), np.median(ms), ms.max(), len(last),
         )
+
+
+def _within_limits(command: AsvCommand) -> bool:
+    """Whether an ASV's command asks only for what its thrusters can give (Table 2, to rounding).
+
+    A command beyond is refused on receipt: no controller of ours sends one. Whatever is
+    applied is saturated by the plant all the same (cfot.plant.simulator)."""
+    limit = np.asarray(ASV_LIMITS.force_max) * (1 + 1e-9)
+    return bool(np.all(np.abs(command.tow) <= limit) and np.all(np.abs(command.tau + command.tow) <= limit))
 
 
 def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool):

@@ -111,7 +111,7 @@ def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
 def build_plant(w: World) -> Plant:
     """The plant the configuration names (``Config.plant``, one of PLANT_KINDS)."""
     if w.config.plant == "ideal":
-        return IdealPlant(w.object_model, w.asv_model)
+        return IdealPlant(w.object_model, w.asv_model, w.geometry)
     return CoupledPlant(w.object_model, w.asv_model, w.geometry, MODEL_SCALE, lead_line(w.geometry, MODEL_SCALE), w.run.coupled_substeps)
 
 

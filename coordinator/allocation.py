@@ -30,7 +30,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from cfot.optim.qp import QP, SolverError, solve
-from cfot.plant.catenary import Catenary
+from cfot.plant.catenary import TENSION_MAX, Catenary
 from cfot.plant.compiled import compiled
 from cfot.plant.formation import TowGeometry
 
@@ -39,7 +39,7 @@ from cfot.plant.formation import TowGeometry
 class AllocationSettings:
     """Bounds of the allocation (model scale)."""
 
-    tension_max: float = 20.0  # N, F_max (Table 2, 2e7 N full scale)
+    tension_max: float = TENSION_MAX  # N, F_max (Table 2, 2e7 N full scale)
     span_min: float = 0.74  # m, D_H,min (74 m full scale)
     span_max: float = 0.77  # m, D_H,max (77 m full scale)
     angle_min: float = np.deg2rad(20.0)  # rad, theta_min

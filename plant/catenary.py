@@ -284,6 +284,10 @@ class Catenary:
         return _returned(t.reshape(s.shape), scalar), _returned(slope.reshape(s.shape), scalar)
 
 
+#: N, F_max of Table 2 (2e7 N full scale) at 1:100 model scale (forces scale by 100^3):
+#: the most a towline may carry.
+TENSION_MAX = 20.0
+
 #: The paper's towline (Table 2: 76 m, 12 kg/m, EA = 9.2e8 N) at 1:100 model scale:
 #: L = 0.76 m, w = 12 * 9.81 / 1e4 = 0.011772 N/m, EA = 920 N.
 MODEL_SCALE = Catenary.from_full_scale(76.0, 12.0, 9.2e8, 100.0)

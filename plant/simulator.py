@@ -1,5 +1,10 @@
 """The water: integrates the object and the ASVs over one sample, in two fidelities.
 
+Whatever it is told, the plant applies only what the vessels can physically do, as a
+real thruster and a real towline do: each ASV's thrust (own motion plus tow force) is
+saturated at Table 2's force limits, and the force the towlines put on the object at
+what five lines at their largest tension could give (``towline_capacity``).
+
 ``ideal`` (the paper's): each ASV moves by its own-motion input tau_i alone (the tow
 force it delivers cancels the line's pull exactly); the object moves by the towline
 forces the allocation assigned, Gamma F.
@@ -20,9 +25,10 @@ from typing import Protocol
 
 import numpy as np
 
-from cfot.plant.catenary import Catenary
+from cfot.plant.catenary import TENSION_MAX, Catenary
 from cfot.plant.discrete import DiscreteModel
 from cfot.plant.formation import TowGeometry
+from cfot.plant.vessel import ASV_LIMITS, VesselLimits
 
 PLANT_KINDS = ("ideal", "coupled")
 
@@ -46,17 +52,44 @@ class Plant(Protocol):
         ...
 
 
+def saturated(value: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """``value`` clipped to [-limit, limit] (a NaN becomes 0: a thruster told nothing sensible does nothing)."""
+    value = np.nan_to_num(np.asarray(value, float), nan=0.0)
+    return np.clip(value, -np.asarray(limit, float), np.asarray(limit, float))
+
+
+def saturated_thrust(asv_tau: np.ndarray, asv_tow: np.ndarray, limits: VesselLimits = ASV_LIMITS) -> tuple[np.ndarray, np.ndarray]:
+    """Each ASV's own-motion input and tow force [N, 3] as its thrusters deliver them: the tow
+    force and the total thrust tau + tow within ``limits.force_max``, the own motion what is left."""
+    tau = np.nan_to_num(np.asarray(asv_tau, float), nan=0.0)
+    tow = saturated(asv_tow, limits.force_max)
+    total = saturated(tau + tow, limits.force_max)
+    within = total == tau + tow  # what is within the limits is applied exactly as it was sent
+    return np.where(within, tau, total - tow), tow
+
+
+def towline_capacity(geometry: TowGeometry, tension_max: float = TENSION_MAX) -> np.ndarray:
+    """The largest surge, sway force and moment [3] the lines could put on the object, each at
+    ``tension_max`` and pulling whichever way: a bound no allocation can exceed."""
+    lever = np.hypot(geometry.ties[:, 0], geometry.ties[:, 1])
+    n = geometry.n_lines
+    return np.array([n * tension_max, n * tension_max, tension_max * lever.sum()])
+
+
 class IdealPlant:
     kind = "ideal"
 
-    def __init__(self, object_model: DiscreteModel, asv_model: DiscreteModel) -> None:
+    def __init__(self, object_model: DiscreteModel, asv_model: DiscreteModel, geometry: TowGeometry | None = None) -> None:
         self.object_model = object_model
         self.asv_model = asv_model
+        self.capacity = towline_capacity(geometry or TowGeometry())
 
     def step(self, object_state, asv_states, object_force, asv_tau, asv_tow) -> PlantStep:
-        obj = self.object_model.step(object_state, object_force)
-        asvs = np.stack([self.asv_model.step(x, tau) for x, tau in zip(asv_states, asv_tau)])
-        return PlantStep(obj, asvs, np.asarray(object_force, float).copy())
+        force = saturated(object_force, self.capacity)
+        tau, _ = saturated_thrust(asv_tau, asv_tow)
+        obj = self.object_model.step(object_state, force)
+        asvs = np.stack([self.asv_model.step(x, u) for x, u in zip(asv_states, tau)])
+        return PlantStep(obj, asvs, force)
 
 
 class CoupledPlant:
@@ -108,8 +141,7 @@ class CoupledPlant:
         """Integrate the joint state; ``object_force`` (the allocation's) is not used: the lines decide."""
         obj = np.asarray(object_state, float).copy()
         asvs = np.asarray(asv_states, float).copy()
-        asv_tau = np.asarray(asv_tau, float)
-        asv_tow = np.asarray(asv_tow, float)
+        asv_tau, asv_tow = saturated_thrust(asv_tau, asv_tow)
         h = self.object_model.dt / self.substeps
         mean_force = np.zeros(3)
         for _ in range(self.substeps):
