@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cfot.optim.admm import AdmmSettings, Residuals, residuals
+from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
@@ -83,6 +83,7 @@ class AsvController:
         self._seed_states: np.ndarray | None = None  # [H, 6] the last plan's states x(0..H-1) of the next step
         self._seed_model: Linearisation | None = None  # its Jacobians give the feedback that holds the seed to them
         self._dual = np.zeros((H, 3))
+        self._penalty = 1.0  # this step's rho is self.rho times this (residual balancing)
         self._qp: HorizonQP | None = None
         self._word: CoordinatorWord | None = None
         self._origin = np.zeros(3)
@@ -184,6 +185,7 @@ class AsvController:
         )
         self._qp.warm = warm
         self._dual = self.admm.dual_decay * shifted(self._dual)
+        self._penalty = 1.0
         self._word = word
         self._prediction = self._qp.solve([self._target(word)])
         return AsvReply(self._prediction, self._dual.copy(), None)
@@ -191,6 +193,11 @@ class AsvController:
     def respond(self, word: CoordinatorWord) -> AsvReply:
         """Step 3 for the coordinator's word at iteration s, then step 1 for s+1."""
         res = self.conclude(word)
+        penalty = balanced_penalty(self._penalty, res, self.admm)
+        if penalty != self._penalty:  # the coordinator makes the same change on its side
+            self._dual *= self._penalty / penalty
+            self._penalty = penalty
+            self._qp.set_consensus_weight(0, self.Q + self.rho * penalty)
         self._qp.set_box_centres([word.expected[:, :2]])
         self._prediction = self._qp.solve([self._target(word)])
         return AsvReply(self._prediction, self._dual.copy(), res)
@@ -238,7 +245,8 @@ class AsvController:
 
     def _target(self, word: CoordinatorWord) -> np.ndarray:
         """|eta - z|_Q^2 + |eta - z + u|_rho^2 = |eta - (z - rho u / (Q + rho))|_(Q + rho)^2 + const."""
-        return word.expected - self._dual * (self.rho / (self.Q + self.rho))
+        rho = self.rho * self._penalty
+        return word.expected - self._dual * (rho / (self.Q + rho))
 
     def _feed_forward(self, word: CoordinatorWord) -> tuple[np.ndarray, np.ndarray]:
         """tau_ff(l), l = 0..H-1, and nu(l), l = 1..H, of moving with the object's plan at the formation point."""

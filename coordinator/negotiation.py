@@ -26,7 +26,7 @@ import numpy as np
 
 from cfot.coordinator.allocation import Allocation, Allocator
 from cfot.coordinator.object_mpc import ObjectController, ReferenceClock, formation_poses
-from cfot.optim.admm import AdmmSettings, Residuals, residuals
+from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import Encounter, forecast
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import Plan, shifted
@@ -80,6 +80,7 @@ class Coordinator:
         self._iteration = 0
         self._pending: tuple | None = None  # the object QP to build: set by begin, built by prepare
         self._history: list[list[Residuals]] = []
+        self._penalty = np.ones(n_asv)  # rho per ASV is admm.rho times this (residual balancing)
         self._first = True
         self.horizon = H
 
@@ -102,6 +103,7 @@ class Coordinator:
         opening = Plan(states=lin.states.copy(), inputs=lin.inputs.copy(), slack=np.zeros(0))
         self._iteration = 0
         self._history = []
+        self._penalty = np.ones(self.n_asv)  # rho per ASV is admm.rho times this (residual balancing)
         self._words = self._words_for(opening, self.allocation.allocate(seed), asv_yaw=None)
         return self._words
 
@@ -148,6 +150,13 @@ class Coordinator:
         res = [self._residuals(reply, word, before, i) for i, (reply, word, before) in enumerate(zip(replies, self._words, previous))]
         self._history.append(res)
         final = all(r.converged for r in res) or self._iteration >= self.max_iterations
+        if not final:
+            # Each ASV applies the same rule to the same residuals in its step 3.
+            for i, r in enumerate(res):
+                penalty = balanced_penalty(self._penalty[i], r, self.admm)
+                if penalty != self._penalty[i]:
+                    self._penalty[i] = penalty
+                    self.controller.set_penalty(i, penalty)
         return self._words, final
 
     def _residuals(self, reply: AsvReply, word: CoordinatorWord, before: CoordinatorWord, i: int) -> Residuals:

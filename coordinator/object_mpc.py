@@ -215,6 +215,11 @@ class ObjectController:
                 bounds.append(np.full(H, bound))
         return HalfPlanes(np.concatenate(steps), np.vstack(normals), np.concatenate(bounds), self.settings.slack)
 
+    def set_penalty(self, index: int, scale: float) -> None:
+        """ASV ``index``'s consensus term with rho times ``scale`` (residual balancing), from the next solve on."""
+        assert self._qp is not None, "prepare() first"
+        self._qp.set_consensus_weight(index, self.rho * scale)
+
     def solve(self, targets: np.ndarray) -> Plan:
         """The object's plan given each ASV's eta_i + u_i [N, H, 3]."""
         assert self._qp is not None, "prepare() first"

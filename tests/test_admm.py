@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from cfot.optim.admm import AdmmSettings, Residuals, pose_difference, residuals
+from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, pose_difference, residuals
 
 H = 10
 SETTINGS = AdmmSettings()
@@ -161,3 +161,31 @@ def test_settings_accept_the_edges():
     AdmmSettings(max_iterations=1)
     AdmmSettings(dual_decay=0.0)
     AdmmSettings(dual_decay=1.0)
+
+
+@pytest.mark.parametrize(
+    "primal, dual, expected",
+    [
+        (0.2, 0.001, 2.0),  # primal 20x its tolerance, dual 0.1x: rho doubles (Boyd et al. 2011, 3.4.1)
+        (0.02, 0.5, 1.0),  # dual dominates: rho would halve, but never below its base value
+        (0.05, 0.05, 1.0),  # within balance_ratio of each other: rho stays
+        (0.005, 0.005, 1.0),  # converged: rho stays
+    ],
+)
+def test_residual_balancing_moves_rho_towards_the_larger_residual(primal, dual, expected):
+    """balanced_penalty: the factor on rho from one ASV's residuals against their tolerances (0.01 each)."""
+    res = Residuals(primal=primal, dual=dual, primal_tolerance=0.01, dual_tolerance=0.01)
+    assert balanced_penalty(1.0, res, SETTINGS) == expected
+
+
+def test_residual_balancing_halves_rho_and_stops_at_its_bounds():
+    """From 4 x rho, a dominant dual halves it; a dominant primal never takes it past balance_max."""
+    dual_heavy = Residuals(primal=0.02, dual=0.5, primal_tolerance=0.01, dual_tolerance=0.01)
+    primal_heavy = Residuals(primal=0.5, dual=0.0, primal_tolerance=0.01, dual_tolerance=0.01)
+    assert balanced_penalty(4.0, dual_heavy, SETTINGS) == 2.0
+    assert balanced_penalty(SETTINGS.balance_max, primal_heavy, SETTINGS) == SETTINGS.balance_max
+
+
+def test_balancing_settings_are_checked():
+    with pytest.raises(ValueError, match="balance_ratio"):
+        AdmmSettings(balance_ratio=1.0)

@@ -304,3 +304,22 @@ def test_halfplanes_join_widens_position_rows():
     assert joined.penalty.linear == 2.0
     empty = HalfPlanes.join([HalfPlanes.empty()], SlackPenalty(linear=3.0))
     assert empty.step.shape == (0,) and empty.penalty.linear == 3.0
+
+
+def test_a_consensus_weight_changed_in_place_equals_the_qp_built_with_it(lin):
+    """set_consensus_weight (residual balancing's rho change) gives the Hessian and linear term
+    of the QP built with the new weight from the start, for the same targets."""
+    ref = reference(lin)
+    rng = np.random.default_rng(41)
+    G = np.broadcast_to(np.eye(3), (H, 3, 3)).copy()
+    G[:, 0, 2] = 0.3  # a formation-like map: the position moves with the yaw
+    c = rng.normal(size=(H, 3)) * 0.1
+    target = lin.states[1:, :3] + rng.normal(size=(H, 3)) * 0.05
+    before, after = np.array([10.0, 10.0, 50.0]), np.array([40.0, 40.0, 200.0])
+    changed = build(lin, ref, consensus=[ConsensusTerm(G, c, before)])
+    changed.set_consensus_weight(0, after)
+    built = build(lin, ref, consensus=[ConsensusTerm(G, c, after)])
+    a, b = changed.qp([target]), built.qp([target])
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(a.q, b.q, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(changed.solve([target]).inputs, built.solve([target]).inputs, atol=1e-9)

@@ -30,6 +30,9 @@ class AdmmSettings:
     max_iterations: int = 20
     rho: tuple[float, float, float] = (10.0, 10.0, 50.0)  # penalty per pose component (north, east, yaw); both sides use it
     dual_decay: float = 0.0  # scaled duals carried to the next step, shifted, times this (0: reset)
+    balance_ratio: float = 10.0  # mu of residual balancing: rho moves when one residual (over its tolerance) is this many times the other
+    balance_step: float = 2.0  # tau of residual balancing: the factor rho moves by
+    balance_max: float = 1000.0  # rho is kept within [1, balance_max] times its base value
 
     def __post_init__(self) -> None:
         if not (self.eps_abs > 0 and self.eps_rel >= 0):
@@ -38,6 +41,8 @@ class AdmmSettings:
             raise ValueError(f"AdmmSettings.rho must be three positive numbers, got {self.rho!r}")
         if isinstance(self.max_iterations, bool) or not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"AdmmSettings.max_iterations must be a positive integer, got {self.max_iterations!r}")
+        if not (self.balance_ratio > 1.0 and self.balance_step >= 1.0 and self.balance_max >= 1.0):
+            raise ValueError("AdmmSettings: balance_ratio must exceed 1, balance_step and balance_max be at least 1")
         if not 0.0 <= self.dual_decay <= 1.0:
             raise ValueError(f"AdmmSettings.dual_decay must be in [0, 1], got {self.dual_decay!r}")
 
@@ -81,3 +86,23 @@ def residuals(
         primal_tolerance=float(root + settings.eps_rel * scale),
         dual_tolerance=float(root + settings.eps_rel * np.linalg.norm(scaled_dual)),
     )
+
+
+def balanced_penalty(scale: float, res: Residuals, settings: AdmmSettings) -> float:
+    """The factor on rho for the next iteration: residual balancing (Boyd et al. 2011, section 3.4.1).
+
+    rho is doubled (``balance_step``) while the primal residual, over its tolerance, is more
+    than ``balance_ratio`` times the dual residual over its own, and halved in the opposite
+    case, within [1, ``balance_max``] times its base value. Each ASV and the coordinator
+    apply the rule to the same residuals, so both sides of a consensus term keep the same
+    rho; whoever holds the scaled dual u = lambda / rho rescales it by old / new.
+    """
+    if res.converged:
+        return scale
+    primal = res.primal / res.primal_tolerance
+    dual = res.dual / res.dual_tolerance
+    if primal > settings.balance_ratio * dual:
+        return min(scale * settings.balance_step, settings.balance_max)
+    if dual > settings.balance_ratio * primal:
+        return max(scale / settings.balance_step, 1.0)
+    return scale

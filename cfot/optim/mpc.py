@@ -53,6 +53,17 @@ class ConsensusTerm:
 
 
 @dataclass
+class ConsensusMap:
+    """A consensus term as the condensed QP holds it: M [3H, 3H] maps the input deviation to
+    G eta, ``base`` [H, 3] is its value at the seed, ``weight`` [3] the current rho."""
+
+    M: np.ndarray
+    base: np.ndarray
+    weight: np.ndarray
+    MtW: np.ndarray  # [n, 3H]: M' W padded to the decision vector
+
+
+@dataclass
 class HalfPlanes:
     """Rows n' P(l) >= b on predicted positions P(l) (l = 1..H), softened by one slack.
 
@@ -123,7 +134,7 @@ class HorizonQP:
     u: np.ndarray
     lb: np.ndarray
     ub: np.ndarray
-    consensus_maps: list[tuple[np.ndarray, np.ndarray]]  # per term: (M' W [n, 3H], base [H, 3])
+    consensus_maps: list[ConsensusMap]
     n_slack: int
     box_maps: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)  # (first row, axes, seed positions, half widths)
     warm: QPSolution | None = None
@@ -140,12 +151,28 @@ class HorizonQP:
     def horizon(self) -> int:
         return self.S.shape[0]
 
+    def set_consensus_weight(self, index: int, weight: np.ndarray) -> None:
+        """Give consensus term ``index`` the weight ``weight`` [3] (an ADMM penalty change):
+        its Hessian block and its map to the linear term follow; the rest of the QP stays."""
+        term = self.consensus_maps[index]
+        weight = np.asarray(weight, float)
+        H = self.horizon
+        M = term.M
+        n_u = M.shape[1]
+        change = np.tile(weight - term.weight, H)
+        P = self.P.copy()
+        P[:n_u, :n_u] += M.T @ (M * change[:, None])
+        self.P = P
+        MtW = np.zeros_like(term.MtW)
+        MtW[:n_u] = (M * np.tile(weight, H)[:, None]).T
+        self.consensus_maps[index] = ConsensusMap(M=M, base=term.base, weight=weight, MtW=MtW)
+
     def qp(self, targets: list[np.ndarray] | None = None) -> QP:
         q = self.q0.copy()
-        for (MtW, base), target in zip(self.consensus_maps, targets or []):
-            a = base - target
+        for term, target in zip(self.consensus_maps, targets or []):
+            a = term.base - target
             a[:, 2] = wrap_angle(a[:, 2])
-            q += MtW @ a.ravel()
+            q += term.MtW @ a.ravel()
         return QP(self.P, q, self.C, self.l, self.u, self.lb, self.ub)
 
     def solve(self, targets: list[np.ndarray] | None = None, solver: str = "daqp") -> Plan:
@@ -186,7 +213,7 @@ class HorizonStructure:
     n_rows: int
     groups: int
     first_box_group: int
-    consensus_maps: list[tuple[np.ndarray, np.ndarray]]
+    consensus_maps: list[ConsensusMap]
 
 
 def build_horizon_qp(
@@ -251,12 +278,12 @@ def horizon_structure(
     for term in consensus:
         _check("consensus.G", term.G, (H, 3, 3))
         M = np.matmul(term.G, S_pose).reshape(3 * H, n_u)  # [3H, n_u]
+        base = np.einsum("hij,hj->hi", term.G, seed[:, :3]) + term.c
         MW = M * np.tile(np.asarray(term.weight, float), H)[:, None]
         P[:n_u, :n_u] += M.T @ MW
-        base = np.einsum("hij,hj->hi", term.G, seed[:, :3]) + term.c
         MtW = np.zeros((n, 3 * H))
         MtW[:n_u] = MW.T
-        maps.append((MtW, base))
+        maps.append(ConsensusMap(M=M, base=base, weight=np.asarray(term.weight, float), MtW=MtW))
 
     # Velocity bounds (soft): l - seed <= S_vel delta (+/- s) <= u - seed.
     A_vel = S_vel.reshape(3 * H, n_u)
@@ -348,7 +375,7 @@ def complete(
         u=np.concatenate(rows_u),
         lb=lb,
         ub=ub,
-        consensus_maps=st.consensus_maps,
+        consensus_maps=list(st.consensus_maps),
         n_slack=st.groups,
         box_maps=box_maps,
     )
