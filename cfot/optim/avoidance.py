@@ -118,7 +118,12 @@ def static_halfplanes(
         back = -enc.tangent
         side = enc.side * starboard_of(enc.tangent)
         L = rel[near] @ back  # > 0 before the obstacle
-        on_ramp = np.abs(L) <= flat + clearance / np.tan(slope)
+        y = rel[near] @ side  # > 0 on the chosen side
+        # A side row only where the vessel approaches along the encounter's path: one
+        # already a clearance beyond the obstacle on the other side (coming from another
+        # leg, or starting there) would be asked to cross to the chosen side at once, an
+        # infeasible row whose slack (one per group) then freed every other row too.
+        on_ramp = (np.abs(L) <= flat + clearance / np.tan(slope)) & (y >= -clearance)
         tangent = rel[near] / np.maximum(dist[near], 1e-9)[:, None]
         sign = np.where(L > flat, 1.0, np.where(L < -flat, -1.0, 0.0))
         n = np.sin(slope) * sign[:, None] * back + np.cos(slope * np.abs(sign))[:, None] * side
@@ -141,8 +146,9 @@ def moving_halfplanes(
     safety: float,
     reach: float = 6.0,
     penalty: SlackPenalty = SlackPenalty(),
+    horizon_time: float = 10.0,
 ) -> HalfPlanes:
-    """Half-planes against moving obstacles with right of way.
+    """Half-planes against moving obstacles with right of way (``horizon_time``: s, H_p Ts).
 
     ``centres`` and ``velocities`` are [Q, H, 2]: each obstacle's predicted centre and
     velocity at the steps of ``predicted`` [H, 2].
@@ -163,8 +169,14 @@ def moving_halfplanes(
             ahead[moving] = v[near][moving] / speed[moving, None]
             along = np.einsum("ij,ij->i", n, ahead)
             # A normal pointing ahead of the obstacle would let the vessel cross its bow:
-            # keep only the part across its track.
-            fix = moving & (along > 0)
+            # keep only the part across its track, where the vessel is within what the
+            # obstacle covers over the horizon ahead of it. Farther ahead the row across
+            # its track asked the vessel to be off the track line at once, however far
+            # the obstacle still was: an infeasible row, which (once its slack was priced
+            # as a last resort) threw the object into a spin. There the separating tangent
+            # holds, and the row across the track takes over as the obstacle comes near.
+            ahead_distance = np.einsum("ij,ij->i", rel[near], ahead)
+            fix = moving & (along > 0) & (ahead_distance <= clearance + speed * horizon_time)
             if fix.any():
                 n[fix] = n[fix] - along[fix, None] * ahead[fix]
                 norm = np.hypot(n[fix, 0], n[fix, 1])
