@@ -32,6 +32,7 @@ import numpy as np
 from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
 from cfot.optim.exchange import AsvReply, CoordinatorWord
+from cfot.optim.velocity_filter import FilteredInput, filter_velocity
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from cfot.plant.discrete import DiscreteModel, Linearisation
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
@@ -90,6 +91,7 @@ class AsvController:
         self._prediction: Plan | None = None
         self._applied: Plan | None = None
         self._structure: HorizonStructure | None = None  # built by prepare(), completed by open()
+        self.last_filter: FilteredInput | None = None  # what the velocity filter did to the last command
 
     @property
     def horizon(self) -> int:
@@ -239,7 +241,13 @@ class AsvController:
         tow = word.tow[0]
         lo = np.asarray(self.limits.force_min) - tow
         hi = np.asarray(self.limits.force_max) - tow
-        tau = np.clip(plan.first_input, np.minimum(lo, hi), hi)
+        lo = np.minimum(lo, hi)
+        # The plan bounds the linearised prediction's velocities; the filter holds the box
+        # on the nonlinear model one sample on (surge u >= 0 included, Table 2).
+        self.last_filter = filter_velocity(
+            self.model, self._qp.lin.states[0], plan.first_input, lo, hi, self.limits.velocity_min, self.limits.velocity_max
+        )
+        tau = self.last_filter.tau
         self._applied = None
         return tau, tow.copy()
 

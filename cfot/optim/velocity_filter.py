@@ -1,0 +1,94 @@
+"""A one-step safety filter for the velocity box, on the nonlinear model.
+
+The MPC bounds its *linearised* prediction's velocities; the plant integrates the
+nonlinear model, and the difference (Coriolis coupling, mostly: m22 v r in surge) put
+ASVs that planned u = 0 exactly at u = -0.002 m/s in the plant. Velocities have
+relative degree one: the velocity one sample on is a smooth, nearly affine function of
+the input held over the sample, nu(k+1) = g(x(k), tau), with d nu(k+1)/d tau = B_nu
+invertible (positive definite M^-1 dt to first order). So the input can be corrected
+to put nu(k+1) inside the box exactly, on the nonlinear model, by a few Newton steps of
+
+    min |tau' - tau|^2  s.t.  lo <= g(x, tau) + B_nu (tau' - tau) <= hi,  tau' in the thrust box
+
+each a 3-variable QP. Where the thrust box leaves no such input (the bound cannot be
+held), the filter returns the input closest to it and says so: the caller counts and
+logs that step. The velocity box is then forward invariant whenever the thrust left
+after the tow force can overcome damping and Coriolis at the bound, which Table 2's
+10 N / 2 N m can at the ASV's 0.7 m/s, 20 deg/s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cfot.optim.qp import QP, QPError, solve
+from cfot.plant.discrete import DiscreteModel
+
+INSIDE = 1e-7  # m/s, rad/s: the filter aims this far inside the box, so rounding cannot leave it
+
+
+@dataclass(frozen=True)
+class FilteredInput:
+    tau: np.ndarray  # [3] the input to apply
+    corrected: bool  # the MPC's input would have left the box and was changed
+    feasible: bool  # the next velocity lies inside the box (on the model)
+
+
+def filter_velocity(
+    model: DiscreteModel,
+    state: np.ndarray,
+    tau: np.ndarray,
+    tau_lower: np.ndarray,
+    tau_upper: np.ndarray,
+    velocity_lower: np.ndarray,
+    velocity_upper: np.ndarray,
+    iterations: int = 4,
+) -> FilteredInput:
+    """``tau`` [3] changed as little as possible so that the model's velocity one sample on stays in the box."""
+    lo = np.asarray(velocity_lower, float) + INSIDE
+    hi = np.asarray(velocity_upper, float) - INSIDE
+    t_lo, t_hi = np.asarray(tau_lower, float), np.asarray(tau_upper, float)
+    tau0 = np.clip(np.asarray(tau, float), t_lo, t_hi)
+    current = tau0
+    if not np.all(np.isfinite(state)) or not np.all(np.isfinite(tau0)):
+        return FilteredInput(current, False, False)
+    nu = model.step(state, current)[3:]
+    if np.all(nu >= lo - INSIDE) and np.all(nu <= hi + INSIDE):
+        return FilteredInput(current, False, True)
+    for _ in range(iterations):
+        _, _, B = model.jacobians(state, current)
+        Bv = B[3:, :]
+        # variables d = tau' - tau0; rows Bv (tau0 + d - current) within [lo - nu, hi - nu]
+        shift = Bv @ (tau0 - current)
+        qp = QP(
+            P=np.eye(3), q=np.zeros(3), C=Bv,
+            l=lo - nu - shift, u=hi - nu - shift,
+            lb=t_lo - tau0, ub=t_hi - tau0,
+        )
+        try:
+            d = solve(qp).x
+        except QPError:
+            break
+        current = tau0 + d
+        nu = model.step(state, current)[3:]
+        if np.all(nu >= lo - INSIDE) and np.all(nu <= hi + INSIDE):
+            return FilteredInput(current, True, True)
+    # No input in the thrust box holds the box: the one that comes closest (brake hardest).
+    best = _closest(model, state, tau0, t_lo, t_hi, lo, hi)
+    return FilteredInput(best, True, False)
+
+
+def _closest(model, state, tau0, t_lo, t_hi, lo, hi) -> np.ndarray:
+    """The thrust-box input minimising the velocity's violation of the box, linearised at tau0."""
+    nu = model.step(state, tau0)[3:]
+    _, _, B = model.jacobians(state, tau0)
+    Bv = B[3:, :]
+    target = np.clip(nu, lo, hi)
+    # least squares |Bv d - (target - nu)| over the box, by a QP in d with a small proximal term
+    qp = QP(P=Bv.T @ Bv + 1e-9 * np.eye(3), q=-Bv.T @ (target - nu), C=np.zeros((0, 3)), l=np.zeros(0), u=np.zeros(0), lb=t_lo - tau0, ub=t_hi - tau0)
+    try:
+        return tau0 + solve(qp).x
+    except QPError:
+        return tau0
