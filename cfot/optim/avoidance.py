@@ -146,9 +146,8 @@ def moving_halfplanes(
     safety: float,
     reach: float = 6.0,
     penalty: SlackPenalty = SlackPenalty(),
-    horizon_time: float = 10.0,
 ) -> HalfPlanes:
-    """Half-planes against moving obstacles with right of way (``horizon_time``: s, H_p Ts).
+    """Half-planes against moving obstacles with right of way.
 
     ``centres`` and ``velocities`` are [Q, H, 2]: each obstacle's predicted centre and
     velocity at the steps of ``predicted`` [H, 2].
@@ -169,14 +168,8 @@ def moving_halfplanes(
             ahead[moving] = v[near][moving] / speed[moving, None]
             along = np.einsum("ij,ij->i", n, ahead)
             # A normal pointing ahead of the obstacle would let the vessel cross its bow:
-            # keep only the part across its track, where the vessel is within what the
-            # obstacle covers over the horizon ahead of it. Farther ahead the row across
-            # its track asked the vessel to be off the track line at once, however far
-            # the obstacle still was: an infeasible row, which (once its slack was priced
-            # as a last resort) threw the object into a spin. There the separating tangent
-            # holds, and the row across the track takes over as the obstacle comes near.
-            ahead_distance = np.einsum("ij,ij->i", rel[near], ahead)
-            fix = moving & (along > 0) & (ahead_distance <= clearance + speed * horizon_time)
+            # keep only the part across its track.
+            fix = moving & (along > 0)
             if fix.any():
                 n[fix] = n[fix] - along[fix, None] * ahead[fix]
                 norm = np.hypot(n[fix, 0], n[fix, 1])
