@@ -28,7 +28,8 @@ import zenoh
 
 from cfot.protocol.codec import encode, message_key
 from cfot.protocol.errors import Interrupted, ReceiveTimeout, Reject, SessionError
-from cfot.protocol.inbox import Inbox
+from cfot.protocol.faults import FaultInjector, FaultLink, FaultPlan
+from cfot.protocol.inbox import DropStats, Inbox
 from cfot.protocol.keys import ROOT, alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
 from cfot.protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
 
@@ -66,6 +67,7 @@ class Subscription:
         callback: Callable[[Message], None] | None = None,
         capacity: int = DEFAULT_CAPACITY,
         skip_prefix: str | None = None,
+        faults: FaultLink | None = None,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"a subscription holds at least one message, not {capacity}")
@@ -80,6 +82,7 @@ class Subscription:
         self._pending: deque[tuple[str, bytes]] = deque()
         self._wake_key = wake_key(selector)
         self._skip = skip_prefix  # samples on keys that start so are dropped unread (not counted)
+        self._faults = faults  # the injected faults every sample taken passes through (None: none)
         self._closed = False
         handler = self._on_sample if callback is not None else zenoh.handlers.RingChannel(CHANNEL_FACTOR * capacity)
         try:
@@ -97,30 +100,61 @@ class Subscription:
         return key
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        faults = self._faults
+        if faults is not None and _is_wake(sample):  # the alarm: held samples are due
+            self._deliver(faults.due())
+            return
         key = self._wanted(sample)
         if key is None:
             return
-        message = self.inbox.accept(key, sample.payload.to_bytes())
-        if message is None:
-            return
-        try:
-            self._callback(message)
-        except Exception:
-            _log.exception("callback on %s failed on a %s", self.selector, message.kind.name)
+        if faults is None:
+            self._deliver([(key, sample.payload.to_bytes())])
+        else:
+            self._deliver(faults.admit(key, sample.payload.to_bytes()))
+
+    def _deliver(self, samples: list[tuple[str, bytes]]) -> None:
+        """Check samples and hand the good ones to the callback (on a zenoh thread)."""
+        for key, data in samples:
+            message = self.inbox.accept(key, data)
+            if message is None:
+                continue
+            try:
+                self._callback(message)
+            except Exception:
+                _log.exception("callback on %s failed on a %s", self.selector, message.kind.name)
+        faults = self._faults
+        if faults is not None:  # a held sample is delivered by the alarm's wake when due
+            due = faults.next_due()
+            if due < math.inf:
+                try:
+                    self._alarm.arm(self, due)
+                except SessionError:  # closed or interrupted: held samples are lost with it
+                    pass
 
     def _take(self, sample: zenoh.Sample) -> None:
         """Keep a sample from the channel for reading (if it is one to read)."""
         key = self._wanted(sample)
         if key is None:
             return
-        self._pending.append((key, sample.payload.to_bytes()))
+        if self._faults is None:
+            self._keep(key, sample.payload.to_bytes())
+        else:
+            for key, data in self._faults.admit(key, sample.payload.to_bytes()):
+                self._keep(key, data)
+
+    def _keep(self, key: str, data: bytes) -> None:
+        self._pending.append((key, data))
         if len(self._pending) > self._capacity:
             dropped, _ = self._pending.popleft()  # the oldest
             self.inbox.count_drop(Reject.OVERFLOW, dropped, f"queue of {self._capacity} full")
 
     def _pull(self) -> None:
         """Take the samples the channel holds now, without waiting (at most as many as it
-        holds when full: a flood that refills it as fast cannot keep the reader here)."""
+        holds when full: a flood that refills it as fast cannot keep the reader here);
+        first the held samples whose time has come."""
+        if self._faults is not None:
+            for key, data in self._faults.due():
+                self._keep(key, data)
         for _ in range(CHANNEL_FACTOR * self._capacity):
             try:
                 sample = self._subscriber.try_recv()
@@ -131,7 +165,7 @@ class Subscription:
             self._take(sample)
 
     def _wait(self, deadline: float) -> bool:
-        """Block until a sample comes (kept) or ``deadline`` passes (False)."""
+        """Block until a sample comes (taken, maybe held by the faults) or ``deadline`` passes (False)."""
         self._alarm.arm(self, deadline)
         try:
             while True:
@@ -182,8 +216,10 @@ class Subscription:
                     return message
                 if time.monotonic() >= deadline:  # a stream of samples that do not match
                     raise self._timeout(timeout, where)
-            if time.monotonic() >= deadline or not self._wait(deadline):
+            if time.monotonic() >= deadline:
                 raise self._timeout(timeout, where)
+            # A held (delayed) sample ends the wait when it is due: the loop then takes it.
+            self._wait(deadline if self._faults is None else min(deadline, self._faults.next_due()))
 
     def _timeout(self, timeout: float, where: object) -> ReceiveTimeout:
         return ReceiveTimeout(
@@ -407,6 +443,9 @@ class Participant:
             since the epoch, so that a restarted process keeps counting upwards and is
             not mistaken by receivers for a stale one.
         clock: Wall clock for ``sent_at`` (s since the epoch).
+        faults: The message faults of the run (``protocol.faults``): injected into the
+            samples this participant's subscriptions take, by the rules whose receiver
+            pattern names it. None: none.
     """
 
     def __init__(
@@ -418,6 +457,7 @@ class Participant:
         *,
         first_seq: int | None = None,
         clock: Callable[[], float] = time.time,
+        faults: FaultPlan | None = None,
     ) -> None:
         self.session = session
         self.run = check_run_id(run)
@@ -434,6 +474,25 @@ class Participant:
         self._alarm = _Alarm(session)  # its thread starts with the first wait
         self._token: zenoh.LivelinessToken | None = None
         self._closed = False
+        self.faults = FaultInjector(faults or FaultPlan(), self.sender)
+        """What this participant's links inject, and the record of it (``faults.events``, ``faults.totals()``)."""
+
+    def set_time(self, t: float) -> None:
+        """The run's simulated time now (s): the time of the fault rules' windows."""
+        self.faults.set_time(t)
+
+    def inbox_stats(self) -> dict[str, DropStats]:
+        """Each subscription's inbox counters, by selector (a later one on the same selector gets ``#2``)."""
+        with self._lock:
+            subscriptions = list(self._subscriptions)
+        out: dict[str, DropStats] = {}
+        for subscription in subscriptions:
+            name, n = subscription.selector, 1
+            while name in out:
+                n += 1
+                name = f"{subscription.selector}#{n}"
+            out[name] = subscription.inbox.stats()
+        return out
 
     def key(self, topic: str) -> str:
         """The key on which this participant publishes ``topic``."""
@@ -526,6 +585,7 @@ class Participant:
         subscription = Subscription(
             self.session, selector, inbox=inbox, alarm=self._alarm, callback=callback,
             capacity=capacity, skip_prefix=None if include_own else f"{ROOT}/{self.run}/{self.sender}/",
+            faults=self.faults.link(selector),
         )
         with self._lock:
             self._subscriptions.append(subscription)
