@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from cfot.config import Config, ProcessOptions
+from cfot.link_record import write_link_record
 from cfot.optim.avoidance import forecast
 from cfot.optim.exchange import positions_ahead, shifted_word
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
@@ -82,13 +83,15 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     # The others' commands of the last step reach the plant and this agent at about the same
     # time; one that has not come within this grace is taken as lost (its sender is quiet).
     grace = 0.25 * options.round_timeout(dt)
-    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "agent", index) as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "agent", index, faults=options.fault_plan()) as me:
         stop.on_stop(me.interrupt)
         try:
             return _follow(w, asv, options, me, index, timeout, grace)
         except Interrupted as err:
             log.warning("agent/%d: stopping: %s", index, err)
             return stop.exit_code or 1
+        finally:
+            write_link_record(me, options.link_log, log)
 
 
 def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeout: float, grace: float) -> int:
@@ -107,6 +110,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
             log.error("agent/%d: the plant went quiet: %s", index, err)
             return 1
         state = message.payload
+        me.set_time(state.time)
         if state.done:
             log.info("agent/%d: the plant's last word at step %d: done", index, message.header.step)
             return 0

@@ -56,6 +56,37 @@ def _seconds(text: str) -> float:
     return value
 
 
+def _probability(text: str) -> float:
+    """A probability: a number in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1], got {text!r}")
+    return value
+
+
+def _delay(text: str) -> tuple[float, float]:
+    """``SECONDS[:JITTER]``: a delay and the most a drawn extra delay adds."""
+    from cfot.protocol.faults import FaultError, parse_delay
+
+    try:
+        return parse_delay(text)
+    except FaultError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _fault_plan(args: argparse.Namespace, options) -> None:
+    """Refuse a faults file that cannot be used (UsageError ``cfot: FILE: key: ...``), before anything starts."""
+    from cfot.protocol.faults import FaultError
+
+    try:
+        options.fault_plan()
+    except FaultError as err:
+        raise UsageError(str(err)) from None
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -166,7 +197,7 @@ def _report(results, config: Config, out: Path, args: argparse.Namespace, meta: 
     return 1 if verdict.outcome == "failed" else 0
 
 
-def _options(args: argparse.Namespace, out: str | None = None, progress: bool = False):
+def _options(args: argparse.Namespace, out: str | None = None, progress: bool = False, link_log: str | None = None):
     from cfot.config import ProcessOptions
 
     return ProcessOptions(
@@ -181,6 +212,14 @@ def _options(args: argparse.Namespace, out: str | None = None, progress: bool = 
         out=out if out is not None else getattr(args, "out", None),
         progress=progress,
         log_level=args.log_level,
+        drop=args.drop,
+        delay=args.delay[0],
+        jitter=args.delay[1],
+        duplicate=args.duplicate,
+        reorder=args.reorder,
+        seed=args.seed,
+        faults=args.faults,
+        link_log=link_log if link_log is not None else getattr(args, "link_log", None),
     )
 
 
@@ -193,6 +232,10 @@ def _participant(args: argparse.Namespace) -> int:
     n = build_world(config).geometry.n_asv
     if args.command == "agent" and not 1 <= args.id <= n:
         raise UsageError(f"agent: --id must be 1..{n}, got {args.id}")
+    options = _options(args, progress=getattr(args, "progress", False))
+    _fault_plan(args, options)
+    if args.link_log:
+        _make_out(_out_dir(args.link_log, args.link_log))
     if args.command == "plant" and args.out:
         _make_out(_out_dir(args.out, args.out))
     try:
@@ -200,7 +243,6 @@ def _participant(args: argparse.Namespace) -> int:
         zenoh_config(connection)  # every endpoint and the config file checked now, not at the session's opening
     except ConfigError as err:
         raise UsageError(f"{args.command}: {err}") from None
-    options = _options(args, progress=getattr(args, "progress", False))
     try:
         if args.command == "plant":
             from cfot.plant_process import main as plant_main
@@ -231,10 +273,11 @@ def _run(args: argparse.Namespace) -> int:
     config = _config(args)  # refuses a bad file before anything starts
     scenario = config.scenario
     out = _out_dir(args.out, f"runs/{scenario.name}-{args.config}-{args.plant}-distributed")
+    options = _options(args, out=str(out), link_log=str(out / "logs"))
+    _fault_plan(args, options)
     _make_out(out)
     results_file = out / "results.npz"
     results_file.unlink(missing_ok=True)
-    options = _options(args, out=str(out))
     bar, update = _progress_bar(f"{scenario.name} ({args.config}, {args.plant}, distributed)", args.quiet)
     try:
         with bar:
@@ -251,7 +294,14 @@ def _run(args: argparse.Namespace) -> int:
         print(f"cfot run: the plant exited with code {outcome.plant_code} without writing {results_file}", file=sys.stderr)
         return 3
     results = _with_force_limits(results_file, config, build)
-    return _report(results, config, out, args, {"clock": args.clock, "distributed": True})
+    return _report(results, config, out, args, _run_meta(args, out))
+
+
+def _run_meta(args: argparse.Namespace, out: Path) -> dict:
+    """What summary.json says of a distributed run beside its results: the clock, and the links' totals."""
+    from cfot.link_record import totals
+
+    return {"clock": args.clock, "distributed": True, "link": totals(out / "logs")}
 
 
 def _with_force_limits(results_file: Path, config: Config, build) -> dict:
@@ -289,7 +339,7 @@ def _report_partial(results_file: Path, config: Config, out: Path, args: argpars
     if results["admm_iterations"].shape[0] == 0:
         print(f"cfot run: the run was stopped before its first step; {results_file} holds the start only", file=sys.stderr)
         return
-    _report(results, config, out, args, {"clock": args.clock, "distributed": True})
+    _report(results, config, out, args, _run_meta(args, out))
 
 
 def _campaign(args: argparse.Namespace) -> int:
@@ -343,6 +393,13 @@ def _process_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-scale", type=_seconds, default=1.0, help="realtime: simulated seconds per wall second (positive)")
     p.add_argument("--deadline", type=_seconds, default=10.0, help="s a lockstep wait lasts before a message counts as lost")
     p.add_argument("--startup", type=_seconds, default=60.0, help="s the plant waits for every participant to join")
+    faults = p.add_argument_group("message faults (injected where each participant receives; protocol/README.md)")
+    faults.add_argument("--drop", type=_probability, default=0.0, metavar="P", help="probability that a sample is lost, on every link")
+    faults.add_argument("--delay", type=_delay, default=(0.0, 0.0), metavar="S[:J]", help="s every sample is held, plus up to J s drawn uniformly")
+    faults.add_argument("--duplicate", type=_probability, default=0.0, metavar="P", help="probability that a sample arrives twice")
+    faults.add_argument("--reorder", type=_probability, default=0.0, metavar="P", help="probability that a sample is passed by the next one")
+    faults.add_argument("--seed", type=int, default=0, help="seed of the fault draws (each participant's are seeded by it and its name)")
+    faults.add_argument("--faults", metavar="FILE", default=None, help="a faults file: TOML [[rule]] tables, a plan per link and time window")
 
 
 DESCRIPTIONS = {
@@ -385,6 +442,7 @@ def parser() -> argparse.ArgumentParser:
         _process_flags(part)
         add_connection_arguments(part)
         _log_flag(part)
+        part.add_argument("--link-log", metavar="DIR", default=None, help="write this participant's fault log and inbox counts into DIR at its end")
         if name == "plant":
             part.add_argument("--out", help="directory for results.npz")
             part.add_argument("--progress", action="store_true", help="write a line of progress per step on standard output (for cfot run)")

@@ -29,6 +29,7 @@ from cfot.plant.reference import ReferenceSettings
 from cfot.plant.scenario import Scenario, ScenarioError, load_scenario, override
 from cfot.plant.simulator import PLANT_KINDS
 from cfot.plant.vessel import DAMPING_KINDS
+from cfot.protocol.faults import Fault, FaultPlan, FaultRule, load_rules
 
 #: The paper's two configurations: "constant" (straight massless lines at fixed offsets)
 #: and "towline" (the side lines sized by the elastic catenary, Eqs. (6)-(7)).
@@ -127,6 +128,14 @@ class ProcessOptions:
     out: str | None = None  # the plant writes results.npz here
     progress: bool = False  # the plant writes a line of progress per step on standard output (for cfot run's bar)
     log_level: str = "info"  # the least severe log lines each process writes
+    drop: float = 0.0  # probability that a sample is lost, on every link
+    delay: float = 0.0  # s every sample is held, on every link
+    jitter: float = 0.0  # s, up to which a uniformly drawn extra delay is added
+    duplicate: float = 0.0  # probability that a sample arrives twice, on every link
+    reorder: float = 0.0  # probability that a sample is passed by the next one, on every link
+    seed: int = 0  # the seed of every participant's fault draws
+    faults: str | None = None  # a faults file (TOML [[rule]] tables: a plan per link), beside the flags' rule
+    link_log: str | None = None  # directory where each participant writes its fault log and inbox counts at its end
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -135,6 +144,18 @@ class ProcessOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+        Fault(drop=self.drop, delay=self.delay, jitter=self.jitter, duplicate=self.duplicate, reorder=self.reorder)  # FaultError
+
+    def fault_plan(self) -> FaultPlan:
+        """The run's message faults: the flags' rule (every link, all the time), then the file's rules.
+
+        Raises FaultError naming the file and the key if the file is refused.
+        """
+        flags = Fault(drop=self.drop, delay=self.delay, jitter=self.jitter, duplicate=self.duplicate, reorder=self.reorder)
+        rules = (FaultRule(flags),) if flags.active else ()
+        if self.faults:
+            rules += load_rules(self.faults)
+        return FaultPlan(rules=rules, seed=self.seed)
 
     def config(self) -> Config:
         """The run's configuration, from the scenario and the choices these options name."""

@@ -63,7 +63,14 @@ def _common(options: ProcessOptions) -> list[str]:
         "--deadline", repr(options.deadline),
         "--startup", repr(options.startup),
         "--log-level", options.log_level,
-    ]  # fmt: skip
+        "--drop", repr(options.drop),
+        "--delay", f"{options.delay!r}:{options.jitter!r}",
+        "--duplicate", repr(options.duplicate),
+        "--reorder", repr(options.reorder),
+        "--seed", str(options.seed),
+    ] + (["--faults", options.faults] if options.faults else []) + (
+        ["--link-log", options.link_log] if options.link_log else []
+    )  # fmt: skip
 
 
 def commands(options: ProcessOptions, n_asv: int, router: bool = False) -> dict[str, list[str]]:

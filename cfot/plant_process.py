@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from cfot.config import Config, ProcessOptions
+from cfot.link_record import write_link_record
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import command_selector, sender_name
 from cfot.protocol.messages import AsvCommand, PlantState
@@ -70,7 +71,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
         journal = open(out / JOURNAL, "wb")  # every step, flushed: a crash loses at most the step in progress
     recorder = Recorder(w, obj, asvs, offsets, journal)
     reached, reason, code = False, "", 0
-    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "plant") as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "plant", faults=options.fault_plan()) as me:
         stop.on_stop(me.interrupt)
         try:
             reached = _run(w, options, me, recorder, obj, asvs)
@@ -83,6 +84,8 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
             reason, code = str(err), err.code
             log.error("stopping at step %d: %s", recorder.steps, reason)
             _last_word(me, w, recorder)
+        finally:
+            write_link_record(me, options.link_log, log)
     if out is not None:
         np.savez_compressed(out / "results.npz", **recorder.results(reached, w.run.damping, reason))
         journal.close()
@@ -136,6 +139,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     tick = time.monotonic()
     for k in range(limit + 1):
         t = k * dt
+        me.set_time(t)
         done = reached or k == limit
         me.publish(
             PlantState(

@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from cfot.config import Config, ProcessOptions
+from cfot.link_record import write_link_record
 from cfot.optim.admm import Residuals
 from cfot.optim.exchange import AsvReply, stand_in
 from cfot.optim.mpc import Plan
@@ -40,13 +41,15 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     timeout = options.round_timeout(scenario.dt)
     # Realtime: the negotiation must end well inside the plant's tick.
     budget = 0.5 * scenario.dt / options.time_scale if options.clock == "realtime" else None
-    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "coordinator") as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "coordinator", faults=options.fault_plan()) as me:
         stop.on_stop(me.interrupt)
         try:
             return _negotiate(coordinator, w, options, me, timeout, budget)
         except Interrupted as err:
             log.warning("stopping: %s", err)
             return stop.exit_code or 1
+        finally:
+            write_link_record(me, options.link_log, log)
 
 
 def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout: float, budget: float | None) -> int:
@@ -64,6 +67,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
             log.error("the plant went quiet: %s", err)
             return 1
         state = message.payload
+        me.set_time(state.time)
         if state.done:
             log.info("the plant's last word at step %d: done", message.header.step)
             return 0
