@@ -256,3 +256,31 @@ def test_a_final_plan_that_repeats_the_words_answered_applies_the_plan_they_were
         assert [first.header.iteration, second.header.iteration, command.header.iteration] == [1, 2, 1]
         assert np.array_equal(command.payload.positions, first.payload.states[:, :2])
         assert not np.array_equal(command.payload.positions, second.payload.states[:, :2])
+
+
+def test_a_run_that_loses_predictions_on_the_way_completes_and_records_what_was_lost(tmp_path):
+    """cfot run on Rotterdam, lockstep, --seed 1, a faults file that loses 5 % of the predictions on their
+    way to the coordinator (--deadline 0.2): the run completes; the coordinator's fault log lists each
+    prediction lost, summary.json adds them up, and each lost prediction was stood in for (reused)."""
+    import json
+
+    faults = tmp_path / "lossy.toml"
+    faults.write_text('[[rule]]\nsender = "agent/*"\nreceiver = "coordinator"\ntopic = "prediction"\ndrop = 0.05\n')
+    out = tmp_path / "lossy"
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--out", str(out), "--no-figures", "--run", "lossy",
+         "--deadline", "0.2", "--faults", str(faults), "--seed", "1"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"]
+    events = [json.loads(line) for line in (out / "logs" / "coordinator.faults.jsonl").read_text().splitlines()]
+    assert len(events) > 10
+    assert {(e["fault"], e["receiver"], e["key"].rsplit("/", 1)[1]) for e in events} == {("drop", "coordinator", "prediction")}
+    link = summary["link"]
+    assert link["seed"] == 1 and link["injected"]["drop"] == len(events)
+    assert set(link["by_participant"]) == {"plant", "coordinator", "agent/1", "agent/2", "agent/3"}
+    assert all(p["injected"]["drop"] == 0 for name, p in link["by_participant"].items() if name != "coordinator")
+    assert summary["reused_predictions"] >= len(events)
+    assert link["accepted"] > 0 and isinstance(link["refused"], dict)

@@ -186,3 +186,23 @@ def test_every_subcommand_has_a_description():
     sub = next(a for a in parser()._actions if a.dest == "command")  # argparse has no public accessor
     for name, p in sub.choices.items():
         assert p.description and len(p.description) > 40, name
+
+
+def test_the_launcher_passes_every_fault_flag_to_every_participant_and_each_accepts_them(tmp_path):
+    """commands(): each participant's command line carries --drop, --delay, --duplicate, --reorder,
+    --seed, --faults and --link-log, and each subcommand parses them back to the same options."""
+    from cfot.cli import _options, parser
+    from cfot.config import ProcessOptions
+    from cfot.launch import commands
+
+    faults = tmp_path / "link.toml"
+    faults.write_text('[[rule]]\nreceiver = "coordinator"\ndrop = 0.5\n')
+    options = ProcessOptions(run="flags", drop=0.1, delay=0.2, jitter=0.05, duplicate=0.3, reorder=0.4, seed=9, faults=str(faults), link_log=str(tmp_path / "logs"))
+    argvs = commands(options, 3)
+    assert set(argvs) == {"plant", "coordinator", "agent/1", "agent/2", "agent/3"}
+    for name, argv in argvs.items():
+        args = parser().parse_args(argv[3:])  # after python -m cfot.cli
+        told = _options(args)
+        for field in ("drop", "delay", "jitter", "duplicate", "reorder", "seed", "faults", "link_log"):
+            assert getattr(told, field) == getattr(options, field), (name, field)
+        assert told.fault_plan() == options.fault_plan()
