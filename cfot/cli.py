@@ -108,30 +108,30 @@ def _config(args: argparse.Namespace) -> Config:
         raise UsageError(str(err)) from None
 
 
-def _out_dir(text: str | None, default: str) -> Path:
+def _out_dir(text: str | None, default: str, flag: str = "--out") -> Path:
     """The output directory, checked before anything is written: creatable, or a writable directory."""
     out = Path(text or default)
     if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a directory")
+        raise UsageError(f"{flag} {out}: exists and is not a directory")
     ancestor = out
     while not ancestor.exists():
         ancestor = ancestor.parent
     if not ancestor.is_dir():
-        raise UsageError(f"--out {out}: {ancestor} is not a directory")
+        raise UsageError(f"{flag} {out}: {ancestor} is not a directory")
     if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise UsageError(f"--out {out}: {ancestor} cannot be written")
+        raise UsageError(f"{flag} {out}: {ancestor} cannot be written")
     return out
 
 
-def _make_out(out: Path) -> None:
+def _make_out(out: Path, flag: str = "--out") -> None:
     """Create the checked output directory (UsageError naming it if the system refuses)."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".cfot-write-test"
+        probe = out / f".cfot-write-test-{os.getpid()}"  # the processes of a run may probe one directory at once
         probe.write_text("")
         probe.unlink()
     except OSError as err:
-        raise UsageError(f"--out {out}: cannot be written ({err.strerror or err})") from None
+        raise UsageError(f"{flag} {out}: cannot be written ({err.strerror or err})") from None
 
 
 def _progress_bar(desc: str, quiet: bool):
@@ -235,7 +235,7 @@ def _participant(args: argparse.Namespace) -> int:
     options = _options(args, progress=getattr(args, "progress", False))
     _fault_plan(args, options)
     if args.link_log:
-        _make_out(_out_dir(args.link_log, args.link_log))
+        _make_out(_out_dir(args.link_log, args.link_log, "--link-log"), "--link-log")
     if args.command == "plant" and args.out:
         _make_out(_out_dir(args.out, args.out))
     try:
