@@ -29,6 +29,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from cfot.protocol.errors import ConfigError, KeyFormatError
 from cfot.protocol.keys import parse_key
@@ -209,6 +210,16 @@ def load_rules(path: str | Path) -> tuple[FaultRule, ...]:
     return tuple(rules)
 
 
+class _Odds(NamedTuple):
+    """The rules that apply to one sample, combined (not checked again: each rule was)."""
+
+    drop: float
+    delay: float
+    jitter: float
+    duplicate: float
+    reorder: float
+
+
 @dataclass
 class _Stream:
     """One key's samples on one link: their generator and how many have come."""
@@ -254,8 +265,8 @@ class FaultInjector:
         """The link of a subscription to ``selector``, or None if no rule can touch it."""
         return FaultLink(self, selector) if self.rules else None
 
-    def fault_of(self, key: str) -> tuple[Fault, str]:
-        """The fault the rules that apply now give a sample on ``key`` (several combine), and its sender."""
+    def fault_of(self, key: str) -> tuple[_Odds, str]:
+        """What the rules that apply now do to a sample on ``key`` (several combine), and its sender."""
         try:
             parts = parse_key(key)
             sender, topic = parts.sender, parts.topic
@@ -268,7 +279,7 @@ class FaultInjector:
                 f = rule.fault
                 drop, duplicate, reorder = drop * (1 - f.drop), duplicate * (1 - f.duplicate), reorder * (1 - f.reorder)
                 delay, jitter = delay + f.delay, jitter + f.jitter
-        return Fault(drop=1 - drop, delay=delay, jitter=jitter, duplicate=1 - duplicate, reorder=1 - reorder), sender
+        return _Odds(drop=1 - drop, delay=delay, jitter=jitter, duplicate=1 - duplicate, reorder=1 - reorder), sender
 
     def record(self, fault: str, key: str, sender: str, n: int, **extra: object) -> None:
         with self._lock:
