@@ -72,6 +72,11 @@ class Reject(enum.Enum):
         "Inbox only: a duplicate or out-of-order message (seq not above the last one "
         "seen).",
     )
+    SEQ_AHEAD = (
+        "seq_ahead",
+        "Inbox only: a seq beyond the receiver's clock (microseconds since the epoch) by more "
+        "than SEQ_SKEW: no sender counts that far, and accepting it would lock the real one out.",
+    )
     OVERFLOW = (
         "overflow",
         "Inbox only: the receiver's queue was full and the oldest message was dropped.",

@@ -19,6 +19,7 @@ from cfot.protocol.errors import Reject, RejectedMessage
 from cfot.protocol.messages import Kind, Message
 
 LOG_INTERVAL = 5.0  # s, the least time between two log lines for one reason
+SEQ_SKEW = 10.0  # s: a seq may run ahead of the receiver's clock by this much (clocks of hosts apart, NTP-synchronised)
 MAX_TRACKED_KEYS = 1024  # keys with their own drop counters; the others share OTHER_KEYS
 MAX_TRACKED_STREAMS = 4096  # (run, sender, kind) streams whose last seq is remembered
 OTHER_KEYS = "<other keys>"
@@ -44,7 +45,11 @@ class Inbox:
     """Turns ``(key, payload bytes)`` into a checked Message, or drops it.
 
     A message is stale (dropped) unless its ``seq`` is above the last one accepted from
-    the same sender for the same kind in the same run. Streams are tracked per kind, not
+    the same sender for the same kind in the same run. A sender's seq starts at its start
+    time in microseconds since the epoch and counts one a message, so it never runs ahead
+    of the clock: a seq more than ``seq_skew`` seconds ahead of the receiver's clock is
+    refused (``seq_ahead``) rather than taken as the stream's last, which would have
+    locked the real sender out; a sender that restarts starts above its old seq. Streams are tracked per kind, not
     only per sender, so that a sender's messages on two keys (which zenoh may deliver
     in either order if their priorities differ) do not shadow each other.
 
@@ -54,6 +59,8 @@ class Inbox:
             reason, with the number of drops not logged since).
         log_interval: Seconds between two log lines for the same reason.
         clock: Monotonic clock for the rate limit (injectable for tests).
+        wall_clock: Nanoseconds since the epoch, what a seq is measured against (injectable).
+        seq_skew: Seconds a seq may run ahead of ``wall_clock``.
     """
 
     def __init__(
@@ -63,11 +70,15 @@ class Inbox:
         logger: logging.Logger | None = None,
         log_interval: float = LOG_INTERVAL,
         clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], int] = time.time_ns,
+        seq_skew: float = SEQ_SKEW,
     ) -> None:
         self.name = name
         self._logger = logger or _log
         self._log_interval = log_interval
         self._clock = clock
+        self._wall_clock = wall_clock
+        self._seq_skew_us = int(seq_skew * 1e6)
         self._lock = threading.Lock()
         self._accepted = 0
         self._by_reason: Counter[Reject] = Counter()
@@ -86,6 +97,10 @@ class Inbox:
                 self.count_drop(error.reason, key_text, error.detail)
                 return None
             header = message.header
+            limit = self._wall_clock() // 1000 + self._seq_skew_us
+            if header.seq > limit:
+                self.count_drop(Reject.SEQ_AHEAD, key_text, f"seq {header.seq} from {header.sender}, over {limit} (the clock + {self._seq_skew_us / 1e6:g} s)")
+                return None
             stream = (header.run, header.sender, header.kind)
             with self._lock:
                 last = self._last_seq.get(stream)

@@ -52,6 +52,22 @@ def test_duplicate_and_out_of_order_messages_are_stale():
     assert stats.by_key == {KEY: {Reject.STALE: 2}}
 
 
+def test_a_seq_far_ahead_of_the_clock_is_refused_and_does_not_lock_the_real_sender_out():
+    """A forged message with seq 10^18 (a valid one otherwise) is refused; the real sender, whose
+    seq counts up from its start time in microseconds, goes on being accepted; one that restarts too."""
+    now_ns = 1_800_000_000 * 10**9
+    inbox = Inbox(wall_clock=lambda: now_ns)
+    started_us = now_ns // 1000 - 5_000_000  # started 5 s ago
+    assert inbox.accept(KEY, with_seq(PREDICTION, started_us)) is not None
+    assert inbox.accept(KEY, with_seq(PREDICTION, 10**18)) is None
+    assert inbox.accept(KEY, with_seq(PREDICTION, started_us + 1)) is not None, "the real sender was locked out"
+    assert inbox.accept(KEY, with_seq(PREDICTION, now_ns // 1000 + 9_000_000)) is not None  # within the skew: a clock a little ahead
+    restarted = now_ns // 1000 + 9_500_000  # a sender that restarts counts from its new start time
+    assert inbox.accept(KEY, with_seq(PREDICTION, restarted)) is not None
+    stats = inbox.stats()
+    assert stats.by_reason == {Reject.SEQ_AHEAD: 1} and stats.accepted == 4
+
+
 def test_seq_is_tracked_per_sender_and_kind_and_run():
     inbox = Inbox()
     heartbeat = MESSAGES[Kind.HEARTBEAT]  # also from agent/2

@@ -245,7 +245,7 @@ CASES: dict[Reject, list[tuple[str, bytes, str | None]]] = {
     ],
 }
 
-INBOX_ONLY = {Reject.STALE, Reject.OVERFLOW, Reject.INTERNAL}  # tested in the inbox tests
+INBOX_ONLY = {Reject.STALE, Reject.SEQ_AHEAD, Reject.OVERFLOW, Reject.INTERNAL}  # tested in the inbox tests
 
 
 def test_every_reason_has_cases():
