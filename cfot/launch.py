@@ -149,7 +149,8 @@ def launch(
                 process = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, start_new_session=True)
                 children.append(Child(name, process))
             plant = next(c for c in children if c.name == "plant")
-            reader = threading.Thread(target=_read_progress, args=(plant.process.stdout, on_progress), name="cfot-progress", daemon=True)
+            plant_done = threading.Event()
+            reader = threading.Thread(target=_read_progress, args=(plant.process.stdout, on_progress, plant_done), name="cfot-progress", daemon=True)
             reader.start()
             while stop.reason is None:
                 code = plant.process.poll()
@@ -159,8 +160,14 @@ def launch(
                     break
                 for child in children:
                     rc = child.process.poll()
-                    if child is not plant and rc is not None and rc != 0:  # 0 only after the plant's last word
+                    if child is plant or rc is None:
+                        continue
+                    if rc != 0:
                         raise LaunchError(_death(child, rc, log_dir))
+                    if not plant_done.is_set():  # 0, but before the plant ended the run: it ended early
+                        time.sleep(POLL)  # the plant's word may be on its way through the pipe
+                        if not plant_done.is_set():
+                            raise LaunchError(_death(child, rc, log_dir, early=True))
                 time.sleep(POLL)
             if stop.reason is not None:  # passed on as it came, so that the plant records the same reason
                 forwarded = stop.exit_code - 128 if stop.exit_code - 128 in SIGNALS else signal.SIGTERM
@@ -183,10 +190,12 @@ def launch(
             stop_all(children, STOP_GRACE)
 
 
-def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = False) -> str:
+def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = False, early: bool = False) -> str:
     """What to say of a participant that ended as it should not have."""
     how = f"was killed by {_signal_name(-code)}" if code < 0 else f"exited with code {code}"
     when = "after the run ended" if after_end else "before the run ended"
+    if early:
+        when = "before the plant ended the run (told by a forged 'done'?)"
     return f"{child.name} (pid {child.process.pid}) {how} {when}{_tail(log_dir, child)}"
 
 
@@ -197,16 +206,20 @@ def _signal_name(number: int) -> str:
         return f"signal {number}"
 
 
-def _read_progress(stream, on_progress: Callable[[Progress], None] | None) -> None:
-    """The plant's lines of progress, as they come, until it closes its standard output."""
+def _read_progress(stream, on_progress: Callable[[Progress], None] | None, plant_done: threading.Event) -> None:
+    """The plant's lines of progress, as they come, until it closes its standard output;
+    ``plant_done`` is set when the plant says it ends the run."""
     for line in stream:
         text = line.decode(errors="replace").strip()
-        if not text.startswith(PROGRESS_PREFIX.strip()) or on_progress is None:
+        if not text.startswith(PROGRESS_PREFIX.strip()):
             continue
         try:
             fields = json.loads(text[len(PROGRESS_PREFIX.strip()) :])
-            on_progress(Progress(**fields))
-        except (ValueError, TypeError):
+            if fields.get("done"):
+                plant_done.set()
+            elif on_progress is not None:
+                on_progress(Progress(**fields))
+        except (ValueError, TypeError, AttributeError):
             continue
 
 

@@ -79,11 +79,11 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
         except Interrupted as err:
             reason, code = str(err), stop.exit_code or 1
             log.warning("stopping at step %d: %s", recorder.steps, reason)
-            _last_word(me, w, recorder)
+            _last_word(me, w, recorder, options)
         except _Stop as err:
             reason, code = str(err), err.code
             log.error("stopping at step %d: %s", recorder.steps, reason)
-            _last_word(me, w, recorder)
+            _last_word(me, w, recorder, options)
         finally:
             write_link_record(me, options.link_log, log)
     if out is not None:
@@ -94,8 +94,9 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     return code
 
 
-def _last_word(me: Participant, w, recorder: Recorder) -> None:
+def _last_word(me: Participant, w, recorder: Recorder, options: ProcessOptions) -> None:
     """Tell the others the run is over (a PlantState with ``done``, at the last state recorded)."""
+    _announce_done(options)
     t = recorder.t[-1]
     scenario = w.scenario
     try:
@@ -141,6 +142,8 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         t = k * dt
         me.set_time(t)
         done = reached or k == limit
+        if done:
+            _announce_done(options)
         me.publish(
             PlantState(
                 time=t,
@@ -197,15 +200,27 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     return reached
 
 
+def _progress_line(line: dict) -> None:
+    """One line for the launcher on standard output."""
+    try:
+        sys.stdout.write(PROGRESS_PREFIX + json.dumps(line) + "\n")
+        sys.stdout.flush()
+    except OSError:  # the reader (the launcher) is gone: the run goes on, unreported
+        sys.stdout = open(os.devnull, "w")
+
+
+def _announce_done(options: ProcessOptions) -> None:
+    """Tell the launcher, before the others hear it, that the plant ends the run: a
+    participant that exits after this has followed the plant's last word; one that exits
+    before has ended early (a forged ``done``, a crash that exited 0)."""
+    if options.progress:
+        _progress_line({"done": True})
+
+
 def _report(options: ProcessOptions, k: int, t: float, duration: float, iterations: int, seconds: float, reused: int, recorder: Recorder) -> None:
     """The step's progress: a JSON line on standard output for the launcher's bar, and a log line now and then."""
     if options.progress:
-        line = {"step": k, "fraction": min(1.0, t / duration) if duration > 0 else 1.0, "iterations": int(iterations), "step_seconds": float(seconds), "reused": reused}
-        try:
-            sys.stdout.write(PROGRESS_PREFIX + json.dumps(line) + "\n")
-            sys.stdout.flush()
-        except OSError:  # the reader (the launcher) is gone: the run goes on, unreported
-            sys.stdout = open(os.devnull, "w")
+        _progress_line({"step": k, "fraction": min(1.0, t / duration) if duration > 0 else 1.0, "iterations": int(iterations), "step_seconds": float(seconds), "reused": reused})
     if k == 0:
         log.info("first step done: %d ADMM iterations, %.1f ms", iterations, 1e3 * seconds)
     elif (k + 1) % LOG_EVERY == 0:

@@ -206,3 +206,31 @@ def test_the_launcher_passes_every_fault_flag_to_every_participant_and_each_acce
         for field in ("drop", "delay", "jitter", "duplicate", "reorder", "seed", "faults", "link_log"):
             assert getattr(told, field) == getattr(options, field), (name, field)
         assert told.fault_plan() == options.fault_plan()
+
+
+def _fake_run(monkeypatch, tmp_path, plant: str, agent: str):
+    """launch() over stand-in participants (real processes): a plant and an agent given as Python code."""
+    import cfot.launch
+    from cfot.config import ProcessOptions
+
+    py = [sys.executable, "-c"]
+    monkeypatch.setattr(cfot.launch, "commands", lambda *a, **k: {"coordinator": py + ["import time; time.sleep(0.6)"], "agent/1": py + [agent], "plant": py + [plant]})
+    return lambda: cfot.launch.launch(ProcessOptions(run="fake", out=str(tmp_path)), 1, log_dir=tmp_path / "logs")
+
+
+def test_a_participant_that_exits_before_the_plant_ends_the_run_is_named_at_once(monkeypatch, tmp_path):
+    """As after a forged 'done': an agent exits 0 while the plant runs on. cfot run names it and stops the rest."""
+    from cfot.launch import LaunchError
+
+    launch = _fake_run(monkeypatch, tmp_path, plant="import time; time.sleep(60)", agent="pass")
+    started = time.monotonic()
+    with pytest.raises(LaunchError, match=r"agent/1 \(pid \d+\) exited with code 0 before the plant ended the run"):
+        launch()
+    assert time.monotonic() - started < 10.0
+
+
+def test_participants_that_exit_after_the_plants_last_word_end_the_run_well(monkeypatch, tmp_path):
+    words = 'import time; print("cfot-progress {\\"done\\": true}", flush=True); time.sleep(1.0)'
+    launch = _fake_run(monkeypatch, tmp_path, plant=words, agent="import time; time.sleep(0.3)")
+    outcome = launch()
+    assert outcome.plant_code == 0 and outcome.stopped is None
