@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -35,7 +36,7 @@ from cfot.config import Config, ProcessOptions
 from cfot.link_record import write_link_record
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import command_selector, sender_name
-from cfot.protocol.messages import AsvCommand, PlantState
+from cfot.protocol.messages import AsvCommand, ObjectCommand, PlantState
 from cfot.plant.vessel import ASV_LIMITS
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 from cfot.record import JOURNAL, PROGRESS_PREFIX, Recorder
@@ -165,7 +166,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         ticking = options.clock == "realtime" and k > 0
         tick += period
         deadline = tick if ticking else time.monotonic() + options.deadline * (admm.max_iterations + 2)
-        got, object_command = _gather(commands, k, n, deadline, not ticking)
+        got, object_command = _gather(commands, k, n, deadline, not ticking, options.deadline)
         if not ticking:
             tick = time.monotonic()
         for i in range(n):
@@ -179,8 +180,9 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
                 log.warning("step %d: no command from agent/%d: applying its last", k, i + 1)
         if object_command is not None:
             last_object = object_command
-        elif last_object is None:
-            raise _Stop(f"step {k}: no word from the coordinator, and none before", 1)
+        elif last_object is None:  # lost at the start: the lines hold nothing until the coordinator is heard
+            log.warning("step %d: no word from the coordinator, and none before: no towline force on the object", k)
+            last_object = _no_tow(w.geometry.n_lines, recorder.offsets[-1], n)
         else:
             log.warning("step %d: no object command: applying the last", k)
         oc = last_object
@@ -232,6 +234,16 @@ def _report(options: ProcessOptions, k: int, t: float, duration: float, iteratio
         )
 
 
+def _no_tow(m: int, offsets: np.ndarray, n: int) -> ObjectCommand:
+    """The object's command when none has ever come: no force, the formation where it is."""
+    zeros = np.zeros(0)
+    return ObjectCommand(
+        tau=np.zeros(3), towline_tension=np.zeros(m), towline_span=np.zeros(m), towline_angle=np.zeros(m),
+        formation_offsets=np.asarray(offsets, float), iterations=0, step_seconds=0.0, reused_predictions=np.zeros(n),
+        primal_residuals=zeros, dual_residuals=zeros, primal_tolerances=zeros, dual_tolerances=zeros,
+    )
+
+
 def _within_limits(command: AsvCommand) -> bool:
     """Whether an ASV's command asks only for what its thrusters can give (Table 2, to rounding).
 
@@ -241,15 +253,21 @@ def _within_limits(command: AsvCommand) -> bool:
     return bool(np.all(np.abs(command.tow) <= limit) and np.all(np.abs(command.tau + command.tow) <= limit))
 
 
-def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool):
+def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, straggler: float = math.inf):
     """The step's AsvCommand payloads by ASV (0-based) and its ObjectCommand, as they come until ``deadline``.
 
-    Lockstep returns as soon as everything has come; realtime waits for the tick.
+    Lockstep returns as soon as everything has come; realtime waits for the tick. Every
+    command of a step follows the same final plan, within milliseconds of each other: once
+    the first has come, the others are waited for ``straggler`` seconds more at most (one
+    round's deadline), so a lost command costs one round, not the whole negotiation's bound.
     """
     got: dict[int, object] = {}
     object_command = None
+    first: float | None = None  # when the first command of the step came
     while True:
         complete = len(got) == n and object_command is not None
+        if first is not None:
+            deadline = min(deadline, first + straggler)
         remaining = deadline - time.monotonic()
         if (complete and wait_for_all) or remaining <= 0:
             return got, object_command
@@ -257,6 +275,8 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool):
             message = commands.receive(remaining, where=lambda m: m.header.step == step)
         except ReceiveTimeout:
             return got, object_command
+        if first is None:
+            first = time.monotonic()
         if isinstance(message.payload, AsvCommand):
             got[message.payload.asv - 1] = message.payload
         else:

@@ -234,3 +234,26 @@ def test_participants_that_exit_after_the_plants_last_word_end_the_run_well(monk
     launch = _fake_run(monkeypatch, tmp_path, plant=words, agent="import time; time.sleep(0.3)")
     outcome = launch()
     assert outcome.plant_code == 0 and outcome.stopped is None
+
+
+def test_a_lost_command_costs_one_round_and_a_loss_at_step_0_does_not_end_the_run(tmp_path):
+    """The coordinator's command lost at step 0 and agent/2's at step 50, on their way to the plant."""
+    faults = tmp_path / "faults.toml"
+    faults.write_text(
+        '[[rule]]\nsender = "coordinator"\nreceiver = "plant"\ntopic = "command"\nfrom = 0.0\nuntil = 0.5\ndrop = 1.0\n'
+        '[[rule]]\nsender = "agent/2"\nreceiver = "plant"\ntopic = "command"\nfrom = 50.0\nuntil = 50.5\ndrop = 1.0\n'
+    )
+    out = tmp_path / "lossy"
+    started = time.monotonic()
+    done = subprocess.run(
+        [*CLI, "run", "--out", str(out), "--no-figures", "--run", "lossy", "--deadline", "2", "--faults", str(faults), "--seed", "1"],
+        capture_output=True, text=True, timeout=300,
+    )
+    took = time.monotonic() - started
+    assert done.returncode == 0, done.stderr[-2000:]
+    log = (out / "logs" / "plant.log").read_text()
+    assert "step 0: no word from the coordinator, and none before: no towline force" in log
+    assert "step 50: no command from agent/2: applying its last" in log
+    results = np.load(out / "results.npz")
+    assert bool(results["complete"]) and bool(results["reached_goal"]) and results["admm_iterations"].shape[0] >= 300
+    assert took < 60.0, f"the run took {took:.0f} s: a lost command cost more than a round's deadline (2 s)"
