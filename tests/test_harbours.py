@@ -19,10 +19,12 @@ pytestmark = pytest.mark.slow
 
 HERE = Path(__file__).parent / "scenarios"
 FAILING = {
-    # measured at the commit that added this file
-    "on_route": "the object comes within its safety distance of an anchored vessel on the route",
-    "inside_bend": "the ASVs go astern and beyond Table 2's velocities while giving way inside the bend",
-    "head_on": "the object comes within its safety distance of the vessel met head-on",
+    # measured at b7130b0, both configurations (cfot simulate on the file, summary.json)
+    "on_route": "the object comes 0.06 m inside its 2.51 m safety distance of the anchored vessel on the route",
+    "inside_bend": "the object comes 0.05 m (constant) and 0.02 m (towline) inside its safety distance of the "
+    "obstacle in the bend, and its yaw rate reaches 0.24 rad/s, over Table 2's 10 deg/s",
+    "head_on": "the object comes 0.20 m inside its safety distance of the vessel met head-on, which it passes "
+    "starboard to starboard (2.9 m to its starboard at the closest approach), not port to port",
 }
 
 
