@@ -226,10 +226,10 @@ def _options(args: argparse.Namespace, out: str | None = None, progress: bool = 
 def _participant(args: argparse.Namespace) -> int:
     from cfot.protocol.errors import ConfigError, SessionError
     from cfot.protocol.session import ConnectionSettings, zenoh_config
-    from cfot.world import build_world
+    from cfot.world import tow_geometry
 
     config = _config(args)  # refused, as cfot simulate refuses it, before a session is opened
-    n = build_world(config).geometry.n_asv
+    n = tow_geometry(config).n_asv
     if args.command == "agent" and not 1 <= args.id <= n:
         raise UsageError(f"agent: --id must be 1..{n}, got {args.id}")
     options = _options(args, progress=getattr(args, "progress", False))

@@ -164,10 +164,8 @@ def launch(
                         continue
                     if rc != 0:
                         raise LaunchError(_death(child, rc, log_dir))
-                    if not plant_done.is_set():  # 0, but before the plant ended the run: it ended early
-                        time.sleep(POLL)  # the plant's word may be on its way through the pipe
-                        if not plant_done.is_set():
-                            raise LaunchError(_death(child, rc, log_dir, early=True))
+                    if not plant_done.wait(POLL):  # 0, but before the plant ended the run (its word may be in the pipe still)
+                        raise LaunchError(_death(child, rc, log_dir, early=True))
                 time.sleep(POLL)
             if stop.reason is not None:  # passed on as it came, so that the plant records the same reason
                 forwarded = stop.exit_code - 128 if stop.exit_code - 128 in SIGNALS else signal.SIGTERM

@@ -55,6 +55,11 @@ class World:
         return self.config.scenario.moving_obstacles
 
 
+def tow_geometry(config: Config) -> TowGeometry:
+    """The formation's geometry (ties, lines, the ASVs' places): the paper's, in every configuration."""
+    return TowGeometry()
+
+
 def build_world(config: Config) -> World:
     scenario, run = config.scenario, config.run
     hull_asv = Hull(CYBERSHIP_II, run.damping)
@@ -67,7 +72,7 @@ def build_world(config: Config) -> World:
         object_model=DiscreteModel(hull_obj, scenario.dt),
         reference=path,
         encounters=plan_encounters(path.path, statics[:, :2], statics[:, 2]),
-        geometry=TowGeometry(),
+        geometry=tow_geometry(config),
     )
 
 
