@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
-from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, static_halfplanes
+from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, tangent_halfplanes
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.velocity_filter import FilteredInput, filter_velocity
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
@@ -131,7 +131,7 @@ class AsvController:
             # The last plan, shifted, is a better guess of where the ASV will be.
             predicted_xy = np.vstack([self._prediction.states[2:, :2], self._prediction.states[-1:, :2]])
         halfplanes = [
-            static_halfplanes(predicted_xy, obstacles.encounters, lim.safety_distance + s.clearance_margin, s.obstacle_reach, penalty=s.slack),
+            tangent_halfplanes(predicted_xy, obstacles.encounters, lim.safety_distance + s.clearance_margin, s.obstacle_reach, penalty=s.slack),
             moving_halfplanes(
                 predicted_xy,
                 obstacles.moving_centres,

@@ -25,6 +25,7 @@ from cfot.agents.controller import AsvSettings
 from cfot.coordinator.allocation import AllocationSettings
 from cfot.coordinator.object_mpc import ObjectSettings
 from cfot.optim.admm import AdmmSettings
+from cfot.optim.passage import PassageSettings
 from cfot.plant.reference import ReferenceSettings
 from cfot.plant.scenario import Scenario, ScenarioError, load_scenario, override
 from cfot.plant.simulator import PLANT_KINDS
@@ -40,7 +41,7 @@ CONFIGURATIONS: tuple[str, ...] = ("constant", "towline")
 CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
 
 #: The optional tables a scenario file may hold, each the field of ``Config`` it overrides.
-TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "reference")
+TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "reference", "passage")
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,7 @@ class Config:
     admm: AdmmSettings = field(default_factory=AdmmSettings)
     allocation: AllocationSettings = field(default_factory=AllocationSettings)
     reference: ReferenceSettings = field(default_factory=ReferenceSettings)
+    passage: PassageSettings = field(default_factory=PassageSettings)
 
     def __post_init__(self) -> None:
         if self.configuration not in CONFIGURATIONS:

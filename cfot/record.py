@@ -122,6 +122,7 @@ class Recorder:
     def results(self, reached: bool, damping: str, stop_reason: str = "") -> dict[str, np.ndarray]:
         """The arrays of results.npz; ``stop_reason`` (not empty): the run was stopped before its end."""
         sc = self.world.scenario
+        held = self.world.passage.held_reason
         K = len(self.iterations)
         M = self.world.geometry.n_lines
         times = np.array(self.t)
@@ -143,8 +144,13 @@ class Recorder:
             "moving_obstacles": sc.moving_positions(times) if sc.moving_obstacles else np.zeros((0, K + 1, 2)),
             "moving_obstacle_radii": np.array([m.radius for m in sc.moving_obstacles]),
             "damping": np.array(damping),
-            "reached_goal": np.array(reached),
+            "reached_goal": np.array(reached and not held),
         }
+        if held and reached:  # at rest where the passage holds, short of the goal
+            out["held_reason"] = np.array(held)
+        passage = self.world.passage
+        notes = ([f"detours for {', '.join(passage.detours)}"] if passage.detours else []) + passage.give_way + passage.unresolved
+        out["passage_notes"] = np.array("; ".join(notes))
         out["reused_predictions"] = np.array(self.reused).reshape(K, -1)
         out["complete"] = np.array(not stop_reason)
         out["stop_reason"] = np.array(stop_reason)

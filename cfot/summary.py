@@ -56,6 +56,14 @@ def hull_gap(results: Mapping[str, np.ndarray], geometry: TowGeometry = TowGeome
     return best
 
 
+def planned_path(results: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The object's reference path as the run planned it (the passage, round the obstacles): its samples, repeats dropped."""
+    ref = np.asarray(results["reference"], float)
+    keep = np.concatenate([[True], np.any(np.diff(ref, axis=0) != 0.0, axis=1)])
+    path = ref[keep]
+    return path if len(path) >= 2 else np.vstack([path, path + 1e-9])
+
+
 def summarise(results: Mapping[str, np.ndarray], waypoints: np.ndarray, meta: Mapping[str, object] | None = None) -> dict:
     obj = results["object_state"]
     asv = results["asv_state"]
@@ -64,7 +72,7 @@ def summarise(results: Mapping[str, np.ndarray], waypoints: np.ndarray, meta: Ma
     formation_error = np.hypot(*(offsets - results["formation_offset"]).transpose(2, 0, 1))
     heading = wrap_angle(asv[:, :, 2] - obj[None, :, 2])
     side = [0, 1, 2, 3]
-    ct = cross_track_error(obj[:, :2], waypoints)
+    ct = cross_track_error(obj[:, :2], planned_path(results))  # from the path planned, not the waypoints' polyline
     steps = results["step_seconds"]
     iters = results["admm_iterations"]
     lo = results.get("object_force_lower")

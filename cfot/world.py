@@ -19,10 +19,11 @@ from cfot.coordinator.allocation import ConstantAllocation, TowlineAllocation
 from cfot.coordinator.negotiation import Coordinator
 from cfot.coordinator.object_mpc import ObjectController
 from cfot.optim.avoidance import Encounter, plan_encounters
+from cfot.optim.passage import Footprint, Passage, plan_passage
 from cfot.plant.catenary import MODEL_SCALE, Catenary
 from cfot.plant.discrete import DiscreteModel
 from cfot.plant.formation import TowGeometry
-from cfot.plant.reference import Reference, make_reference
+from cfot.plant.reference import Reference, smoothed_path
 from cfot.plant.scenario import Scenario
 from cfot.plant.simulator import CoupledPlant, IdealPlant, Plant
 from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, Hull, froude_scaled
@@ -41,6 +42,7 @@ class World:
     reference: Reference
     encounters: list[Encounter]
     geometry: TowGeometry
+    passage: Passage
 
     @property
     def scenario(self) -> Scenario:
@@ -60,12 +62,19 @@ def tow_geometry(config: Config) -> TowGeometry:
     return TowGeometry()
 
 
+def footprint(config: Config) -> Footprint:
+    """The transport as the passage plans for it: the object and the ASVs at rest in formation."""
+    return Footprint(OBJECT_LIMITS.safety_distance, ASV_LIMITS.safety_distance, _rest_offsets(config, tow_geometry(config)))
+
+
 def build_world(config: Config) -> World:
     scenario, run = config.scenario, config.run
     hull_asv = Hull(CYBERSHIP_II, run.damping)
     hull_obj = Hull(froude_scaled(CYBERSHIP_II, run.object_scale, "object"), run.damping)
-    path = make_reference(scenario.waypoints_array(), scenario.speed, scenario.dt, config.reference)
     statics = scenario.static_array()
+    base = smoothed_path(scenario.waypoints_array(), scenario.speed, config.reference)
+    passage = plan_passage(base, scenario.speed, scenario.dt, statics, scenario.moving_obstacles, footprint(config), config.reference, config.passage)
+    path = passage.reference
     return World(
         config=config,
         asv_model=DiscreteModel(hull_asv, scenario.dt),
@@ -73,13 +82,18 @@ def build_world(config: Config) -> World:
         reference=path,
         encounters=plan_encounters(path.path, statics[:, :2], statics[:, 2]),
         geometry=tow_geometry(config),
+        passage=passage,
     )
 
 
 def rest_offsets(w: World) -> np.ndarray:
     """Where the ASVs start, at rest: the constant offsets, or the side lines at their nominal span."""
-    g, span = w.geometry, w.config.allocation.nominal_span
-    if w.config.configuration == "constant":
+    return _rest_offsets(w.config, w.geometry)
+
+
+def _rest_offsets(config: Config, g: TowGeometry) -> np.ndarray:
+    span = config.allocation.nominal_span
+    if config.configuration == "constant":
         return g.constant_offsets()
     return np.array([g.side_offset_from_spans(span, span, 1), g.side_offset_from_spans(span, span, -1), g.lead_offset()])
 
@@ -94,8 +108,9 @@ def initial_states(w: World, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def arrived(w: World, time: float, object_state: np.ndarray) -> bool:
-    """The run's end: the reference is over and the object is at rest near the last waypoint."""
-    goal = w.scenario.waypoints_array()[-1]
+    """The run's end: the reference is over and the object is at rest near its end (the
+    last waypoint, or where the passage holds)."""
+    goal = w.reference.position[-1]
     return (
         time >= w.reference.duration
         and np.hypot(*(object_state[:2] - goal)) <= w.run.goal_tolerance

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.optim.admm import AdmmSettings
-from cfot.optim.avoidance import Encounter, moving_halfplanes, static_halfplanes
+from cfot.optim.avoidance import Encounter, moving_halfplanes, tangent_halfplanes
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
 from cfot.plant.discrete import DiscreteModel, Linearisation
 from cfot.plant.reference import Reference
@@ -149,7 +149,7 @@ class ObjectController:
         yaw = lin.states[1:, 2]
         margin = s.clearance_margin
         halfplanes = [
-            static_halfplanes(xy, encounters, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
+            tangent_halfplanes(xy, encounters, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
             moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
         ]
         # The formation points too: rows on the pose through h_i(eta) ~ G eta + c.
@@ -158,7 +158,7 @@ class ObjectController:
             G, c = formation_linearisation(yaw, offsets[:, i])
             point = formation_poses(np.column_stack([xy, yaw]), offsets[:, i : i + 1])[0, :, :2]
             for hp in (
-                static_halfplanes(point, encounters, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
+                tangent_halfplanes(point, encounters, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
                 moving_halfplanes(point, moving_centres, moving_velocities, moving_radii, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
             ):
                 if hp.step.shape[0]:

@@ -199,29 +199,51 @@ def _speed_profile(s: np.ndarray, curvature: np.ndarray, speed: float, settings:
     return np.sqrt(np.maximum(np.minimum(forward, backward), 0.0))
 
 
-def make_reference(
-    waypoints: np.ndarray, speed: float, dt: float, settings: ReferenceSettings = ReferenceSettings()
-) -> Reference:
-    """The timed reference through ``waypoints`` [W, 2] at cruising ``speed`` (m/s),
-    sampled every ``dt`` seconds (see the module docstring for the method)."""
-    w = _check_waypoints(waypoints)
-    speed = _check_positive("speed", speed)
-    dt = _check_positive("dt", dt)
-    if not isinstance(settings, ReferenceSettings):
-        raise ValueError(f"settings must be a ReferenceSettings, got {type(settings).__name__}")
+@dataclass(frozen=True, eq=False)
+class Path:
+    """A dense geometric path by arc length: what a reference is timed along."""
 
-    # 1. The dense geometric path, by arc length.
-    fine, fine_heading, fine_curvature = _geometry(w, speed, settings)
+    s: np.ndarray  # [P] m, arc length from the start, evenly spaced
+    position: np.ndarray  # [P, 2] m, NED
+    heading: np.ndarray  # [P] rad, unwrapped
+    curvature: np.ndarray  # [P] 1/m, signed (positive turning to starboard)
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+
+def path_from_polyline(fine: np.ndarray, heading: np.ndarray, curvature: np.ndarray, resolution: float, end=None) -> Path:
+    """The path through the fine polyline [F, 2] with ``heading`` [F] at its points and
+    ``curvature`` [F - 1] on its segments, resampled every ``resolution`` m of arc."""
     fine_s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=1))])
     total = fine_s[-1]
-    s = np.linspace(0.0, total, int(math.ceil(total / settings.resolution)) + 1)
-    path = np.column_stack([np.interp(s, fine_s, fine[:, 0]), np.interp(s, fine_s, fine[:, 1])])
-    path[-1] = w[-1]
-    heading = np.interp(s, fine_s, fine_heading)
-    curvature = fine_curvature[np.clip(np.searchsorted(fine_s, s, side="right") - 1, 0, len(fine_curvature) - 1)]
+    s = np.linspace(0.0, total, int(math.ceil(total / resolution)) + 1)
+    position = np.column_stack([np.interp(s, fine_s, fine[:, 0]), np.interp(s, fine_s, fine[:, 1])])
+    position[-1] = fine[-1] if end is None else end
+    dense_heading = np.interp(s, fine_s, heading)
+    dense_curvature = curvature[np.clip(np.searchsorted(fine_s, s, side="right") - 1, 0, len(curvature) - 1)]
+    return Path(s=s, position=position, heading=dense_heading, curvature=dense_curvature)
 
-    # 2. The speed profile; 3. the time at each dense point (constant acceleration per step).
-    v = _speed_profile(s, curvature, speed, settings)
+
+def smoothed_path(waypoints: np.ndarray, speed: float, settings: ReferenceSettings = ReferenceSettings()) -> Path:
+    """Decision 1: the legs through ``waypoints`` [W, 2] with the corners of (10)-(11)."""
+    w = _check_waypoints(waypoints)
+    speed = _check_positive("speed", speed)
+    fine, fine_heading, fine_curvature = _geometry(w, speed, settings)
+    return path_from_polyline(fine, fine_heading, fine_curvature, settings.resolution, end=w[-1])
+
+
+def speed_limit(path: Path, speed: float, settings: ReferenceSettings = ReferenceSettings()) -> np.ndarray:
+    """Decision 3: v(s) [P], the largest speed within the speed, yaw-rate and acceleration bounds."""
+    return _speed_profile(path.s, path.curvature, speed, settings)
+
+
+def timed_reference(path: Path, speed: float, dt: float, settings: ReferenceSettings = ReferenceSettings()) -> Reference:
+    """Decisions 3-5: ``path`` timed at the largest speed within the bounds, sampled every ``dt`` s."""
+    dt = _check_positive("dt", dt)
+    s = path.s
+    v = speed_limit(path, speed, settings)
     ds = np.diff(s)
     step_time = 2.0 * ds / (v[:-1] + v[1:])
     time = np.concatenate([[0.0], np.cumsum(step_time)])
@@ -235,18 +257,38 @@ def make_reference(
     u = np.clip(v[i] + accel[i] * tau, 0.0, None)
     s_t = np.minimum(s[i] + v[i] * tau + 0.5 * accel[i] * tau**2, s[i + 1])
     arrived = t >= time[-1]
-    s_t[arrived], u[arrived] = total, 0.0
+    s_t[arrived], u[arrived] = path.length, 0.0
+    return reference_along(path, s_t, u, dt)
 
-    position = np.column_stack([np.interp(s_t, s, path[:, 0]), np.interp(s_t, s, path[:, 1])])
-    yaw = np.interp(s_t, s, heading)
-    r = np.interp(s_t, s, curvature) * u
+
+def reference_along(path: Path, s_t: np.ndarray, u: np.ndarray, dt: float) -> Reference:
+    """The reference at arc lengths ``s_t`` [R] and speeds ``u`` [R] at t = k dt along ``path``."""
+    s = path.s
+    count = len(s_t)
+    t = dt * np.arange(count)
+    position = np.column_stack([np.interp(s_t, s, path.position[:, 0]), np.interp(s_t, s, path.position[:, 1])])
+    yaw = np.interp(s_t, s, path.heading)
+    r = np.interp(s_t, s, path.curvature) * u
     zeros = np.zeros(count)
     velocity = np.column_stack([u, zeros, r])
     if count > 1:
         acceleration = np.column_stack([np.gradient(u, dt), zeros, np.gradient(r, dt)])
     else:
         acceleration = np.zeros((1, 3))
-    return Reference(dt=dt, t=t, position=position, yaw=yaw, velocity=velocity, acceleration=acceleration, path=path)
+    return Reference(dt=dt, t=t, position=position, yaw=yaw, velocity=velocity, acceleration=acceleration, path=path.position)
+
+
+def make_reference(
+    waypoints: np.ndarray, speed: float, dt: float, settings: ReferenceSettings = ReferenceSettings()
+) -> Reference:
+    """The timed reference through ``waypoints`` [W, 2] at cruising ``speed`` (m/s),
+    sampled every ``dt`` seconds (see the module docstring for the method)."""
+    w = _check_waypoints(waypoints)
+    speed = _check_positive("speed", speed)
+    dt = _check_positive("dt", dt)
+    if not isinstance(settings, ReferenceSettings):
+        raise ValueError(f"settings must be a ReferenceSettings, got {type(settings).__name__}")
+    return timed_reference(smoothed_path(w, speed, settings), speed, dt, settings)
 
 
 def offset_reference(ref: Reference, offset_in_body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

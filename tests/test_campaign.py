@@ -194,6 +194,7 @@ def straight_run(obstacle_east: float, K: int = 100) -> tuple[dict, Scenario]:
         "moving_obstacles": np.zeros((0, K + 1, 2)),
         "moving_obstacle_radii": np.zeros(0),
         "reached_goal": np.array(True),
+        "reference": obj[:, :2].copy(),  # the planned path: the run followed it exactly
     }
     return results, harbour([((10.0, obstacle_east), 0.5)], waypoints=((0.0, 0.0), (20.0, 0.0)))
 

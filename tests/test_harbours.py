@@ -1,8 +1,6 @@
-"""Harbours of the kinds a user met that the transport does not yet pass (issue "Safe in
-any harbour"): each run is judged as every run is (cfot.outcome) and must be reached,
-with no violation. They fail today, with the violations measured below, and are marked
-as expected failures (strict: the mark must go, and the harbour join test_runs.py's
-cases, when one passes). Passing harbours of other kinds are in test_runs.py."""
+"""The rules of the road in the harbours a user met (issue "Safe in any harbour"). The
+harbours themselves (an obstacle on the route, inside a bend, a vessel head-on) pass
+every claim of test_runs.py, where they are run; here, what only they show."""
 
 from __future__ import annotations
 
@@ -18,14 +16,6 @@ from cfot.simulation import build, run
 pytestmark = pytest.mark.slow
 
 HERE = Path(__file__).parent / "scenarios"
-FAILING = {
-    # measured at b7130b0, both configurations (cfot simulate on the file, summary.json)
-    "on_route": "the object comes 0.06 m inside its 2.51 m safety distance of the anchored vessel on the route",
-    "inside_bend": "the object comes 0.05 m (constant) and 0.02 m (towline) inside its safety distance of the "
-    "obstacle in the bend, and its yaw rate reaches 0.24 rad/s, over Table 2's 10 deg/s",
-    "head_on": "the object comes 0.20 m inside its safety distance of the vessel met head-on, which it passes "
-    "starboard to starboard (2.9 m to its starboard at the closest approach), not port to port",
-}
 
 
 @pytest.fixture(scope="module")
@@ -41,14 +31,6 @@ def _run(runs, name: str, configuration: str):
     return runs[(name, configuration)]
 
 
-@pytest.mark.parametrize("configuration", ["constant", "towline"])
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=why)) for n, why in FAILING.items()])
-def test_the_harbour_is_reached_with_no_violation(runs, name, configuration):
-    _, _, verdict = _run(runs, name, configuration)
-    assert verdict.outcome == "reached", f"{verdict.outcome}: {', '.join(verdict.violations)}"
-
-
-@pytest.mark.xfail(strict=True, reason=FAILING["head_on"])
 def test_a_vessel_met_head_on_is_passed_port_to_port_clear_of_the_safety_distance(runs):
     """COLREG rule 14: the transport alters to starboard; at the closest approach the other vessel is on its port side."""
     config, r, verdict = _run(runs, "head_on", "constant")

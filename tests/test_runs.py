@@ -17,15 +17,15 @@ from cfot.plant.reference import cross_track_error
 from cfot.plant.scenario import load_scenario
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, wrap_angle
 from cfot.simulation import build, run
-from cfot.summary import body_offsets, clearances, hull_gap, summarise
+from cfot.summary import body_offsets, clearances, hull_gap, planned_path, summarise
 
 pytestmark = pytest.mark.slow
 
 HERE = Path(__file__).parent / "scenarios"
 TOL = 1e-6  # numerical slack on limits that the plant's states meet to rounding
-#: Rotterdam, and harbours of other kinds (tests/scenarios), in both configurations. The
-#: harbours that fail today (test_harbours.py) join when they pass.
-HARBOURS = ("rotterdam", str(HERE / "channel.toml"), str(HERE / "crossing.toml"), str(HERE / "gate.toml"), str(HERE / "hairpin.toml"))
+#: Rotterdam, and harbours of other kinds (tests/scenarios), in both configurations: an
+#: obstacle on the route, inside a bend, a crossing vessel, a head-on one, a gate, a hairpin.
+HARBOURS = ("rotterdam",) + tuple(str(HERE / f"{name}.toml") for name in ("channel", "crossing", "gate", "hairpin", "on_route", "inside_bend", "head_on"))
 CASES = [(name, configuration) for name in HARBOURS for configuration in ("constant", "towline")]
 
 
@@ -74,6 +74,10 @@ def test_the_transport_gives_way_to_the_agv(outcome):
         assert sim.config.scenario.name != "rotterdam", "Rotterdam lost its AGV"
         pytest.skip("this scenario has no moving obstacle, so there is no traffic to give way to")
     agv = sim.config.scenario.moving_obstacles[0]
+    course = (np.asarray(agv.end) - np.asarray(agv.start)) / np.hypot(*(np.asarray(agv.end) - np.asarray(agv.start)))
+    legs = np.diff(waypoints(sim), axis=0)
+    if np.max(-(legs / np.hypot(*legs.T)[:, None]) @ course) > np.cos(np.radians(30.0)):
+        pytest.skip("a vessel met head on is passed port to port (rule 14; test_harbours.py), not given way to astern")
     track = r["moving_obstacles"][0]
     moving = (r["t"] >= agv.depart) & (r["t"] < agv.arrival)
     rel = r["object_state"][:, :2] - track
@@ -85,8 +89,9 @@ def test_the_transport_gives_way_to_the_agv(outcome):
 
 
 def test_median_cross_track_error_is_small(outcome):
+    """From the path the passage planned (round the obstacles), not the waypoints' polyline."""
     _, sim, r = outcome
-    assert np.median(cross_track_error(r["object_state"][:, :2], waypoints(sim))) < 0.2
+    assert np.median(cross_track_error(r["object_state"][:, :2], planned_path(r))) < 0.2
 
 
 def test_asv_thrust_velocities_and_tensions_within_table_2(outcome):

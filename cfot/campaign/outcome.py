@@ -16,7 +16,7 @@ from cfot.outcome import Limits, judge
 from cfot.plant.reference import cross_track_error
 from cfot.plant.scenario import Scenario
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
-from cfot.summary import asv_separation, body_offsets, clearances, hull_gap
+from cfot.summary import asv_separation, body_offsets, clearances, hull_gap, planned_path
 
 FREE_WATER = 10.0  # m: the cross-track error is measured where no obstacle's edge is this close to the object
 
@@ -71,7 +71,7 @@ def assess(results: Mapping[str, np.ndarray], scenario: Scenario, limits: Limits
     outcome, found, held = verdict.outcome, list(verdict.violations), verdict.held_reason
 
     free = _obstacle_edges(results) > FREE_WATER
-    ct = cross_track_error(obj[free, :2], scenario.waypoints_array()) if free.any() else np.zeros(0)
+    ct = cross_track_error(obj[free, :2], planned_path(results)) if free.any() else np.zeros(0)
     iterations = np.asarray(results["admm_iterations"])
     steps_ms = 1e3 * np.asarray(results["step_seconds"])
     row: dict[str, object] = {

@@ -210,3 +210,26 @@ def _rows(steps, normals, bounds, penalty) -> HalfPlanes:
         hp.penalty = penalty
         return hp
     return HalfPlanes(np.concatenate(steps), np.vstack(normals), np.concatenate(bounds), penalty)
+
+
+def tangent_halfplanes(
+    predicted: np.ndarray,
+    encounters: list[Encounter],
+    safety: float,
+    reach: float = 25.0,
+    penalty: SlackPenalty = SlackPenalty(),
+) -> HalfPlanes:
+    """The separating tangents of the static discs at the predicted positions [H, 2].
+
+    What the controllers use since the reference is planned round the discs
+    (``cfot.optim.passage``): the planned path already passes each disc on its side
+    with room to spare, so the rows need only keep out what tracking adds, and must not
+    ask the vessel to be anywhere else (the trapezoid of ``static_halfplanes``, drawn
+    about the route, fenced the planned path off in places and stopped the object dead).
+    """
+    H = predicted.shape[0]
+    if not encounters:
+        return _rows([], [], [], penalty)
+    centres = np.stack([np.broadcast_to(e.centre, (H, 2)) for e in encounters])
+    radii = np.array([e.radius for e in encounters])
+    return moving_halfplanes(predicted, centres, np.zeros_like(centres), radii, safety, reach, penalty)

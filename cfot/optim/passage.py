@@ -1,0 +1,775 @@
+"""The passage: the object's reference planned round the harbour before the run starts.
+
+The MPCs see ten steps ahead (10 s, 2-6 m at the campaign's speeds); the transport,
+directionally unstable and 2.51 m of safety distance wide on either side of its
+centre line, cannot swerve round a disc it first sees that late without leaving its
+velocity bounds or its formation. Every participant knows the harbour before the run
+(the static obstacles, the published routes of the moving ones: the scenario file), so
+the reference itself is planned to be safe, and the MPCs' half-planes
+(``cfot.optim.avoidance``) stay as the second line, for what tracking adds.
+
+Two parts, each the smallest change to the paper's reference that makes it safe:
+
+1. **Where: a path that clears every disc.** The smoothed route (``smoothed_path``) is
+   sampled at knots ``spacing`` apart and each knot j is moved by a deviation D_j; a
+   QP keeps D small and smooth (its second and third differences: the curvature added
+   and its rate) and bounds the curvature it adds, subject to half-planes that keep
+   the transport's centre ``half_width + margin`` off each disc's edge, on the side
+   ``plan_encounters`` chooses (away from the disc's offset; a disc on the route is
+   left to port). The half-planes are lateral (along the knot's normal) where the disc
+   is abeam and tangent to the disc elsewhere, re-linearised about the last solution
+   until every knot clears (sequential convex programming, a few rounds). Where no
+   deviation clears (two discs closer than the transport is wide, or a disc on the
+   start), the passage ends at rest before the first knot that cannot be cleared: the
+   run ends ``held`` there, saying which discs and how much room there was. A moving
+   obstacle's waiting and resting places count as discs while it is there.
+2. **When: a time law that gives way.** The transport's nominal timing along that path
+   (``timed_reference``) is checked against every moving obstacle's published route,
+   the object and each ASV at its formation place, with ``moving_margin`` in space and
+   ``time_margin`` in time. Where they meet, the time law is rebuilt forwards: at each
+   sub-step the largest of a few accelerations within the reference's bounds whose
+   state can still brake to a stop and wait there untouched; so the transport slows
+   or stops short of a crossing vessel's track and goes on behind it. A vessel
+   crossing from starboard is given way to (COLREG rule 15): its track is closed from
+   ``give_way_lead`` seconds before it arrives, so the transport never crosses ahead
+   of it. A meeting that waiting cannot avoid (a vessel head-on or overtaking along
+   the route) is resolved in space instead: the path steps aside, to starboard for a
+   vessel met head-on (rule 14, port to port), away from the vessel otherwise, by
+   half-planes against where the vessel is while the transport is there; then the
+   timing is checked again.
+
+What the passage cannot resolve is reported (``Passage.unresolved``) and left to the
+MPCs' half-planes. The margins are the planner's, on top of the safety distances the
+run is judged by: the MPC tracks its reference to centimetres on open water, tens of
+centimetres while turning.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy import sparse
+
+from cfot.optim.avoidance import starboard_of
+from cfot.optim.qp import QP, SolverError, solve
+from cfot.plant.reference import Path, Reference, ReferenceSettings, path_from_polyline, reference_along, speed_limit, timed_reference
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """The transport as the passage sees it: the object and its ASVs at their formation places."""
+
+    object_safety: float  # m, from an obstacle's edge to the object's centre
+    asv_safety: float  # m, from an obstacle's edge to an ASV's centre
+    offsets: np.ndarray  # [N, 2], the ASVs' places in the object's frame [forward, starboard]
+
+    @property
+    def half_width(self) -> float:
+        """How far off its centre line the transport needs water (with its safety distances)."""
+        return max(self.object_safety, float(np.max(np.abs(self.offsets[:, 1]), initial=0.0)) + self.asv_safety)
+
+    @property
+    def safeties(self) -> np.ndarray:
+        """[1 + N]: the object's safety distance, then each ASV's."""
+        return np.concatenate([[self.object_safety], np.full(len(self.offsets), self.asv_safety)])
+
+    def points(self, position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+        """[K, 1 + N, 2]: the object's centre and each ASV's at poses ([K, 2], [K])."""
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        ox, oy = self.offsets[:, 0][None], self.offsets[:, 1][None]
+        asv = np.stack([position[:, :1] + c * ox - s * oy, position[:, 1:] + s * ox + c * oy], axis=-1)
+        return np.concatenate([position[:, None, :], asv], axis=1)
+
+
+@dataclass(frozen=True)
+class PassageSettings:
+    """How the passage is planned (model scale)."""
+
+    spacing: float = 0.5  # m between the knots of the path's deviation
+    margin: float = 0.2  # m kept beyond the transport's half-width off a static disc's edge
+    ramp: float = 30.0  # m of route either side of a disc over which the path may deviate
+    added_curvature: float = 0.08  # 1/m, the most curvature a deviation adds
+    moving_margin: float = 0.5  # m kept beyond each vessel's safety distance off a moving disc
+    time_margin: float = 5.0  # s either side of a meeting, for the transport running early or late
+    give_way_lead: float = 30.0  # s before a vessel crossing from starboard reaches a point that the transport keeps off it
+    head_on_angle: float = 30.0  # deg off the reciprocal course within which a vessel is met head-on
+    substeps: int = 4  # of the time law per sample of the reference
+    rounds: int = 6  # of re-linearisation of the path's half-planes
+    iterations: int = 4  # of path and time law, for meetings resolved in space
+
+    def __post_init__(self) -> None:
+        for name in ("spacing", "ramp", "added_curvature"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PassageSettings.{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("margin", "moving_margin", "time_margin", "give_way_lead"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PassageSettings.{name} must be >= 0, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class Disc:
+    """An obstacle's disc, named as the scenario names it."""
+
+    key: str
+    centre: np.ndarray  # [2]
+    radius: float
+
+
+@dataclass
+class Passage:
+    """The planned reference, and what planning it found."""
+
+    reference: Reference
+    held_reason: str = ""  # why the passage ends short of the goal ("" when it reaches it)
+    detours: list[str] = field(default_factory=list)  # the discs the path deviates for
+    give_way: list[str] = field(default_factory=list)  # the vessels the time law waits for, and when
+    unresolved: list[str] = field(default_factory=list)  # meetings left to the MPCs
+
+    @property
+    def hold_point(self) -> np.ndarray | None:
+        """Where the transport stops when the passage is held."""
+        return self.reference.position[-1].copy() if self.held_reason else None
+
+
+# ---------------------------------------------------------------------------------
+# Where: the path's deviation
+
+
+@dataclass
+class _Rows:
+    """Half-planes n . (B_j + D_j) >= b on knots j."""
+
+    knot: list[int] = field(default_factory=list)
+    normal: list[np.ndarray] = field(default_factory=list)
+    bound: list[float] = field(default_factory=list)
+    owner: list[str] = field(default_factory=list)
+
+    def add(self, knot: int, normal: np.ndarray, bound: float, owner: str) -> None:
+        self.knot.append(int(knot))
+        self.normal.append(np.asarray(normal, float))
+        self.bound.append(float(bound))
+        self.owner.append(owner)
+
+    def __len__(self) -> int:
+        return len(self.knot)
+
+
+@dataclass
+class _Knots:
+    s: np.ndarray  # [M] arc length of the knots along the base path
+    base: np.ndarray  # [M, 2]
+    tangent: np.ndarray  # [M, 2]
+    normal: np.ndarray  # [M, 2], to starboard
+
+    @classmethod
+    def of(cls, path: Path, spacing: float) -> _Knots:
+        count = max(math.ceil(path.length / spacing), 4) + 1
+        s = np.linspace(0.0, path.length, count)
+        base = np.column_stack([np.interp(s, path.s, path.position[:, 0]), np.interp(s, path.s, path.position[:, 1])])
+        heading = np.interp(s, path.s, path.heading)
+        tangent = np.column_stack([np.cos(heading), np.sin(heading)])
+        return cls(s, base, tangent, np.column_stack([-tangent[:, 1], tangent[:, 0]]))
+
+    def __len__(self) -> int:
+        return len(self.s)
+
+
+def _side(knots: _Knots, disc: Disc) -> float:
+    """+1 to pass with the disc to port (the transport to starboard of it), -1 the other way (``plan_encounters``)."""
+    k = int(np.argmin(np.hypot(*(knots.base - disc.centre).T)))
+    offset = float((disc.centre - knots.base[k]) @ knots.normal[k])
+    return -1.0 if offset > 0 else 1.0
+
+
+def _sides(knots: _Knots, discs: list[Disc], half_width: float, margin: float) -> list[float]:
+    """The side each disc is passed on: away from its offset from the route, except that
+    discs the transport cannot pass between (their edges closer than its width and
+    margins) are passed together, on the side that asks the smaller deviation."""
+    sides = [_side(knots, d) for d in discs]
+    width = 2.0 * (half_width + margin)
+    n = len(discs)
+    parent = list(range(n))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            gap = float(np.hypot(*(discs[i].centre - discs[j].centre))) - discs[i].radius - discs[j].radius
+            if gap < width:
+                parent[root(i)] = root(j)
+    clusters: dict[int, list[int]] = {}
+    for i in range(n):
+        clusters.setdefault(root(i), []).append(i)
+    for members in clusters.values():
+        if len(members) < 2 or len({sides[i] for i in members}) == 1:
+            continue
+        # Lateral offsets (to starboard) at the knot nearest the cluster's first disc.
+        k = min(int(np.argmin(np.hypot(*(knots.base - discs[i].centre).T))) for i in members)
+        lateral = [float((discs[i].centre - knots.base[k]) @ knots.normal[k]) for i in members]
+        to_starboard = max(e + discs[i].radius for e, i in zip(lateral, members)) + half_width + margin  # the transport to starboard of all
+        to_port = min(e - discs[i].radius for e, i in zip(lateral, members)) - half_width - margin
+        side = 1.0 if abs(to_starboard) <= abs(to_port) else -1.0
+        for i in members:
+            sides[i] = side
+    return sides
+
+
+def _static_rows(knots: _Knots, discs: list[Disc], half_width: float, margin: float, deviation: np.ndarray, rows: _Rows) -> None:
+    """Half-planes keeping every knot ``half_width + margin`` off each disc's edge."""
+    position = knots.base + deviation
+    for disc, side in zip(discs, _sides(knots, discs, half_width, margin)):
+        clearance = disc.radius + half_width + margin
+        rel = position - disc.centre
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        along = np.einsum("ij,ij->i", knots.base - disc.centre, knots.tangent)
+        for j in np.nonzero(dist < clearance + 2.0)[0]:
+            if abs(along[j]) <= clearance and (side * (rel[j] @ knots.normal[j]) < clearance or dist[j] < clearance):
+                n = side * knots.normal[j]  # abeam: step aside, on the chosen side
+            else:
+                n = rel[j] / max(dist[j], 1e-9)  # ahead or astern: the tangent to the disc
+            rows.add(j, n, n @ disc.centre + clearance, disc.key)
+
+
+def _difference(count: int, order: int):
+    """[count + order, count] sparse: the order-th differences of a sequence padded with zeros both ends."""
+    D = sparse.identity(count, format="csr")
+    for _ in range(order):
+        rows = D.shape[0]
+        D = (sparse.eye(rows + 1, rows, k=0) - sparse.eye(rows + 1, rows, k=-1)) @ D
+    return D.tocsc()
+
+
+def _solve_deviation(knots: _Knots, rows: _Rows, settings: PassageSettings, fixed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The deviation [M, 2] that meets ``rows`` with the least (smoothness-weighted) change, and each row's shortfall.
+
+    The deviation is lateral, d_j along the knot's normal: D_j = d_j N_j. Knots are free
+    within ``ramp`` of a row and not among the ``fixed`` first and last ones; each run of
+    free knots is one sparse QP, the deviation zero between runs.
+    """
+    M = len(knots)
+    deviation = np.zeros((M, 2))
+    shortfall = np.zeros(len(rows))
+    if not len(rows):
+        return deviation, shortfall
+    reach = math.ceil(settings.ramp / settings.spacing)
+    touched = np.zeros(M, bool)
+    for j in rows.knot:
+        touched[max(j - reach, 0) : j + reach + 1] = True
+    free = touched.copy()
+    free[:fixed] = False
+    free[M - fixed :] = False
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], free.astype(int), [0]])))
+    knot_rows = np.asarray(rows.knot)
+    lateral = np.zeros(M)
+    for a, b in zip(edges[::2], edges[1::2]):
+        mine = np.nonzero((knot_rows >= a) & (knot_rows < b))[0]
+        if mine.size:
+            lateral[a:b], shortfall[mine] = _solve_window(knots, rows, mine, a, b, settings)
+    deviation = lateral[:, None] * knots.normal
+    # Rows on fixed knots cannot move: their shortfall is what they ask.
+    for r, j in enumerate(rows.knot):
+        if not free[j]:
+            shortfall[r] = max(rows.bound[r] - rows.normal[r] @ (knots.base[j] + deviation[j]), 0.0)
+    return deviation, shortfall
+
+
+def _solve_window(knots: _Knots, rows: _Rows, mine: np.ndarray, a: int, b: int, settings: PassageSettings):
+    """Lateral deviations d [b - a] of knots a..b-1 and the slack of the rows ``mine``."""
+    n, m, h = b - a, mine.size, settings.spacing
+    D2 = _difference(n, 2) / h**2  # the curvature a deviation adds
+    D3 = _difference(n, 3) / h**3
+    # J = sum of h (w0 d^2 + w2 (d'')^2 + w3 (d''')^2), plus the rows' slack, heavily priced.
+    w0, w2, w3, price = 1e-4, 1.0, 4.0, 1e4
+    H = h * (w0 * sparse.identity(n) + w2 * (D2.T @ D2) + w3 * (D3.T @ D3))
+    P = sparse.block_diag([H, price * sparse.identity(m)], format="csc")
+    q = np.concatenate([np.zeros(n), np.full(m, 10.0 * price)])
+    # Rows: (n . N_j) d_j + slack >= b - n . B_j.
+    j = np.asarray(rows.knot)[mine]
+    normal = np.asarray(rows.normal)[mine]
+    gain = np.einsum("ij,ij->i", normal, knots.normal[j])
+    lower = np.asarray(rows.bound)[mine] - np.einsum("ij,ij->i", normal, knots.base[j])
+    A_rows = sparse.hstack([sparse.csc_matrix((gain, (np.arange(m), j - a)), shape=(m, n)), sparse.identity(m)])
+    # The curvature added, bounded; and never past the centre of the base path's own curve.
+    A_kappa = sparse.hstack([D2, sparse.csc_matrix((D2.shape[0], m))])
+    curvature = _knot_curvature(knots)[a:b]
+    inside = np.abs(curvature) > 1e-6
+    A_inside = sparse.hstack([sparse.diags(curvature, format="csr")[inside], sparse.csc_matrix((int(inside.sum()), m))])
+    G = sparse.vstack([-A_rows, A_kappa, -A_kappa, A_inside], format="csc")
+    limit = np.full(D2.shape[0], settings.added_curvature)
+    h_vec = np.concatenate([-lower, limit, limit, np.full(int(inside.sum()), 0.5)])
+    lb = np.concatenate([np.full(n, -np.inf), np.zeros(m)])
+    qp = QP(P.toarray(), q, G.toarray(), np.full(G.shape[0], -np.inf), h_vec, lb, np.full(n + m, np.inf))
+    try:
+        x = solve(qp).x
+    except SolverError:
+        return np.zeros(n), np.full(m, np.inf)
+    return x[:n], np.maximum(x[n:], 0.0)
+
+
+def _knot_curvature(knots: _Knots) -> np.ndarray:
+    """The base path's signed curvature at the knots (positive turning to starboard)."""
+    heading = np.unwrap(np.arctan2(knots.tangent[:, 1], knots.tangent[:, 0]))
+    return np.gradient(heading, knots.s)
+
+
+def _deformed_path(knots: _Knots, deviation: np.ndarray, base: Path, resolution: float) -> Path:
+    """The path through the moved knots, its heading and curvature by differences."""
+    if not np.any(deviation):
+        return base
+    points = knots.base + deviation
+    step = np.diff(points, axis=0)
+    heading = np.unwrap(np.arctan2(step[:, 1], step[:, 0]))
+    knot_heading = np.concatenate([[heading[0]], 0.5 * (heading[1:] + heading[:-1]), [heading[-1]]])
+    knot_heading[0], knot_heading[-1] = base.heading[0], base.heading[-1]
+    curvature = np.diff(knot_heading) / np.maximum(np.hypot(step[:, 0], step[:, 1]), 1e-9)
+    return path_from_polyline(points, knot_heading, curvature, resolution, end=base.position[-1])
+
+
+# ---------------------------------------------------------------------------------
+# When: the time law against the moving obstacles
+
+
+@dataclass
+class _Meeting:
+    """Where (path arc lengths) and when the transport would be too close to a moving vessel."""
+
+    obstacle: int
+    s: np.ndarray
+    t: np.ndarray
+
+
+class _Traffic:
+    """The moving obstacles, and whether the transport at arc length s and time t is clear of them."""
+
+    def __init__(self, movings, path: Path, footprint: Footprint, settings: PassageSettings) -> None:
+        self.movings = list(movings)
+        self.path = path
+        self.footprint = footprint
+        self.settings = settings
+        self.safety = footprint.safeties + settings.moving_margin
+
+    def points(self, s: np.ndarray) -> np.ndarray:
+        position = np.column_stack([np.interp(s, self.path.s, self.path.position[:, 0]), np.interp(s, self.path.s, self.path.position[:, 1])])
+        return self.footprint.points(position, np.interp(s, self.path.s, self.path.heading))
+
+    def starboard_crosser(self, i: int, s: float) -> bool:
+        """Whether vessel ``i`` crosses the path at ``s`` from starboard (the transport gives way, rule 15)."""
+        o = self.movings[i]
+        heading = float(np.interp(s, self.path.s, self.path.heading))
+        tangent = np.array([math.cos(heading), math.sin(heading)])
+        direction = (np.asarray(o.end, float) - np.asarray(o.start, float)) / o.length
+        angle = math.degrees(math.acos(np.clip(direction @ tangent, -1.0, 1.0)))
+        if angle < 30.0 or angle > 180.0 - self.settings.head_on_angle:
+            return False
+        return float(direction @ starboard_of(tangent)) < 0.0  # heading to port: it comes from starboard
+
+    def along_track(self, i: int) -> bool:
+        """Whether vessel ``i`` sails along the route where it meets it (head-on or overtaking): waiting does not avoid it."""
+        s = self.crossing_s(i)
+        return s is not None and (self.head_on(i, s) or self.overtaking(i, s))
+
+    def overtaking(self, i: int, s: float) -> bool:
+        o = self.movings[i]
+        heading = float(np.interp(s, self.path.s, self.path.heading))
+        direction = (np.asarray(o.end, float) - np.asarray(o.start, float)) / o.length
+        return float(direction @ np.array([math.cos(heading), math.sin(heading)])) > math.cos(math.radians(self.settings.head_on_angle))
+
+    def head_on(self, i: int, s: float) -> bool:
+        o = self.movings[i]
+        heading = float(np.interp(s, self.path.s, self.path.heading))
+        direction = (np.asarray(o.end, float) - np.asarray(o.start, float)) / o.length
+        return float(direction @ np.array([math.cos(heading), math.sin(heading)])) < -math.cos(math.radians(self.settings.head_on_angle))
+
+    def blocking_one(self, i: int, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """[K]: whether the transport at arc lengths ``s`` [K] at times ``t`` [K] is too close to vessel ``i`` (with the margins)."""
+        o = self.movings[i]
+        pts = self.points(s)  # [K, 1 + N, 2]
+        tm = self.settings.time_margin
+        near = np.zeros(s.shape, bool)
+        for shift in (-tm, -0.5 * tm, 0.0, 0.5 * tm, tm):
+            c = o.position(t + shift)  # [K, 2]
+            d = np.hypot(*(pts - c[:, None, :]).transpose(2, 0, 1)) - o.radius  # [K, 1 + N]
+            near |= np.any(d < self.safety[None, :], axis=1)
+        # Rule 15: off a starboard crosser's track from give_way_lead before it arrives there.
+        if self.settings.give_way_lead > 0:
+            near |= self._ahead_of_bow(i, pts, t)
+        return near
+
+    def _ahead_of_bow(self, i: int, pts: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Whether the transport is on vessel i's track where it will be within give_way_lead seconds (crossing from starboard only)."""
+        o = self.movings[i]
+        start, direction = np.asarray(o.start, float), (np.asarray(o.end, float) - np.asarray(o.start, float)) / o.length
+        rel = pts - start  # [K, 1 + N, 2]
+        along = rel @ direction  # distance along its track
+        across = np.abs(rel @ np.array([-direction[1], direction[0]]))
+        width = o.radius + self.safety[None, :]
+        on_track = (across < width) & (along > -width) & (along < o.length + width)
+        travelled = np.clip((t - o.depart) * o.speed, 0.0, o.length)[:, None]
+        ahead = (along > travelled) & (along - travelled < self.settings.give_way_lead * o.speed)
+        hit = np.any(on_track & ahead, axis=1)
+        if not hit.any():
+            return hit
+        return hit & self._starboard_mask(i, pts)
+
+    def _starboard_mask(self, i: int, pts: np.ndarray) -> np.ndarray:
+        # The rule is decided where the vessel's track crosses the path.
+        crossing = self.crossing_s(i)
+        return np.full(pts.shape[0], crossing is not None and self.starboard_crosser(i, crossing))
+
+    def crossing_s(self, i: int) -> float | None:
+        """The arc length where vessel i's track comes nearest the path (None if it never comes within its clearance)."""
+        if not hasattr(self, "_crossing"):
+            self._crossing = {}
+        if i not in self._crossing:
+            o = self.movings[i]
+            track = o.position(np.linspace(o.depart, o.arrival, 200))
+            d = np.hypot(*(self.path.position[::10, None, :] - track[None]).transpose(2, 0, 1))
+            k = np.unravel_index(np.argmin(d), d.shape)
+            self._crossing[i] = float(self.path.s[::10][k[0]]) if d[k] < o.radius + self.footprint.half_width + 10.0 else None
+        return self._crossing[i]
+
+
+def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, traffic: _Grid, ps: PassageSettings):
+    """Arc length and speed at t = k dt, giving way; and the (s, t) the transport could not keep clear at."""
+    v_limit = speed_limit(path, speed, settings)
+    a_up, a_down = settings.max_acceleration, settings.max_deceleration
+    h = dt / ps.substeps
+    candidates = (a_up, 0.5 * a_up, 0.0, -0.5 * a_down, -a_down)
+    s, v, t = 0.0, 0.0, 0.0
+    samples_s, samples_u = [0.0], [0.0]
+    stuck_s, stuck_t = [], []
+    total = path.length
+    for k in range(1, int(traffic.limit / h) + 1):
+        chosen = None
+        for a in candidates:
+            v1 = max(v + a * h, 0.0)
+            s1 = s + 0.5 * (v + v1) * h
+            v1 = min(v1, float(np.interp(s1, path.s, v_limit)) + 1e-3 * a_up)
+            s1 = min(s + 0.5 * (v + v1) * h, total)
+            if traffic.safe(s1, v1, t + h, a_down):
+                chosen = (s1, v1)
+                break
+        if chosen is None:  # nothing keeps clear: brake as hard as the reference may, and say so
+            v1 = min(max(v - a_down * h, 0.0), float(np.interp(s, path.s, v_limit)) + 1e-3 * a_up)
+            s1 = min(s + 0.5 * (v + v1) * h, total)
+            if traffic.strictly_blocked(s1, t + h):
+                stuck_s.append(s1)
+                stuck_t.append(t + h)
+            chosen = (s1, v1)
+        s, v = chosen
+        t += h
+        if total - s < 0.005:  # at the end: at rest there (the limit is 0 on the last point)
+            s, v = total, 0.0
+        if k % ps.substeps == 0:
+            samples_s.append(s)
+            samples_u.append(v)
+            if s >= total:
+                break
+    s_t, u = np.array(samples_s), np.array(samples_u)
+    s_t[-1], u[-1] = total, 0.0
+    return s_t, u, np.array(stuck_s), np.array(stuck_t)
+
+
+class _Grid:
+    """Whether the transport at arc length s at time t is clear of the traffic, looked up on a grid.
+
+    Cells of ``ds`` by ``dt`` over each vessel's reach of the path and time of moving
+    (with the margins); a cell is blocked if the vessel is too close at its centre or
+    either neighbour's, so that a lookup between centres errs on the side of caution.
+    """
+
+    ds = 0.1  # m
+    dt = 0.5  # s
+
+    def __init__(self, traffic: _Traffic, vessels, limit: float) -> None:
+        self.traffic = traffic
+        self.limit = limit
+        self.blocks = []  # (vessel, s0, t0, blocked [S, T])
+        ps = traffic.settings
+        half = replace(ps, moving_margin=0.5 * ps.moving_margin, time_margin=0.5 * ps.time_margin, give_way_lead=0.0)
+        self.strict = _Traffic(traffic.movings, traffic.path, traffic.footprint, half)
+        path = traffic.path
+        for i in vessels:
+            o = traffic.movings[i]
+            reach = o.radius + float(np.max(traffic.safety)) + traffic.footprint.half_width + float(np.max(np.abs(traffic.footprint.offsets), initial=0.0)) + 1.0
+            track = o.position(np.linspace(o.depart, o.arrival, max(int(o.length / 0.5), 2)))
+            coarse = path.position[::20]
+            near = np.min(np.hypot(*(coarse[:, None, :] - track[None]).transpose(2, 0, 1)), axis=1) < reach + 0.5
+            if not near.any():
+                continue
+            s_near = path.s[::20][near]
+            s0, s1 = max(float(s_near.min()) - 1.0, 0.0), min(float(s_near.max()) + 1.0, path.length)
+            t0 = max(o.depart - ps.time_margin - ps.give_way_lead - 1.0, 0.0)
+            t1 = o.arrival + ps.time_margin + 1.0
+            S = np.arange(s0, s1 + self.ds, self.ds)
+            T = np.arange(t0, t1 + self.dt, self.dt)
+            ss, tt = np.meshgrid(S, T, indexing="ij")
+            hit = traffic.blocking_one(i, ss.ravel(), tt.ravel()).reshape(ss.shape)
+            grown = hit.copy()
+            grown[1:] |= hit[:-1]
+            grown[:-1] |= hit[1:]
+            grown[:, 1:] |= grown[:, :-1].copy()
+            grown[:, :-1] |= grown[:, 1:].copy()
+            self.blocks.append((i, s0, t0, grown))
+
+    def blocking(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """[K]: the vessel too close at each (s, t), or -1."""
+        s, t = np.asarray(s, float), np.asarray(t, float)
+        out = np.full(s.shape, -1)
+        for i, s0, t0, grid in self.blocks:
+            a = np.rint((s - s0) / self.ds).astype(int)
+            b = np.rint((t - t0) / self.dt).astype(int)
+            inside = (a >= 0) & (a < grid.shape[0]) & (b >= 0) & (b < grid.shape[1])
+            hit = np.zeros(s.shape, bool)
+            hit[inside] = grid[a[inside], b[inside]]
+            out = np.where((out < 0) & hit, i, out)
+        return out
+
+    def blocked(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return self.blocking(s, t) >= 0
+
+    def strictly_blocked(self, s: float, t: float) -> bool:
+        """Whether the transport at (s, t) is too close to a vessel with half the margins, computed exactly (not on the grid)."""
+        sa, ta = np.array([s]), np.array([t])
+        return any(bool(self.strict.blocking_one(i, sa, ta)[0]) for i, *_ in self.blocks)
+
+    def safe(self, s: float, v: float, t: float, a_down: float) -> bool:
+        """Whether from (s, v) at t the transport can brake to rest and wait there, clear of every vessel."""
+        if not self.blocks:
+            return True
+        stop_time = v / a_down
+        step = min(self.dt, self.ds / max(v, 1e-9))  # no cell skipped in s or t
+        tb = np.arange(0.0, stop_time + step, step)
+        tb[-1] = min(tb[-1], stop_time)
+        sb = s + v * tb - 0.5 * a_down * tb**2
+        times = t + tb
+        end = max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
+        if end > times[-1]:
+            wait = np.arange(times[-1] + self.dt, end + self.dt, self.dt)
+            sb = np.concatenate([sb, np.full(wait.shape, sb[-1])])
+            times = np.concatenate([times, wait])
+        return not bool(np.any(self.blocked(np.minimum(sb, self.traffic.path.length), times)))
+
+
+def _nominal_meetings(reference: Reference, path: Path, traffic: _Grid) -> bool:
+    """Whether the transport on ``reference`` comes too close to a vessel on the grid."""
+    if not traffic.blocks:
+        return False
+    s_t = _arc_of(reference, path)
+    return bool(np.any(traffic.blocked(s_t, reference.t)))
+
+
+def _arc_of(reference: Reference, path: Path) -> np.ndarray:
+    """The arc length of each reference sample on ``path``: the samples lie on it in order, at most
+    a metre apart, so the chords add up to the arc (to well under a millimetre at the paths' curvatures)."""
+    step = np.hypot(*np.diff(reference.position, axis=0).T)
+    return np.minimum(np.concatenate([[0.0], np.cumsum(step)]), path.length)
+
+
+# ---------------------------------------------------------------------------------
+# The passage
+
+
+def _discs(statics: np.ndarray, movings, reference: Reference | None) -> list[Disc]:
+    """The static obstacles, and where moving ones wait and rest, as discs."""
+    out = [Disc(f"static_obstacles[{i}]", np.asarray(row[:2], float), float(row[2])) for i, row in enumerate(np.asarray(statics, float).reshape(-1, 3))]
+    for i, o in enumerate(movings):
+        out.append(Disc(f"moving_obstacles[{i}] (where it stays)", np.asarray(o.end, float), float(o.radius)))
+        if o.depart > 0.0:
+            out.append(Disc(f"moving_obstacles[{i}] (where it waits)", np.asarray(o.start, float), float(o.radius)))
+    return out
+
+
+def _waiting_relevant(disc: Disc, movings, reference: Reference, half_width: float) -> bool:
+    """A vessel's waiting place matters only if the transport may pass it before the vessel
+    leaves, its resting place only if after it arrives (on the nominal timing, with a minute's slack)."""
+    if not disc.key.startswith("moving"):
+        return True
+    o = movings[int(disc.key.split("[")[1].split("]")[0])]
+    d = np.hypot(*(reference.position - disc.centre).T)
+    near = d < disc.radius + half_width + 3.0
+    if "(where it waits)" in disc.key:
+        return bool(np.any(near & (reference.t <= o.depart + 60.0)))
+    return bool(np.any(near & (reference.t >= o.arrival - 60.0))) or bool(near[-1])
+
+
+def plan_passage(
+    base: Path,
+    speed: float,
+    dt: float,
+    statics: np.ndarray,
+    movings,
+    footprint: Footprint,
+    reference_settings: ReferenceSettings = ReferenceSettings(),
+    settings: PassageSettings = PassageSettings(),
+) -> Passage:
+    """The reference along ``base`` made safe against the static discs ``statics`` [S, 3]
+    (north, east, radius) and the moving obstacles ``movings`` (see the module docstring)."""
+    movings = list(movings)
+    knots = _Knots.of(base, settings.spacing)
+    fixed = 2
+    nominal = timed_reference(base, speed, dt, reference_settings)
+    discs = [d for d in _discs(statics, movings, nominal) if _waiting_relevant(d, movings, nominal, footprint.half_width)]
+    half = footprint.half_width
+    base_traffic = _Traffic(movings, base, footprint, settings)
+    along = [i for i in range(len(movings)) if base_traffic.along_track(i)]
+    crossing = [i for i in range(len(movings)) if i not in along]
+    extra = _Rows()  # half-planes against vessels met along the route, from where they are when the transport is there
+    passage = Passage(reference=nominal)
+    reference, held = nominal, ""
+    for _ in range(settings.iterations):
+        deviation = np.zeros((len(knots), 2))
+        for _round in range(settings.rounds):
+            rows = _Rows()
+            _static_rows(knots, discs, half, settings.margin, deviation, rows)
+            for j, n, b, o in zip(extra.knot, extra.normal, extra.bound, extra.owner):
+                rows.add(j, n, b, o)
+            deviation, shortfall = _solve_deviation(knots, rows, settings, fixed)
+            if _clears(knots, deviation, discs, half, settings.margin - 0.01) and not np.any(shortfall > 0.01):
+                break
+        bad = _first_blocked_knot(knots, deviation, discs, half, settings.margin - 0.02)
+        held = ""
+        if bad is not None:
+            stop = _stop_knot(knots, deviation, discs, footprint, bad, settings)
+            owners = sorted({d.key for d in discs if _disc_blocks(knots, deviation, d, half, settings.margin - 0.02, bad)})
+            room = _room(knots.base[bad], knots.normal[bad], discs)
+            held = (
+                f"no passage near ({knots.base[bad][0]:.1f}, {knots.base[bad][1]:.1f}) by {', '.join(owners) or 'the obstacles'}: "
+                f"{room} the transport needs {2 * half:.2f} m plus {2 * settings.margin:.2f} m of margin; held {knots.s[bad] - knots.s[stop]:.1f} m before it"
+            )
+            knots_cut = _Knots(knots.s[: stop + 1], knots.base[: stop + 1], knots.tangent[: stop + 1], knots.normal[: stop + 1])
+            path = _truncated(base, knots_cut, deviation[: stop + 1], reference_settings.resolution)
+        else:
+            path = _deformed_path(knots, deviation, base, reference_settings.resolution)
+        passage.detours = sorted({rows.owner[r] for r in range(len(rows)) if abs(deviation[rows.knot[r]]).max() > 1e-3})
+        traffic = _Traffic(movings, path, footprint, settings)
+        grid = _Grid(traffic, crossing, limit=4 * 3600.0)
+        reference = timed_reference(path, speed, dt, reference_settings)
+        passage.give_way = []
+        if _nominal_meetings(reference, path, grid):
+            s_t, u, _stuck_s, _stuck_t = _time_law(path, speed, dt, reference_settings, grid, settings)
+            reference = reference_along(path, s_t, u, dt)
+            passage.give_way = _give_way_notes(reference, timed_reference(path, speed, dt, reference_settings).duration)
+        # The vessels met along the route: where they are while the transport is there.
+        met = _meetings(reference, path, traffic, along, strict=False)
+        if not met or held or not _add_along_rows(knots, deviation, reference, path, traffic, met, half, settings, extra):
+            break
+    # What is left, judged with half the margins and no time margin: for the MPCs' half-planes to keep.
+    traffic = _Traffic(movings, path, footprint, replace(settings, moving_margin=0.5 * settings.moving_margin, time_margin=0.0, give_way_lead=0.0))
+    passage.unresolved = [
+        f"moving_obstacles[{i}] comes within its clearance of the planned transport at {t0:.0f}-{t1:.0f} s; left to the MPCs"
+        for i, (t0, t1) in _meetings(reference, path, traffic, range(len(movings)), strict=True).items()
+    ]
+    passage.reference = reference
+    passage.held_reason = held
+    return passage
+
+
+def _meetings(reference: Reference, path: Path, traffic: _Traffic, vessels, strict: bool) -> dict[int, tuple[float, float]]:
+    """The vessels too close to the transport on ``reference``, each with the first and last time it is."""
+    s_t = _arc_of(reference, path)
+    out = {}
+    for i in vessels:
+        hit = traffic.blocking_one(i, s_t, reference.t)
+        if hit.any():
+            times = reference.t[hit]
+            out[i] = (float(times.min()), float(times.max()))
+    return out
+
+
+def _add_along_rows(knots, deviation, reference: Reference, path: Path, traffic: _Traffic, met, half, settings: PassageSettings, extra: _Rows) -> bool:
+    """Half-planes stepping the path aside of each vessel met along the route, where it is while the transport is near it:
+    to starboard of a vessel met head-on (port to port, rule 14), away from one overtaking."""
+    points = knots.base + deviation
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])  # the knots' arc length on the path
+    s_t = _arc_of(reference, path)
+    knot_time = np.interp(arc, s_t, reference.t)  # when the transport is at each knot (first time)
+    added = False
+    for i in met:
+        o = traffic.movings[i]
+        clearance = o.radius + half + settings.moving_margin
+        head_on = traffic.head_on(i, float(np.interp(met[i][0], reference.t, s_t)))
+        for shift in np.linspace(-settings.time_margin - 10.0, settings.time_margin + 10.0, 11):
+            c = o.position(knot_time + shift)  # [M, 2]
+            rel = c - knots.base
+            lon = np.einsum("ij,ij->i", rel, knots.tangent)
+            lat = np.einsum("ij,ij->i", rel, knots.normal)
+            near = np.nonzero((np.abs(lon) <= clearance + 2.0) & (np.abs(lat) < clearance + 2.0))[0]
+            for j in near:
+                side = 1.0 if head_on else (-1.0 if lat[j] > 0 else 1.0)
+                n = side * knots.normal[j]
+                extra.add(j, n, n @ c[j] + clearance, f"moving_obstacles[{i}]")
+                added = True
+    return added
+
+
+def _give_way_notes(reference: Reference, nominal_duration: float) -> list[str]:
+    late = reference.duration - nominal_duration
+    if late <= 0.5:
+        return []
+    slow = reference.velocity[:, 0] < 0.02
+    waits = int(np.count_nonzero(slow[1:-1]))
+    return [f"gives way to crossing traffic: {late:.0f} s later than the nominal timing, {waits} s at under 0.02 m/s"]
+
+
+def _clears(knots: _Knots, deviation: np.ndarray, discs: list[Disc], half: float, margin: float) -> bool:
+    return _first_blocked_knot(knots, deviation, discs, half, margin) is None
+
+
+def _first_blocked_knot(knots: _Knots, deviation: np.ndarray, discs: list[Disc], half: float, margin: float) -> int | None:
+    position = knots.base + deviation
+    worst = None
+    for d in discs:
+        bad = np.nonzero(np.hypot(*(position - d.centre).T) < d.radius + half + margin)[0]
+        if bad.size and (worst is None or bad[0] < worst):
+            worst = int(bad[0])
+    return worst
+
+
+def _disc_blocks(knots, deviation, disc: Disc, half: float, margin: float, knot: int) -> bool:
+    position = knots.base + deviation
+    window = slice(max(knot - 40, 0), knot + 41)
+    return bool(np.any(np.hypot(*(position[window] - disc.centre).T) < disc.radius + half + margin))
+
+
+def _room(point: np.ndarray, normal: np.ndarray, discs: list[Disc]) -> str:
+    """The water between the nearest discs either side of ``point`` across the route."""
+    gaps = {}
+    for d in discs:
+        rel = d.centre - point
+        if np.hypot(*rel) > d.radius + 15.0:
+            continue
+        side = 1 if rel @ normal > 0 else -1
+        edge = abs(rel @ normal) - d.radius
+        gaps[side] = min(gaps.get(side, np.inf), edge)
+    if 1 in gaps and -1 in gaps:
+        return f"{gaps[1] + gaps[-1]:.2f} m of water between their edges, where"
+    return "no side on which to pass, where"
+
+
+def _stop_knot(knots: _Knots, deviation: np.ndarray, discs: list[Disc], footprint: Footprint, bad: int, settings: PassageSettings) -> int:
+    """The last knot before ``bad`` at which the whole transport, and the water it brakes into, is clear."""
+    position = knots.base + deviation
+    heading = np.arctan2(knots.tangent[:, 1], knots.tangent[:, 0])
+    safety = footprint.safeties + settings.margin
+    for j in range(bad, 0, -1):
+        pts = footprint.points(position[j : j + 1], heading[j : j + 1])[0]
+        ok = all(np.all(np.hypot(*(pts - d.centre).T) - d.radius >= safety) for d in discs)
+        if ok:
+            back = math.ceil(1.0 / settings.spacing)
+            return max(j - back, 2)
+    return 2
+
+
+def _truncated(base: Path, knots: _Knots, deviation: np.ndarray, resolution: float) -> Path:
+    points = knots.base + deviation
+    step = np.diff(points, axis=0)
+    heading = np.unwrap(np.arctan2(step[:, 1], step[:, 0]))
+    knot_heading = np.concatenate([[base.heading[0]], 0.5 * (heading[1:] + heading[:-1]), [heading[-1]]])
+    curvature = np.diff(knot_heading) / np.maximum(np.hypot(step[:, 0], step[:, 1]), 1e-9)
+    return path_from_polyline(points, knot_heading, curvature, resolution)

@@ -1,0 +1,133 @@
+"""The passage planned before the run (cfot.optim.passage): where the path goes round the
+discs, when the time law gives way, and where it holds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cfot.config import config_from_scenario
+from cfot.optim.passage import Footprint, PassageSettings, plan_passage
+from cfot.outcome import Limits, judge
+from cfot.plant.formation import TowGeometry
+from cfot.plant.reference import ReferenceSettings, make_reference, smoothed_path
+from cfot.plant.scenario import MovingObstacle, Scenario, StaticObstacle
+from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
+from cfot.simulation import build, run
+
+FOOTPRINT = Footprint(OBJECT_LIMITS.safety_distance, ASV_LIMITS.safety_distance, TowGeometry().constant_offsets())
+SETTINGS = PassageSettings()
+STRAIGHT = np.array([[0.0, 0.0], [80.0, 0.0]])
+SPEED = 0.4
+
+
+def plan(waypoints, statics=(), movings=()):
+    base = smoothed_path(np.asarray(waypoints, float), SPEED, ReferenceSettings())
+    statics = np.array(statics, float).reshape(-1, 3)
+    return plan_passage(base, SPEED, 1.0, statics, list(movings), FOOTPRINT)
+
+
+def clearance(points: np.ndarray, disc) -> float:
+    return float(np.min(np.hypot(*(points - np.asarray(disc[:2])).T)) - disc[2])
+
+
+def test_open_water_keeps_the_paper_reference_exactly():
+    passage = plan(STRAIGHT)
+    nominal = make_reference(STRAIGHT, SPEED, 1.0)
+    assert passage.held_reason == "" and passage.detours == [] and passage.give_way == []
+    np.testing.assert_array_equal(passage.reference.position, nominal.position)
+    np.testing.assert_array_equal(passage.reference.velocity, nominal.velocity)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.8, -1.5])
+def test_an_obstacle_on_the_route_is_passed_with_the_transport_clear(offset):
+    disc = (40.0, offset, 1.2)
+    passage = plan(STRAIGHT, [disc])
+    path = passage.reference.path
+    need = FOOTPRINT.half_width + SETTINGS.margin
+    assert passage.held_reason == ""
+    assert clearance(path, disc) >= need - 0.02
+    # on the side away from the disc; one on the route is left to port (the path goes to starboard)
+    k = int(np.argmin(np.hypot(*(path - disc[:2]).T)))
+    assert np.sign(path[k, 1] - disc[1]) == (-np.sign(offset) if offset else 1.0)
+    # the path rejoins the route, and the reference's yaw rate stays within its bound
+    np.testing.assert_allclose(path[-1], STRAIGHT[-1], atol=1e-9)
+    assert np.max(np.abs(passage.reference.velocity[:, 2])) <= ReferenceSettings().max_yaw_rate + 1e-6
+
+
+def test_two_discs_too_close_to_pass_between_are_passed_on_one_side():
+    # 3 m between edges, where the transport needs 5.02 m: both are left to port
+    discs = [(40.0, 1.5, 0.8), (40.0, -2.3, 0.8)]
+    passage = plan(STRAIGHT, discs)
+    assert passage.held_reason == ""
+    need = FOOTPRINT.half_width + SETTINGS.margin
+    for disc in discs:
+        assert clearance(passage.reference.path, disc) >= need - 0.02
+
+
+def test_a_wall_with_a_gate_too_narrow_is_held_short_of_it():
+    gate = [(40.0, 3.0, 1.0), (40.0, -3.0, 1.0)]  # 4 m between edges
+    walls = [(40.0, 3.0 + 2.0 * k, 1.0) for k in range(1, 30)] + [(40.0, -3.0 - 2.0 * k, 1.0) for k in range(1, 30)]
+    passage = plan(STRAIGHT, gate + walls)
+    assert passage.held_reason.startswith("no passage near")
+    ref = passage.reference
+    assert ref.velocity[-1, 0] == 0.0 and ref.position[-1, 0] < 40.0 - 1.0 - FOOTPRINT.half_width
+    pts = FOOTPRINT.points(ref.position, ref.yaw)
+    for disc in gate + walls:
+        gaps = np.hypot(*(pts - np.asarray(disc[:2])).transpose(2, 0, 1)) - disc[2]
+        assert np.all(gaps >= FOOTPRINT.safeties), "the held transport must stay clear of every disc"
+
+
+def _crossing(from_starboard: bool, depart: float) -> MovingObstacle:
+    east = 25.0 if from_starboard else -25.0
+    return MovingObstacle(start=(40.0, east), end=(40.0, -east), speed=0.3, depart=depart, radius=0.6)
+
+
+def test_a_vessel_crossing_from_starboard_is_given_way_to_astern():
+    vessel = _crossing(True, 25.0)  # on the nominal timing both would be at the crossing at about 110 s
+    passage = plan(STRAIGHT, movings=[vessel])
+    ref = passage.reference
+    assert passage.give_way and passage.unresolved == []
+    # the transport reaches the vessel's track only after the vessel has crossed the route
+    k = int(np.argmax(ref.position[:, 0] + FOOTPRINT.offsets[:, 0].max() >= 40.0 - vessel.radius))
+    assert vessel.position(ref.t[k])[1] < 0.0, "the transport crossed ahead of a vessel coming from starboard"
+    pts = FOOTPRINT.points(ref.position, ref.yaw)
+    gaps = np.hypot(*(pts - vessel.position(ref.t)[:, None, :]).transpose(2, 0, 1)) - vessel.radius
+    assert np.all(gaps >= FOOTPRINT.safeties)
+
+
+def test_a_vessel_met_head_on_is_passed_port_to_port():
+    vessel = MovingObstacle(start=(80.0, 0.3), end=(0.0, -0.3), speed=0.3, depart=20.0, radius=0.6)
+    passage = plan(STRAIGHT, movings=[vessel])
+    ref = passage.reference
+    rel = vessel.position(ref.t) - ref.position
+    k = int(np.argmin(np.hypot(*rel.T)))
+    assert rel[k, 1] < 0.0, "the vessel met head on must be on the transport's port side (west of a northbound route)"
+    pts = FOOTPRINT.points(ref.position, ref.yaw)
+    gaps = np.hypot(*(pts - vessel.position(ref.t)[:, None, :]).transpose(2, 0, 1)) - vessel.radius
+    assert np.all(gaps >= FOOTPRINT.safeties)
+    assert passage.unresolved == []
+
+
+def test_settings_refuse_what_cannot_plan():
+    with pytest.raises(ValueError, match="spacing"):
+        PassageSettings(spacing=0.0)
+    with pytest.raises(ValueError, match="margin"):
+        PassageSettings(margin=-0.1)
+
+
+@pytest.mark.slow
+def test_a_run_into_a_gate_too_narrow_ends_held_with_no_violation():
+    scenario = Scenario(
+        name="narrow",
+        dt=1.0,
+        speed=0.4,
+        waypoints=((0.0, 0.0), (30.0, 0.0)),
+        static_obstacles=tuple(StaticObstacle(position=(22.0, sign * (3.0 + 2.0 * k)), radius=1.0) for k in range(25) for sign in (1, -1)),
+    )
+    config = config_from_scenario(scenario)
+    results = run(build(config))
+    verdict = judge(results, scenario.waypoints_array()[-1], Limits.of(config))
+    assert verdict.outcome == "held", verdict
+    assert verdict.violations == ("not_arrived",)
+    assert verdict.held_reason.startswith("no passage near")
