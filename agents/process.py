@@ -22,7 +22,7 @@ from cfot.link_record import write_link_record
 from cfot.optim.avoidance import forecast
 from cfot.optim.exchange import positions_ahead, shifted_word
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
-from cfot.protocol.keys import agent_command_selector, coordinator_plan_key, plant_state_key
+from cfot.protocol.keys import agent_command_selector, coordinator_plan_key, plant_state_key, sender_name
 from cfot.protocol.messages import AsvCommand
 from cfot.protocol.participant import Subscription
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
@@ -83,7 +83,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     # The others' commands of the last step reach the plant and this agent at about the same
     # time; one that has not come within this grace is taken as lost (its sender is quiet).
     grace = 0.25 * options.round_timeout(dt)
-    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "agent", index, faults=options.fault_plan()) as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection, sender_name("agent", index))) as session, Participant(session, options.run, "agent", index, faults=options.fault_plan()) as me:
         stop.on_stop(me.interrupt)
         try:
             return _follow(w, asv, options, me, index, timeout, grace)

@@ -72,7 +72,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
         journal = open(out / JOURNAL, "wb")  # every step, flushed: a crash loses at most the step in progress
     recorder = Recorder(w, obj, asvs, offsets, journal)
     reached, reason, code = False, "", 0
-    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "plant", faults=options.fault_plan()) as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection, "plant")) as session, Participant(session, options.run, "plant", faults=options.fault_plan()) as me:
         stop.on_stop(me.interrupt)
         try:
             reached = _run(w, options, me, recorder, obj, asvs)

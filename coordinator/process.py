@@ -41,7 +41,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     timeout = options.round_timeout(scenario.dt)
     # Realtime: the negotiation must end well inside the plant's tick.
     budget = 0.5 * scenario.dt / options.time_scale if options.clock == "realtime" else None
-    with StopRequests() as stop, open_session(zenoh_config(connection)) as session, Participant(session, options.run, "coordinator", faults=options.fault_plan()) as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection, "coordinator")) as session, Participant(session, options.run, "coordinator", faults=options.fault_plan()) as me:
         stop.on_stop(me.interrupt)
         try:
             return _negotiate(coordinator, w, options, me, timeout, budget)

@@ -3,11 +3,13 @@
 Every process takes the same flags::
 
     --mode peer|client  --listen ENDPOINT ...  --connect ENDPOINT ...
-    --zenoh-config FILE  --no-multicast-scouting
+    --zenoh-config FILE  --no-multicast-scouting  --secure DIR
 
 The config is read from ``--zenoh-config``, else from the file named by the
 ``ZENOH_CONFIG`` environment variable, else zenoh's defaults; the other flags then
-override what the file says. Open the session with ``with open_session(config) as
+override what the file says. ``--secure DIR`` then makes every link TLS, mutually
+authenticated with the certificates in DIR, under Zenoh's access control
+(``protocol.secure``). Open the session with ``with open_session(config) as
 session:`` so that it is always closed (an open session keeps Python from exiting).
 """
 
@@ -26,6 +28,7 @@ import zenoh
 
 from cfot.protocol.errors import ConfigError, SessionError
 from cfot.protocol.participant import Participant, Presence, Subscription
+from cfot.protocol.secure import apply_secure, credentials
 
 ENV_CONFIG = "ZENOH_CONFIG"  # environment variable naming a zenoh config file
 MODES = ("peer", "client")
@@ -47,6 +50,8 @@ class ConnectionSettings:
     """A zenoh JSON5/JSON/YAML config file; None falls back to $ZENOH_CONFIG."""
     multicast_scouting: bool = True
     """False turns multicast scouting off (True keeps the file's setting)."""
+    secure: str | None = None
+    """A directory of certificates (``cfot certs``): TLS links and access control; None: plain."""
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ConnectionSettings:
@@ -57,6 +62,7 @@ class ConnectionSettings:
             connect=tuple(getattr(args, "connect", None) or ()),
             config_file=getattr(args, "zenoh_config", None),
             multicast_scouting=not getattr(args, "no_multicast_scouting", False),
+            secure=getattr(args, "secure", None),
         )
 
 
@@ -79,6 +85,15 @@ def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--no-multicast-scouting", action="store_true", default=False,
         help="do not discover peers by multicast",
+    )
+    add_secure_argument(group)
+
+
+def add_secure_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """Add ``--secure DIR`` (every process and ``cfot run`` take it)."""
+    parser.add_argument(
+        "--secure", metavar="DIR", default=None,
+        help="TLS with mutual authentication and access control, with the certificates in DIR (cfot certs DIR)",
     )
 
 
@@ -120,11 +135,12 @@ def _load_file(path: str, origin: str) -> zenoh.Config:
         raise ConfigError(f"{where} cannot be read: {error}") from error
 
 
-def zenoh_config(args: argparse.Namespace | ConnectionSettings) -> zenoh.Config:
+def zenoh_config(args: argparse.Namespace | ConnectionSettings, identity: str | None = None) -> zenoh.Config:
     """The zenoh config the flags (or settings) describe; raises ConfigError naming the culprit.
 
     The file is ``--zenoh-config``, else ``$ZENOH_CONFIG``, else none (zenoh's defaults);
-    the flags given override it.
+    the flags given override it. With ``--secure DIR``, ``identity`` is the participant
+    whose certificate and key in DIR the session uses (``plant``, ``agent/2``, ``router``).
     """
     settings = args if isinstance(args, ConnectionSettings) else ConnectionSettings.from_args(args)
     if settings.config_file:
@@ -133,7 +149,12 @@ def zenoh_config(args: argparse.Namespace | ConnectionSettings) -> zenoh.Config:
         config = _load_file(os.environ[ENV_CONFIG], f"${ENV_CONFIG}")
     else:
         config = zenoh.Config()
-    return apply_settings(config, settings)
+    config = apply_settings(config, settings)
+    if settings.secure is not None:
+        if identity is None:
+            raise ConfigError(f"--secure {settings.secure}: whose certificate? (no participant named)")
+        config = apply_secure(config, credentials(settings.secure, identity))
+    return config
 
 
 def apply_settings(config: zenoh.Config, settings: ConnectionSettings) -> zenoh.Config:
@@ -200,6 +221,7 @@ __all__ = [
     "Presence",
     "Subscription",
     "add_connection_arguments",
+    "add_secure_argument",
     "apply_settings",
     "check_endpoint",
     "describe_config",
