@@ -5,6 +5,8 @@
     cfot simulate [--scenario NAME|FILE] [--config ...] [--plant ...] [--out DIR]: the same in one process
     cfot plant | coordinator | agent --id I   one participant of a distributed run (with the Zenoh flags)
     cfot router   a Zenoh router in a process of its own
+    cfot certs DIR [--agents N] [--monitors M]   a certificate authority and each participant's certificate
+    (run, plant, coordinator, agent and router take --secure DIR: TLS, mutual authentication, access control)
     cfot study linearization [--out DIR]
     cfot study campaign --count N --seed S [--config constant|towline] [--jobs J] [--out DIR] [--max-leg M]
 
@@ -27,9 +29,10 @@ import numpy as np
 from cfot.config import CLOCKS, CONFIGURATIONS, Config, load_config
 from cfot.plant.scenario import ScenarioError, builtin_scenarios
 from cfot.plant.simulator import PLANT_KINDS
-from cfot.protocol.session import add_connection_arguments
+from cfot.protocol.session import add_connection_arguments, add_secure_argument
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
+N_ASV = 3  # the ASVs cfot run starts
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
@@ -223,8 +226,25 @@ def _options(args: argparse.Namespace, out: str | None = None, progress: bool = 
     )
 
 
+def _secure(directory: str | None, names: list[str]) -> None:
+    """Refuse a --secure DIR that lacks a participant's files, or whose certificates will not
+    be accepted (another authority, expired, another name), before anything starts."""
+    if directory is None:
+        return
+    from cfot.certs import CertificateError, verify
+    from cfot.protocol.errors import ConfigError
+    from cfot.protocol.secure import credentials
+
+    for name in names:
+        try:
+            verify(credentials(directory, name))
+        except (ConfigError, CertificateError) as err:
+            raise UsageError(str(err)) from None
+
+
 def _participant(args: argparse.Namespace) -> int:
     from cfot.protocol.errors import ConfigError, SessionError
+    from cfot.protocol.keys import sender_name
     from cfot.protocol.session import ConnectionSettings, zenoh_config
     from cfot.world import tow_geometry
 
@@ -234,13 +254,15 @@ def _participant(args: argparse.Namespace) -> int:
         raise UsageError(f"agent: --id must be 1..{n}, got {args.id}")
     options = _options(args, progress=getattr(args, "progress", False))
     _fault_plan(args, options)
+    identity = sender_name("agent", args.id) if args.command == "agent" else args.command
+    _secure(args.secure, [identity])
     if args.link_log:
         _make_out(_out_dir(args.link_log, args.link_log, "--link-log"), "--link-log")
     if args.command == "plant" and args.out:
         _make_out(_out_dir(args.out, args.out))
     try:
         connection = ConnectionSettings.from_args(args)
-        zenoh_config(connection)  # every endpoint and the config file checked now, not at the session's opening
+        zenoh_config(connection, identity)  # every endpoint, the config file and the certificates checked now, not at the session's opening
     except ConfigError as err:
         raise UsageError(f"{args.command}: {err}") from None
     try:
@@ -261,13 +283,49 @@ def _participant(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
-    from cfot.launch import router_main
+    from cfot.launch import router_config, router_main
+    from cfot.protocol.errors import ConfigError, SessionError
+    from cfot.protocol.secure import ROUTER
 
-    return router_main(args.listen or ["tcp/127.0.0.1:7447"])
+    _secure(args.secure, [ROUTER])
+    listen = args.listen or [f"{'tls' if args.secure else 'tcp'}/127.0.0.1:7447"]
+    try:
+        config = router_config(listen, args.secure)
+    except ConfigError as err:
+        raise UsageError(f"router: {err}") from None
+    try:
+        return router_main(config)
+    except SessionError as err:
+        print(f"cfot: router: {err}", file=sys.stderr)
+        return 1
+
+
+def _certs(args: argparse.Namespace) -> int:
+    """``cfot certs DIR``: a new authority and every participant's certificate and key."""
+    from cfot.certs import CertificateError, CertificateSettings, issue
+    from cfot.world import tow_geometry
+
+    agents = args.agents if args.agents is not None else tow_geometry(_config(args)).n_asv
+    hosts: dict[str, list[str]] = {}
+    for text in args.host or ():
+        name, equals, host = text.rpartition("=")
+        hosts.setdefault(name if equals else "*", []).append(host)
+    try:
+        settings = CertificateSettings(agents=agents, monitors=args.monitors, days=args.days, ca_days=args.ca_days, hosts=hosts)
+    except ValueError as err:
+        raise UsageError(f"certs: {err}") from None
+    out = _out_dir(args.dir, args.dir, "DIR")
+    try:
+        names = issue(out, settings)
+    except CertificateError as err:
+        raise UsageError(f"certs: {err}") from None
+    print(f"An authority and {len(names)} certificates ({', '.join(names)}) in {out}/, valid {settings.days} days. "
+          f"Give each participant ca.pem and its own .pem and .key; keep ca.key where certificates are issued.")
+    return 0
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cfot.launch import LaunchError, launch
+    from cfot.launch import LaunchError, launch, participants
     from cfot.simulation import build
 
     config = _config(args)  # refuses a bad file before anything starts
@@ -275,13 +333,14 @@ def _run(args: argparse.Namespace) -> int:
     out = _out_dir(args.out, f"runs/{scenario.name}-{args.config}-{args.plant}-distributed")
     options = _options(args, out=str(out), link_log=str(out / "logs"))
     _fault_plan(args, options)
+    _secure(args.secure, participants(N_ASV, args.router))
     _make_out(out)
     results_file = out / "results.npz"
     results_file.unlink(missing_ok=True)
     bar, update = _progress_bar(f"{scenario.name} ({args.config}, {args.plant}, distributed)", args.quiet)
     try:
         with bar:
-            outcome = launch(options, n_asv=3, router=args.router, log_dir=out / "logs", on_progress=update)
+            outcome = launch(options, n_asv=N_ASV, router=args.router, log_dir=out / "logs", on_progress=update, secure=args.secure)
     except LaunchError as err:
         print(f"cfot run: {err}; every process it started is stopped", file=sys.stderr)
         _report_partial(results_file, config, out, args)
@@ -413,11 +472,16 @@ DESCRIPTIONS = {
     "coordinator": "The coordinator of a distributed run: the object's MPC, the allocation and the ADMM negotiation.",
     "agent": "ASV --id of a distributed run: its MPC and its side of the negotiation.",
     "router": "A Zenoh router in a process of its own, for participants that join as clients (--mode client --connect ...).",
+    "certs": "A certificate authority, and a certificate and key (mode 0600) for each participant of a secure run: plant, "
+    "coordinator, agent/1..N, monitor/1..M and router, each certificate's common name the participant's name. "
+    "Every process then takes --secure DIR.",
     "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle. campaign: seeded harbours (routes, obstacles, traffic) run in parallel, with a table of outcomes.",
 }
 
 
 def parser() -> argparse.ArgumentParser:
+    from cfot.certs import CA_DAYS, CERTIFICATE_DAYS
+
     p = _Parser(prog="cfot", description="Cooperative floating object transport: ASVs towing a floating object, negotiating by distributed MPC and ADMM.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     runp = sub.add_parser("run", help="every vessel its own process (the main job)", description=DESCRIPTIONS["run"])
@@ -427,6 +491,7 @@ def parser() -> argparse.ArgumentParser:
     runp.add_argument("--router", action="store_true", help="start a Zenoh router process too; the others join it as clients")
     runp.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
     runp.add_argument("--quiet", action="store_true", help="no progress bar (there is none when standard error is not a terminal)")
+    add_secure_argument(runp)
     _log_flag(runp)
     runp.set_defaults(func=_run)
     sim = sub.add_parser("simulate", help="the transport system in one process", description=DESCRIPTIONS["simulate"])
@@ -450,9 +515,21 @@ def parser() -> argparse.ArgumentParser:
             part.add_argument("--id", type=int, required=True, help="the ASV's index, 1..N")
         part.set_defaults(func=_participant)
     router = sub.add_parser("router", help="a Zenoh router in a process of its own", description=DESCRIPTIONS["router"])
-    router.add_argument("--listen", action="append", help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+    router.add_argument("--listen", action="append", help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447, tls/ with --secure)")
+    add_secure_argument(router)
     _log_flag(router)
     router.set_defaults(func=_router)
+    certs = sub.add_parser("certs", help="a certificate authority and each participant's certificate and key", description=DESCRIPTIONS["certs"])
+    certs.add_argument("dir", metavar="DIR", help="a new directory (or one without certificates) to write them into")
+    _scenario_flags(certs, plant=False)
+    certs.add_argument("--agents", type=_positive_int, default=None, metavar="N", help="certificates for agent/1..agent/N (default: the scenario's formation)")
+    certs.add_argument("--monitors", type=int, default=1, metavar="M", help="certificates for monitor/1..monitor/M, read-only observers (default 1)")
+    certs.add_argument("--days", type=_positive_int, default=CERTIFICATE_DAYS, metavar="D", help=f"days each participant's certificate is valid (default {CERTIFICATE_DAYS})")
+    certs.add_argument("--ca-days", type=_positive_int, default=CA_DAYS, metavar="D", help=f"days the authority is valid (default {CA_DAYS})")
+    certs.add_argument("--host", action="append", metavar="[NAME=]HOST",
+                       help="another host name or address a participant listens on (NAME=HOST: that participant's only; repeatable)")
+    _log_flag(certs)
+    certs.set_defaults(func=_certs)
     study = sub.add_parser("study", help="studies of the method", description=DESCRIPTIONS["study"])
     study.add_argument("name", choices=("linearization", "campaign"), help="linearization: Appendix A's linearisation errors; campaign: seeded harbours")
     study.add_argument("--out", help="output directory (default runs/linearization, runs/campaign-<seed>-<config>)")

@@ -2,14 +2,15 @@
 
 Peer to peer over loopback: each process listens on a port of its own and connects
 to every other's (no router, no multicast scouting); with ``router=True`` a Zenoh
-router process is started too and the others join it as clients. The launcher
-watches its children: when the plant finishes it collects results.npz; when any
-process dies first it names it at once (exit code or signal, the end of its log) and
-stops the others; on SIGINT, SIGTERM or SIGHUP it stops every process it started,
-the plant writing what it had recorded. Each child is told the launcher's pid
-(``CFOT_LAUNCHER_PID``) and stops by itself if the launcher dies, even by SIGKILL
-(``cfot.stopping``). The plant reports each step on its standard output, for the
-launcher's progress bar.
+router process is started too and the others join it as clients. With ``secure`` (a
+directory of certificates, ``cfot certs``) every endpoint is ``tls/`` and every
+process is told ``--secure DIR``. The launcher watches its children: when the plant
+finishes it collects results.npz; when any process dies first it names it at once
+(exit code or signal, the end of its log) and stops the others; on SIGINT, SIGTERM or
+SIGHUP it stops every process it started, the plant writing what it had recorded.
+Each child is told the launcher's pid (``CFOT_LAUNCHER_PID``) and stops by itself if
+the launcher dies, even by SIGKILL (``cfot.stopping``). The plant reports each step on
+its standard output, for the launcher's progress bar.
 """
 
 from __future__ import annotations
@@ -73,18 +74,25 @@ def _common(options: ProcessOptions) -> list[str]:
     )  # fmt: skip
 
 
-def commands(options: ProcessOptions, n_asv: int, router: bool = False) -> dict[str, list[str]]:
+def participants(n_asv: int, router: bool = False) -> list[str]:
+    """The names of the processes a run starts (its router last, if any)."""
+    return ["coordinator"] + [f"agent/{i}" for i in range(1, n_asv + 1)] + ["plant"] + (["router"] if router else [])
+
+
+def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: str | None = None) -> dict[str, list[str]]:
     """The command line of every participant (and of the router), by name."""
-    names = ["coordinator"] + [f"agent/{i}" for i in range(1, n_asv + 1)] + ["plant"]
+    names = participants(n_asv)
     ports = free_ports(len(names) + 1)
     base = [sys.executable, "-m", "cfot.cli"]
+    protocol = "tls" if secure else "tcp"
+    secure_flags = ["--secure", secure] if secure else []
     out: dict[str, list[str]] = {}
     if router:
-        router_endpoint = f"tcp/127.0.0.1:{ports[-1]}"
-        out["router"] = base + ["router", "--listen", router_endpoint]
+        router_endpoint = f"{protocol}/127.0.0.1:{ports[-1]}"
+        out["router"] = base + ["router", "--listen", router_endpoint] + secure_flags
         links = {name: ["--mode", "client", "--connect", router_endpoint, "--no-multicast-scouting"] for name in names}
     else:
-        endpoints = {name: f"tcp/127.0.0.1:{port}" for name, port in zip(names, ports)}
+        endpoints = {name: f"{protocol}/127.0.0.1:{port}" for name, port in zip(names, ports)}
         links = {}
         for name in names:
             flags = ["--mode", "peer", "--listen", endpoints[name], "--no-multicast-scouting"]
@@ -99,7 +107,7 @@ def commands(options: ProcessOptions, n_asv: int, router: bool = False) -> dict[
             role = ["coordinator"]
         else:
             role = ["agent", "--id", name.split("/")[1]]
-        out[name] = base + role + _common(options) + links[name]
+        out[name] = base + role + _common(options) + links[name] + secure_flags
     return out
 
 
@@ -124,6 +132,7 @@ def launch(
     router: bool = False,
     log_dir: Path | None = None,
     on_progress: Callable[[Progress], None] | None = None,
+    secure: str | None = None,
 ) -> Outcome:
     """Start everyone, wait for the plant; return how it ended.
 
@@ -132,11 +141,12 @@ def launch(
     tells every participant to stop (the plant writes what it recorded) and returns
     with ``stopped`` set. Each participant is told the launcher's pid and stops by
     itself if the launcher dies. ``on_progress`` is called after each step the plant
-    reports (in a reader thread).
+    reports (in a reader thread). ``secure``: a directory of certificates, for TLS links
+    and access control (checked by the caller).
     """
     children: list[Child] = []
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
-    argvs = commands(options, n_asv, router)
+    argvs = commands(options, n_asv, router, secure)
     argvs["plant"] = argvs["plant"] + ["--progress"]
     with StopRequests() as stop:
         try:
@@ -257,15 +267,31 @@ def _signal(child: Child, sig: int) -> None:
         pass
 
 
-def router_main(listen: list[str]) -> int:
-    """A Zenoh router in this process (``cfot router``), until SIGINT, SIGTERM or SIGHUP (or its launcher is gone)."""
+def router_config(listen: list[str], secure: str | None = None):
+    """The zenoh config of ``cfot router``: router mode, listening on ``listen``, no
+    multicast; with ``secure``, TLS and access control with the router's certificate.
+    Raises ConfigError naming what is refused."""
     import zenoh
+
+    from cfot.protocol.secure import ROUTER, apply_secure, credentials
+    from cfot.protocol.session import check_endpoint
 
     config = zenoh.Config()
     config.insert_json5("mode", '"router"')
-    config.insert_json5("listen/endpoints", json.dumps(listen))
+    config.insert_json5("listen/endpoints", json.dumps([check_endpoint(e, "--listen") for e in listen]))
     config.insert_json5("scouting/multicast/enabled", "false")
-    with StopRequests() as stop, zenoh.open(config):
+    if secure is not None:
+        config = apply_secure(config, credentials(secure, ROUTER))
+    return config
+
+
+def router_main(config) -> int:
+    """A Zenoh router in this process (``cfot router``), until SIGINT, SIGTERM or SIGHUP (or its launcher is gone).
+
+    Raises SessionError if zenoh will not open it (a port in use)."""
+    from cfot.protocol.session import open_session
+
+    with StopRequests() as stop, open_session(config):
         while stop.reason is None:
             time.sleep(0.1)
     return 0
