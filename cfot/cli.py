@@ -287,8 +287,10 @@ def _router(args: argparse.Namespace) -> int:
     from cfot.protocol.errors import ConfigError, SessionError
     from cfot.protocol.secure import ROUTER
 
-    _secure(args.secure, [ROUTER])
     listen = args.listen or [f"{'tls' if args.secure else 'tcp'}/127.0.0.1:7447"]
+    if args.write_config:
+        return _write_router_config(args, listen)
+    _secure(args.secure, [ROUTER])
     try:
         config = router_config(listen, args.secure)
     except ConfigError as err:
@@ -298,6 +300,28 @@ def _router(args: argparse.Namespace) -> int:
     except SessionError as err:
         print(f"cfot: router: {err}", file=sys.stderr)
         return 1
+
+
+def _write_router_config(args: argparse.Namespace, listen: list[str]) -> int:
+    """``cfot router ... --write-config FILE``: the router's config for zenohd, not run.
+
+    The certificates of --secure are named as the router's host will find them: not checked here."""
+    from cfot.launch import zenohd_config
+    from cfot.protocol.errors import ConfigError
+
+    path = Path(args.write_config)
+    if not path.parent.is_dir():
+        raise UsageError(f"router: --write-config {path}: {path.parent} is not a directory")
+    try:
+        text = zenohd_config(listen, args.secure)
+    except ConfigError as err:
+        raise UsageError(f"router: {err}") from None
+    try:
+        path.write_text(text)
+    except OSError as err:
+        raise UsageError(f"router: --write-config {path}: cannot be written ({err.strerror or err})") from None
+    print(f"zenohd -c {path} runs this router")
+    return 0
 
 
 def _certs(args: argparse.Namespace) -> int:
@@ -517,6 +541,7 @@ def parser() -> argparse.ArgumentParser:
     router = sub.add_parser("router", help="a Zenoh router in a process of its own", description=DESCRIPTIONS["router"])
     router.add_argument("--listen", action="append", help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447, tls/ with --secure)")
     add_secure_argument(router)
+    router.add_argument("--write-config", metavar="FILE", default=None, help="write this router's zenoh config into FILE, for zenohd -c FILE, instead of running it")
     _log_flag(router)
     router.set_defaults(func=_router)
     certs = sub.add_parser("certs", help="a certificate authority and each participant's certificate and key", description=DESCRIPTIONS["certs"])

@@ -26,10 +26,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from cfot.config import ProcessOptions
 from cfot.record import PROGRESS_PREFIX, Progress
 from cfot.stopping import LAUNCHER_ENV, SIGNALS, StopRequests
+
+if TYPE_CHECKING:
+    from cfot.protocol.secure import Credentials
 
 
 class LaunchError(RuntimeError):
@@ -267,22 +271,70 @@ def _signal(child: Child, sig: int) -> None:
         pass
 
 
-def router_config(listen: list[str], secure: str | None = None):
-    """The zenoh config of ``cfot router``: router mode, listening on ``listen``, no
-    multicast; with ``secure``, TLS and access control with the router's certificate.
-    Raises ConfigError naming what is refused."""
-    import zenoh
-
-    from cfot.protocol.secure import ROUTER, apply_secure, credentials
+def _router_settings(listen: list[str], creds: Credentials | None) -> dict[str, Any]:
+    """The config keys of ``cfot router``, by path: router mode, listening on ``listen``, no
+    multicast; with ``creds``, TLS and the access control. Raises ConfigError naming what is refused."""
+    from cfot.protocol.secure import check_tls, secure_settings
     from cfot.protocol.session import check_endpoint
 
+    settings: dict[str, Any] = {
+        "mode": "router",
+        "listen/endpoints": [check_endpoint(e, "--listen") for e in listen],
+        "scouting/multicast/enabled": False,
+    }
+    if creds is not None:
+        check_tls(listen, "listen")
+        settings |= secure_settings(creds, "router")
+    return settings
+
+
+def router_config(listen: list[str], secure: str | None = None):
+    """The zenoh config of ``cfot router``; with ``secure``, the router's files in it are checked."""
+    import zenoh
+
+    from cfot.protocol.secure import ROUTER, credentials
+
     config = zenoh.Config()
-    config.insert_json5("mode", '"router"')
-    config.insert_json5("listen/endpoints", json.dumps([check_endpoint(e, "--listen") for e in listen]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    if secure is not None:
-        config = apply_secure(config, credentials(secure, ROUTER))
+    for key, value in _router_settings(listen, credentials(secure, ROUTER) if secure else None).items():
+        config.insert_json5(key, json.dumps(value))
     return config
+
+
+ZENOHD_HEADER = """\
+// The zenoh router of cfot, for zenohd -c THIS_FILE: what `cfot router{flags}` runs.
+// Written by `cfot router{flags} --write-config FILE`; make it again that way rather than edit it
+// (tests/test_compose.py checks that it is what the command writes).
+"""
+
+
+def zenohd_config(listen: list[str], secure: str | None = None) -> str:
+    """``cfot router``'s config as a file for zenohd (JSON5: comments, then JSON). With ``secure``,
+    the certificates are named where the router will find them (not checked here)."""
+    from cfot.protocol.secure import ROUTER, Credentials, credential_files
+
+    creds = Credentials(ROUTER, *credential_files(secure, ROUTER)) if secure else None
+    nested: dict[str, Any] = {}
+    for key, value in _router_settings(listen, creds).items():
+        *path, last = key.split("/")
+        node = nested
+        for part in path:
+            node = node.setdefault(part, {})
+        node[last] = value
+    flags = "".join(f" --listen {e}" for e in listen) + (f" --secure {secure}" if secure else "")
+    return ZENOHD_HEADER.format(flags=flags) + _readable_json(nested) + "\n"
+
+
+def _readable_json(value: Any, indent: str = "") -> str:
+    """JSON, one key a line, lists of plain values and small objects on one line."""
+    inner = indent + "  "
+    if isinstance(value, dict):
+        if all(not isinstance(v, (dict, list)) for v in value.values()) and len(value) <= 3:
+            return json.dumps(value)
+        items = [f"{inner}{json.dumps(k)}: {_readable_json(v, inner)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + f"\n{indent}}}"
+    if isinstance(value, list) and any(isinstance(v, (dict, list)) for v in value):
+        return "[\n" + ",\n".join(f"{inner}{_readable_json(v, inner)}" for v in value) + f"\n{indent}]"
+    return json.dumps(value)
 
 
 def router_main(config) -> int:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -229,6 +229,13 @@ def _insert(config: zenoh.Config, key: str, value: Any, what: str) -> None:
         raise ConfigError(f"{what}: zenoh refused it: {error}") from error
 
 
+def check_tls(endpoints: Iterable[str], what: str) -> None:
+    """Raise ConfigError naming the first endpoint that is not ``tls/``."""
+    for endpoint in endpoints:
+        if not endpoint.startswith(f"{TLS}/"):
+            raise ConfigError(f"--secure: {what} endpoint {endpoint!r} is not {TLS}/<host>:<port> (secure mode opens TLS links only)")
+
+
 def apply_secure(config: zenoh.Config, creds: Credentials) -> zenoh.Config:
     """Make ``config`` (modified and returned) secure: TLS only, mutual, and the access control.
 
@@ -242,10 +249,16 @@ def apply_secure(config: zenoh.Config, creds: Credentials) -> zenoh.Config:
             if key.startswith("listen"):  # zenoh would listen on tcp by default: on nothing instead
                 _insert(config, key, [], f"--secure: {key}")
                 endpoints = []
-        plain = [e for e in endpoints or () if not e.startswith(f"{TLS}/")]
-        if plain:
-            raise ConfigError(f"--secure: {key.split('/')[0]} endpoint {plain[0]!r} is not {TLS}/<host>:<port> (secure mode opens TLS links only)")
-    _insert(config, "transport/link/protocols", [TLS], "--secure: transport/link/protocols")
-    _insert(config, "transport/link/tls", tls_settings(creds), f"--secure: {creds.name}'s TLS settings")
-    _insert(config, "access_control", access_control(trust_router=mode in ("client", "router")), "--secure: access_control")
+        check_tls(endpoints or (), key.split("/")[0])
+    for key, value in secure_settings(creds, mode).items():
+        _insert(config, key, value, f"--secure: {key} of {creds.name}")
     return config
+
+
+def secure_settings(creds: Credentials, mode: str) -> dict[str, Any]:
+    """The config keys secure mode sets, by path, for a node of ``mode`` holding ``creds``."""
+    return {
+        "transport/link/protocols": [TLS],
+        "transport/link/tls": tls_settings(creds),
+        "access_control": access_control(trust_router=mode in ("client", "router")),
+    }

@@ -1,9 +1,11 @@
 """The compose deployment: a zenoh router and one container per process, each its client.
 
 No Docker engine runs here, so the files are checked for what the engine and the
-processes will rely on: the compose file against the Compose specification's schema,
+processes will rely on: the compose files against the Compose specification's schema,
 the zenoh configs by zenoh itself (and by a router and clients opened from them on
 loopback), the commands by the project's own parser, the Dockerfile and its context.
+docker-compose.secure.yml is the same run in secure mode: TLS to the router, each
+container given the authority's certificate and its own certificate and key only.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from cfot.protocol.session import ConnectionSettings, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
+SECURE_COMPOSE_FILE = ROOT / "docker-compose.secure.yml"
+CERTS_IN_CONTAINER = "/certs"
 COMPOSE_SCHEMA = Path(__file__).resolve().parents[2] / "shared/data/compose-spec/compose-spec.json"
 PROCESSES = ("plant", "coordinator", "agent1", "agent2", "agent3")
 AGENT_IDS = (1, 2, 3)
@@ -39,6 +43,11 @@ WAIT_S = 5.0  # s, bound on every zenoh wait below
 @pytest.fixture(scope="module")
 def compose() -> dict:
     return yaml.safe_load(COMPOSE_FILE.read_text())
+
+
+@pytest.fixture(scope="module")
+def secure_compose() -> dict:
+    return yaml.safe_load(SECURE_COMPOSE_FILE.read_text())
 
 
 def _json(config: zenoh.Config, key: str):
@@ -89,7 +98,9 @@ def _client_config_source(compose: dict, name: str) -> Path:
     return ROOT / mounts[target]["source"]
 
 
-def test_compose_file_follows_the_compose_specification(compose):
+@pytest.mark.parametrize("path", [COMPOSE_FILE, SECURE_COMPOSE_FILE], ids=lambda p: p.name)
+def test_compose_file_follows_the_compose_specification(path):
+    compose = yaml.safe_load(path.read_text())
     if not COMPOSE_SCHEMA.is_file():
         pytest.skip(f"the Compose schema is not beside the checkout (looked for {COMPOSE_SCHEMA})")
     schema = json.loads(COMPOSE_SCHEMA.read_text())
@@ -293,3 +304,131 @@ def test_the_commands_parse_with_the_cfot_command_line(compose, monkeypatch):
         assert args.command == command[0]
         monkeypatch.setenv("ZENOH_CONFIG", str(_client_config_source(compose, name)))
         assert _json(zenoh_config(args), "mode") == "client", f"{name} would not be a client of the router"
+
+
+# ---------------------------------------------------------------------------------------
+# docker-compose.secure.yml
+# ---------------------------------------------------------------------------------------
+
+PARTICIPANTS = {"router": "router", "plant": "plant", "coordinator": "coordinator", **{f"agent{i}": f"agent/{i}" for i in AGENT_IDS}}
+"""Each service of the secure file, and the participant whose certificate it holds."""
+
+
+@pytest.fixture(scope="module")
+def certificates(tmp_path_factory) -> Path:
+    """What `cfot certs certs` makes, here in a temporary directory."""
+    from cfot.cli import main
+
+    directory = tmp_path_factory.mktemp("compose") / "certs"
+    assert main(["certs", str(directory), "--agents", str(len(AGENT_IDS))]) == 0
+    return directory
+
+
+def test_the_secure_run_is_the_plain_run_with_secure_and_certificates_only(compose, secure_compose):
+    assert set(secure_compose["services"]) == set(compose["services"])
+    for name in PROCESSES:
+        plain, secure = _command(compose["services"][name]), _command(secure_compose["services"][name])
+        assert secure[-2:] == ["--secure", CERTS_IN_CONTAINER], f"{name} runs {secure}"
+        assert secure[:-2] == plain, f"{name}: the secure run is not the plain run"
+    assert secure_compose["services"]["router"]["image"] == compose["services"]["router"]["image"]
+
+
+def test_each_container_holds_the_authority_and_its_own_certificate_and_key_read_only_and_nothing_else(secure_compose):
+    for service, participant in PARTICIPANTS.items():
+        mounts = _bind_mounts(secure_compose["services"][service])
+        certificates = {target: m for target, m in mounts.items() if target.startswith(CERTS_IN_CONTAINER + "/")}
+        stem = participant.replace("/", "")
+        assert set(certificates) == {f"{CERTS_IN_CONTAINER}/{f}" for f in ("ca.pem", f"{stem}.pem", f"{stem}.key")}, (
+            f"{service} mounts {sorted(certificates)}"
+        )
+        for target, mount in certificates.items():
+            assert mount.get("read_only") is True, f"{service} mounts {target} writable"
+            assert mount["source"] == f"./certs/{Path(target).name}", f"{service}: {target} from {mount['source']}"
+            assert "create_host_path" not in str(mount.get("bind", {})), f"{service}: a missing {target} must stop compose, not be made"
+        assert not any(m["source"].endswith("ca.key") for m in mounts.values()), f"{service} is given the authority's key"
+
+
+def test_the_certificates_stay_out_of_the_image_and_the_repository():
+    ignored = {line.strip().rstrip("/") for line in (ROOT / ".dockerignore").read_text().splitlines()}
+    assert "certs" in ignored, "the build context (COPY .) would carry the keys into an image layer"
+    assert "certs" in {line.strip().rstrip("/") for line in (ROOT / ".gitignore").read_text().splitlines()}
+
+
+def _in_container(path: str, certificates: Path) -> str:
+    """``path`` as the container sees it, its /certs being ``certificates``."""
+    if path == CERTS_IN_CONTAINER or path.startswith(CERTS_IN_CONTAINER + "/"):
+        return str(certificates / Path(path).relative_to(CERTS_IN_CONTAINER))
+    return path
+
+
+def test_the_secure_router_config_is_what_cfot_router_writes(secure_compose, tmp_path):
+    """zenohd gets the same TLS settings and access control as cfot router --secure (one code)."""
+    from cfot.cli import main
+
+    path = _router_config_source(secure_compose)
+    written = tmp_path / "router.json5"
+    listen = _json(zenoh.Config.from_file(str(path)), "listen/endpoints")
+    assert listen == ["tls/0.0.0.0:7447"]
+    assert main(["router", "--listen", listen[0], "--secure", CERTS_IN_CONTAINER, "--write-config", str(written)]) == 0
+    assert path.read_text() == written.read_text(), (
+        f"{path.relative_to(ROOT)} is not what cfot router writes now; make it again with: "
+        f"cfot router --listen {listen[0]} --secure {CERTS_IN_CONTAINER} --write-config {path.relative_to(ROOT)}"
+    )
+    config = zenoh.Config.from_file(str(path))
+    assert _json(config, "transport/link/protocols") == ["tls"]
+    tls = _json(config, "transport/link/tls")
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == f"{CERTS_IN_CONTAINER}/ca.pem"
+    mounts = _bind_mounts(secure_compose["services"]["router"])
+    for key in ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate", "connect_private_key"):
+        assert tls[key] in mounts, f"zenohd reads {tls[key]} ({key}), which is not mounted"
+    assert _json(config, "access_control")["enabled"] is True
+
+
+def _secure_client(secure_compose, name: str, certificates: Path, monkeypatch, endpoint: str | None = None) -> zenoh.Config:
+    """The config service ``name``'s process builds, its /certs being ``certificates``."""
+    from cfot.cli import parser
+
+    monkeypatch.setenv("ZENOH_CONFIG", str(_client_config_source(secure_compose, name)))
+    command = [_in_container(word, certificates) for word in _command(secure_compose["services"][name])]
+    if endpoint is not None:
+        command += ["--connect", endpoint]  # the router's endpoint, moved to loopback
+    args = parser().parse_args(command)
+    return zenoh_config(args, f"agent/{args.id}" if args.command == "agent" else args.command)
+
+
+def test_every_secure_process_is_a_tls_client_of_the_router_by_the_name_in_its_certificate(secure_compose, certificates, monkeypatch):
+    from cryptography import x509
+
+    router_certificate = x509.load_pem_x509_certificate((certificates / "router.pem").read_bytes())
+    router_names = router_certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value.get_values_for_type(x509.DNSName)
+    for name in PROCESSES:
+        config = _secure_client(secure_compose, name, certificates, monkeypatch)
+        assert _json(config, "mode") == "client", name
+        for endpoint in _json(config, "connect/endpoints"):
+            host, port = re.fullmatch(r"tls/([^:]+):([0-9]+)", endpoint).groups()
+            assert host == "router" and port == "7447", f"{name} connects to {endpoint}"
+            assert host in router_names, f"the router's certificate does not name {host}: verify_name_on_connect would fail"
+        assert _json(config, "transport/link/tls")["enable_mtls"] is True
+
+
+def test_the_secure_router_and_its_clients_carry_a_put_and_refuse_a_forged_one(secure_compose, certificates, monkeypatch):
+    """The compose files' configs on loopback: plant and agent1 clients of the zenohd config."""
+    endpoint = f"tls/127.0.0.1:{_free_port()}"
+    text = _router_config_source(secure_compose).read_text().replace(f'"{CERTS_IN_CONTAINER}/', f'"{certificates}/')
+    router_file = certificates.parent / "router.json5"
+    router_file.write_text(text.replace("tls/0.0.0.0:7447", endpoint))
+    configs = {}
+    for name in ("plant", "agent1"):
+        configs[name] = _secure_client(secure_compose, name, certificates, monkeypatch, endpoint)
+        configs[name].insert_json5("connect/endpoints", json.dumps([endpoint]))
+    received = []
+    with zenoh.open(zenoh.Config.from_file(str(router_file))), zenoh.open(configs["plant"]) as plant, zenoh.open(configs["agent1"]) as agent:
+        with plant.declare_subscriber("cfot/test/**/command", lambda sample: received.append(str(sample.key_expr))):
+            time.sleep(0.3)  # s, for the subscription to reach the router
+            agent.put("cfot/test/agent/2/command", b"forged")
+            agent.put("cfot/test/agent/1/command", b"own")
+            deadline = time.monotonic() + WAIT_S
+            while not received and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.2)  # s, for a forged put that would follow
+    assert received == ["cfot/test/agent/1/command"], f"the plant got {received}: agent/1's own command only"
