@@ -12,8 +12,8 @@ sends (``access_control``) is written in those names:
   its own liveliness token (``cfot/*/alive/agent/3``);
 - it may subscribe only to what its role reads, and is sent only that;
 - a monitor may subscribe to everything and publish nothing;
-- a router relays anyone's messages, and is trusted to only by nodes that use one
-  (clients and routers): in peer mode its certificate opens nothing.
+- a router relays anyone's messages, and only the nodes that use one (clients and
+  routers) trust it: in peer mode its certificate opens nothing.
 
 The rules hold for every run id (``cfot/*/``): a certificate is a vessel's, not a run's.
 Peers link directly, so every node applies them, not only a router. What a key carries
