@@ -183,7 +183,7 @@ def _side(knots: _Knots, disc: Disc) -> float:
     return -1.0 if offset > 0 else 1.0
 
 
-def _sides(knots: _Knots, discs: list[Disc], half_width: float, margin: float) -> list[float]:
+def _sides(knots: _Knots, discs: list[Disc], half_width: float, margin: float, flipped: set[str] = frozenset()) -> list[float]:
     """The side each disc is passed on: away from its offset from the route, except that
     discs the transport cannot pass between (their edges closer than its width and
     margins) are passed together, on the side that asks the smaller deviation."""
@@ -216,13 +216,13 @@ def _sides(knots: _Knots, discs: list[Disc], half_width: float, margin: float) -
         side = 1.0 if abs(to_starboard) <= abs(to_port) else -1.0
         for i in members:
             sides[i] = side
-    return sides
+    return [-side if d.key in flipped else side for d, side in zip(discs, sides)]
 
 
-def _static_rows(knots: _Knots, discs: list[Disc], half_width: float, margin: float, deviation: np.ndarray, rows: _Rows) -> None:
+def _static_rows(knots: _Knots, discs: list[Disc], half_width: float, margin: float, deviation: np.ndarray, rows: _Rows, flipped: set[str] = frozenset()) -> None:
     """Half-planes keeping every knot ``half_width + margin`` off each disc's edge."""
     position = knots.base + deviation
-    for disc, side in zip(discs, _sides(knots, discs, half_width, margin)):
+    for disc, side in zip(discs, _sides(knots, discs, half_width, margin, flipped)):
         clearance = disc.radius + half_width + margin
         rel = position - disc.centre
         dist = np.hypot(rel[:, 0], rel[:, 1])
@@ -255,6 +255,19 @@ def _solve_deviation(knots: _Knots, rows: _Rows, settings: PassageSettings, fixe
     deviation = np.zeros((M, 2))
     shortfall = np.zeros(len(rows))
     if not len(rows):
+        return deviation, shortfall
+    # Rows of one knot with one normal: only the one that asks most binds (one slack each, not thousands).
+    strongest: dict[tuple, int] = {}
+    for r, (j, n) in enumerate(zip(rows.knot, rows.normal)):
+        key = (j, round(float(n[0]), 6), round(float(n[1]), 6))
+        if key not in strongest or rows.bound[r] > rows.bound[strongest[key]]:
+            strongest[key] = r
+    if len(strongest) < len(rows):
+        keep = sorted(strongest.values())
+        compact = _Rows([rows.knot[r] for r in keep], [rows.normal[r] for r in keep], [rows.bound[r] for r in keep], [rows.owner[r] for r in keep])
+        deviation, _ = _solve_deviation(knots, compact, settings, fixed)
+        for r, (j, n) in enumerate(zip(rows.knot, rows.normal)):
+            shortfall[r] = max(rows.bound[r] - n @ (knots.base[j] + deviation[j]), 0.0)
         return deviation, shortfall
     reach = math.ceil(settings.ramp / settings.spacing)
     touched = np.zeros(M, bool)
@@ -622,17 +635,21 @@ def plan_passage(
     extra = _Rows()  # half-planes against vessels met along the route, from where they are when the transport is there
     passage = Passage(reference=nominal)
     reference, held = nominal, ""
+    flipped: set[str] = set()
     for _ in range(settings.iterations):
-        deviation = np.zeros((len(knots), 2))
-        for _round in range(settings.rounds):
-            rows = _Rows()
-            _static_rows(knots, discs, half, settings.margin, deviation, rows)
-            for j, n, b, o in zip(extra.knot, extra.normal, extra.bound, extra.owner):
-                rows.add(j, n, b, o)
-            deviation, shortfall = _solve_deviation(knots, rows, settings, fixed)
-            if _clears(knots, deviation, discs, half, settings.margin - 0.01) and not np.any(shortfall > 0.01):
+        deviation, rows, bad = _deviate(knots, discs, half, extra, flipped, settings, fixed)
+        # Blocked: the discs there passed on their other side, while that takes the block further on.
+        tried = set()
+        while bad is not None:
+            owners = frozenset(d.key for d in discs if _disc_blocks(knots, deviation, d, half, settings.margin - 0.02, bad))
+            if not owners or owners in tried:
                 break
-        bad = _first_blocked_knot(knots, deviation, discs, half, settings.margin - 0.02)
+            tried.add(owners)
+            attempt = flipped ^ set(owners)
+            d2, r2, b2 = _deviate(knots, discs, half, extra, attempt, settings, fixed)
+            if b2 is not None and b2 <= bad:
+                break
+            flipped, deviation, rows, bad = attempt, d2, r2, b2
         held = ""
         if bad is not None:
             stop = _stop_knot(knots, deviation, discs, footprint, bad, settings)
@@ -715,6 +732,21 @@ def _give_way_notes(reference: Reference, nominal_duration: float) -> list[str]:
     slow = reference.velocity[:, 0] < 0.02
     waits = int(np.count_nonzero(slow[1:-1]))
     return [f"gives way to crossing traffic: {late:.0f} s later than the nominal timing, {waits} s at under 0.02 m/s"]
+
+
+def _deviate(knots: _Knots, discs: list[Disc], half: float, extra: _Rows, flipped: set[str], settings: PassageSettings, fixed: int):
+    """The deviation clearing the discs (those in ``flipped`` passed on their other side) and
+    the half-planes in ``extra``, re-linearised a few rounds; its rows; the first knot it leaves blocked (or None)."""
+    deviation = np.zeros((len(knots), 2))
+    for _round in range(settings.rounds):
+        rows = _Rows()
+        _static_rows(knots, discs, half, settings.margin, deviation, rows, flipped)
+        for j, n, b, o in zip(extra.knot, extra.normal, extra.bound, extra.owner):
+            rows.add(j, n, b, o)
+        deviation, shortfall = _solve_deviation(knots, rows, settings, fixed)
+        if _clears(knots, deviation, discs, half, settings.margin - 0.01) and not np.any(shortfall > 0.01):
+            break
+    return deviation, rows, _first_blocked_knot(knots, deviation, discs, half, settings.margin - 0.02)
 
 
 def _clears(knots: _Knots, deviation: np.ndarray, discs: list[Disc], half: float, margin: float) -> bool:
