@@ -467,6 +467,10 @@ def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, 
             if traffic.safe(s1, v1, t + h, a_down):
                 chosen = (s1, v1)
                 break
+        if chosen is None and traffic.clear_going(s, v, t, path, v_limit, a_up):
+            # Waiting here would be run over, going on at full speed is not: go (out of the vessel's way).
+            v1 = min(v + a_up * h, float(np.interp(s + v * h, path.s, v_limit)) + 1e-3 * a_up)
+            chosen = (min(s + 0.5 * (v + v1) * h, total), v1)
         if chosen is None:  # nothing keeps clear: brake as hard as the reference may, and say so
             v1 = min(max(v - a_down * h, 0.0), float(np.interp(s, path.s, v_limit)) + 1e-3 * a_up)
             s1 = min(s + 0.5 * (v + v1) * h, total)
@@ -550,6 +554,20 @@ class _Grid:
         """Whether the transport at (s, t) is too close to a vessel with half the margins, computed exactly (not on the grid)."""
         sa, ta = np.array([s]), np.array([t])
         return any(bool(self.strict.blocking_one(i, sa, ta)[0]) for i, *_ in self.blocks)
+
+    def clear_going(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float) -> bool:
+        """Whether from (s, v) at t the transport, speeding up as fast as the reference may, stays clear of every vessel until all have gone."""
+        if not self.blocks:
+            return True
+        end = max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
+        times = np.arange(t, end + self.dt, self.dt)
+        ss, vv = np.empty(times.shape), v
+        position = s
+        for k in range(len(times)):
+            ss[k] = position
+            vv = min(vv + a_up * self.dt, float(np.interp(position, path.s, v_limit)) + 1e-3)
+            position = min(position + vv * self.dt, path.length)
+        return not bool(np.any(self.blocked(ss, times)))
 
     def safe(self, s: float, v: float, t: float, a_down: float) -> bool:
         """Whether from (s, v) at t the transport can brake to rest and wait there, clear of every vessel."""
