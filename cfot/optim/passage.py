@@ -729,7 +729,7 @@ def _add_along_rows(knots, deviation, reference: Reference, path: Path, traffic:
         o = traffic.movings[i]
         clearance = o.radius + half + settings.moving_margin
         head_on = traffic.head_on(i, float(np.interp(met[i][0], reference.t, s_t)))
-        for shift in np.linspace(-settings.time_margin - 10.0, settings.time_margin + 10.0, 11):
+        for shift in np.linspace(-settings.time_margin, settings.time_margin, 5):
             c = o.position(knot_time + shift)  # [M, 2]
             rel = c - knots.base
             lon = np.einsum("ij,ij->i", rel, knots.tangent)
