@@ -184,6 +184,8 @@ def _report(results, config: Config, out: Path, args: argparse.Namespace, meta: 
     summary = summarise(results, scenario.waypoints_array(), info | (meta or {}))
     verdict = judge(results, scenario.waypoints_array()[-1], Limits.of(config))
     summary |= {"outcome": verdict.outcome, "violations": list(verdict.violations), "held_reason": verdict.held_reason}
+    if "passage_notes" in results:  # what planning the passage found (cfot.optim.passage)
+        summary["passage"] = str(np.asarray(results["passage_notes"]))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if not args.no_figures:
         write_figures(results, out, limits, title=f"{scenario.name}, {config.configuration} configuration, {config.plant} plant")
@@ -191,6 +193,8 @@ def _report(results, config: Config, out: Path, args: argparse.Namespace, meta: 
     if not summary["complete"]:
         how = f"stopped after {summary['steps']} steps ({summary['stop_reason']}): did not reach"
     said = {"reached": "", "held": f"held ({verdict.held_reason}): ", "failed": f"FAILED ({', '.join(verdict.violations)}): "}
+    if summary.get("passage") and not getattr(args, "quiet", False):
+        print(f"passage: {summary['passage']}")
     print(
         f"{said[verdict.outcome]}{how} the goal in {summary['duration_s']:.0f} s "
         f"({summary['final_distance_to_goal_m']:.3f} m from it); median cross-track {summary['cross_track_error_m']['median']:.3f} m; "

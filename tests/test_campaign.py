@@ -5,6 +5,11 @@ say what happened, and a tiny campaign runs end to end through the command line.
 from __future__ import annotations
 
 import csv
+import os
+import signal
+import subprocess
+import sys
+import time
 import math
 from dataclasses import replace
 
@@ -269,3 +274,53 @@ def test_a_tiny_campaign_runs_end_to_end_through_the_command_line(tmp_path, caps
     assert "3 scenarios drawn, 1 discarded as impossible: goal 1" in summary
     assert (out / "outcomes.png").stat().st_size > 1000
     assert "of 2 in" in capsys.readouterr().out
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads the process tree from /proc")
+def test_a_campaign_stopped_by_sigterm_takes_its_runs_with_it(tmp_path):
+    """Stopping the campaign (SIGTERM to it alone) stops its workers at once, not when their runs end."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cfot.cli", "study", "campaign", "--count", "4", "--seed", "3", "--jobs", "2", "--out", str(tmp_path)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        workers: list[int] = []
+        while time.monotonic() < deadline and len(workers) < 2:  # the pool's workers (and its resource tracker)
+            time.sleep(0.2)
+            workers = _children(proc.pid)
+        assert workers, "the campaign started no worker"
+        time.sleep(2.0)  # into their first runs
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20.0) != 0
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and any(os.path.exists(f"/proc/{w}") and _alive(w) for w in workers):
+            time.sleep(0.2)
+        assert not any(os.path.exists(f"/proc/{w}") and _alive(w) for w in workers), "a worker outlived its campaign"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

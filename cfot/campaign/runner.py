@@ -19,6 +19,8 @@ import csv
 import math
 import multiprocessing
 import os
+import signal
+import threading
 import time
 import tomllib
 from collections import Counter
@@ -134,6 +136,10 @@ def write_csv(path: Path, rows: list[dict]) -> None:
             writer.writerow({key: _cell(row.get(key)) for key in CSV_COLUMNS})
 
 
+def _terminated(signum, frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 def run_campaign(
     count: int,
     seed: int,
@@ -156,7 +162,9 @@ def run_campaign(
     seeds, discarded, drawn = draw_kept(seed, count, settings)
     rows = []
     # spawn: each worker imports cfot afresh, with no thread or solver state copied from the parent
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    previous = signal.signal(signal.SIGTERM, _terminated) if threading.current_thread() is threading.main_thread() else None
+    try:
         futures = {pool.submit(run_one, s, settings, configuration): s for s in seeds}
         for future in as_completed(futures):
             try:
@@ -170,6 +178,17 @@ def run_campaign(
                 (failed_dir / f"{row['seed']}.toml").write_text(text)
             if progress is not None:
                 progress(len(rows), len(seeds), row)
+    except BaseException:
+        # Stopped (Ctrl-C, SIGTERM): the runs in hand go with the campaign, not on for minutes as orphans.
+        for process in list(getattr(pool, "_processes", {}).values()):  # no public way to stop a running task
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    else:
+        pool.shutdown()
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     result = CampaignResult(rows, discarded, drawn, time.perf_counter() - started)
     write_csv(out / CSV_NAME, rows)
     meta = {"count": count, "seed": seed, "configuration": configuration, "jobs": jobs, "settings": settings, "load_start": load}
