@@ -48,7 +48,8 @@ class AsvSettings:
     input_scale: float = 1.0  # the input weight is input_scale / force_max^2 (relative to feed-forward)
     formation_tolerance: tuple[float, float] = (0.01, 0.01)  # m, eps_con (surge, sway axes of the object)
     separation_distance: float = 1.255 / 2  # m, d_ij,safe: centre to centre
-    obstacle_reach: float = 25.0  # m: half-planes only where the prediction comes this close to a disc
+    obstacle_reach: float = 25.0  # m: half-planes only where the prediction comes this close to a static disc
+    moving_reach: float = 6.0  # m: and to a moving one (ObjectSettings.moving_reach)
     clearance_margin: float = 0.1  # m added to the safety distance in the plan, for the linearisation's error
     slack: SlackPenalty = field(default_factory=SlackPenalty)
 
@@ -138,7 +139,7 @@ class AsvController:
                 obstacles.moving_velocities,
                 obstacles.moving_radii,
                 lim.safety_distance + s.clearance_margin,
-                s.obstacle_reach,
+                s.moving_reach,
                 penalty=s.slack,
             ),
             separation_halfplanes(predicted_xy, others, s.separation_distance, penalty=s.slack),

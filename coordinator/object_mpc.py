@@ -32,7 +32,8 @@ class ObjectSettings:
     velocity_scale: tuple[float, float, float] = (0.1, 0.02, 0.02)  # m/s, m/s, rad/s: sideslip and yaw rate held tight
     input_scale: float = 1.0  # input weight = input_scale / (force range / 2)^2, relative to feed-forward
     lead: int = 3  # steps the reference may run ahead of the point nearest the object
-    obstacle_reach: float = 25.0  # m
+    obstacle_reach: float = 25.0  # m: static discs' half-planes only where the prediction comes this close
+    moving_reach: float = 6.0  # m: a moving vessel's only this close (its rule "never ahead of its bow" holds across its whole track: from afar it herded the object off a planned passage)
     clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
     velocity_margin: float = 0.01  # m/s kept inside the ASVs' velocity limits at their formation points
     slack: SlackPenalty = field(default_factory=SlackPenalty)
@@ -150,7 +151,7 @@ class ObjectController:
         margin = s.clearance_margin
         halfplanes = [
             tangent_halfplanes(xy, encounters, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
-            moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
+            moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance + margin, s.moving_reach, penalty=s.slack),
         ]
         # The formation points too: rows on the pose through h_i(eta) ~ G eta + c.
         formation_rows = []
@@ -159,7 +160,7 @@ class ObjectController:
             point = formation_poses(np.column_stack([xy, yaw]), offsets[:, i : i + 1])[0, :, :2]
             for hp in (
                 tangent_halfplanes(point, encounters, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
-                moving_halfplanes(point, moving_centres, moving_velocities, moving_radii, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
+                moving_halfplanes(point, moving_centres, moving_velocities, moving_radii, asv_safety + margin, s.moving_reach, penalty=s.slack),
             ):
                 if hp.step.shape[0]:
                     Gs = G[hp.step, :2, :]  # [r, 2, 3]
