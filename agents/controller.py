@@ -33,6 +33,7 @@ from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, tangent_halfplanes
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.velocity_filter import FilteredInput, filter_velocity
+from cfot.optim.qp import QPError
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from cfot.plant.discrete import DiscreteModel, Linearisation
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
@@ -93,6 +94,9 @@ class AsvController:
         self._applied: Plan | None = None
         self._structure: HorizonStructure | None = None  # built by prepare(), completed by open()
         self.last_filter: FilteredInput | None = None  # what the velocity filter did to the last command
+        self.solver_faults = 0  # solves (or linearisations) that failed, each replaced by the shifted previous plan
+        self._fault: str | None = None  # the last one not yet taken (take_fault)
+        self._fallback: Plan | None = None  # the plan a failed solve of this step is replaced by
 
     @property
     def horizon(self) -> int:
@@ -127,6 +131,14 @@ class AsvController:
         else:
             weights = np.concatenate([self.Q, s.velocity_weights()])
             lin = self.model.linearise_tracking(state, self._seed_states, self._inputs, self._seed_model, weights, self.R)
+        if not _finite(lin.states, lin.inputs, lin.A, lin.B):
+            # The seed diverged: linearise along the last inputs played open loop, or along none.
+            self._fail("the tracking seed is not finite")
+            self._inputs = np.nan_to_num(self._inputs, nan=0.0, posinf=0.0, neginf=0.0)
+            lin = self.model.linearise(state, self._inputs)
+            if not _finite(lin.states, lin.inputs, lin.A, lin.B):
+                self._inputs = np.zeros_like(self._inputs)
+                lin = self.model.linearise(state, self._inputs)
         predicted_xy = lin.states[1:, :2]
         if self._prediction is not None:
             # The last plan, shifted, is a better guess of where the ASV will be.
@@ -190,7 +202,9 @@ class AsvController:
         self._dual = self.admm.dual_decay * shifted(self._dual)
         self._penalty = 1.0
         self._word = word
-        self._prediction = self._qp.solve([self._target(word)])
+        # Should the solve fail: the last plan applied, shifted to start at the measured state.
+        self._fallback = self._shifted_previous(structure.lin)
+        self._prediction = self._solve(self._target(word))
         return AsvReply(self._prediction, self._dual.copy(), None)
 
     def respond(self, word: CoordinatorWord) -> AsvReply:
@@ -202,8 +216,42 @@ class AsvController:
             self._penalty = penalty
             self._qp.set_consensus_weight(0, self.Q + self.rho * penalty)
         self._qp.set_box_centres([word.expected[:, :2]])
-        self._prediction = self._qp.solve([self._target(word)])
+        self._fallback = self._prediction  # should the solve fail: this step's last plan
+        self._prediction = self._solve(self._target(word))
         return AsvReply(self._prediction, self._dual.copy(), res)
+
+    def take_fault(self) -> str | None:
+        """What the last solver fault was, if one came since the last call (for the process's log)."""
+        fault, self._fault = self._fault, None
+        return fault
+
+    def _fail(self, reason: str) -> None:
+        self.solver_faults += 1
+        self._fault = reason
+
+    def _solve(self, target: np.ndarray) -> Plan:
+        """The QP's plan for ``target``; if the solver fails or its plan is not finite, the fallback plan (counted)."""
+        try:
+            plan = self._qp.solve([target])
+        except QPError as err:
+            self._fail(f"the QP failed ({err})")
+        else:
+            if _finite(plan.states, plan.inputs):
+                return plan
+            self._fail("the QP's plan is not finite")
+        if self._qp.warm is not None and not _finite(self._qp.warm.x):
+            self._qp.warm = None
+        return self._fallback
+
+    def _shifted_previous(self, lin: Linearisation) -> Plan:
+        """The last plan applied, one step on, from the measured state (its last input held);
+        before any plan, or if it is not finite, the seed the step was linearised along."""
+        previous = self._prediction
+        if previous is not None and _finite(previous.states, previous.inputs):
+            states = advanced(previous.states, 1)
+            states[0] = lin.states[0]
+            return Plan(states=states, inputs=shifted(previous.inputs, previous.inputs[-1]), slack=np.zeros(0))
+        return Plan(states=lin.states.copy(), inputs=lin.inputs.copy(), slack=np.zeros(0))
 
     def conclude(self, word: CoordinatorWord) -> Residuals:
         """Step 3 alone for the coordinator's word at iteration s: the dual update, the residuals.
@@ -249,6 +297,9 @@ class AsvController:
             self.model, self._qp.lin.states[0], plan.first_input, lo, hi, self.limits.velocity_min, self.limits.velocity_max
         )
         tau = self.last_filter.tau
+        if not _finite(tau):  # the filter's model step failed: the plan's input, within the thrust limits
+            self._fail("the velocity filter's input is not finite")
+            tau = np.clip(np.nan_to_num(plan.first_input, nan=0.0), lo, hi)
         self._applied = None
         return tau, tow.copy()
 
@@ -267,3 +318,7 @@ class AsvController:
         nu_mid = 0.5 * (nu[:-1] + nu[1:])
         nu_dot = (nu[1:] - nu[:-1]) / dt
         return self.model.hull.steady_force(nu_mid, nu_dot), nu[1:]
+
+
+def _finite(*arrays: np.ndarray) -> bool:
+    return all(bool(np.isfinite(a).all()) for a in arrays)

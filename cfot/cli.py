@@ -17,6 +17,7 @@ naming it, and exit code 2, before anything is created or started.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -260,6 +261,13 @@ def _participant(args: argparse.Namespace) -> int:
     _fault_plan(args, options)
     identity = sender_name("agent", args.id) if args.command == "agent" else args.command
     _secure(args.secure, [identity])
+    if args.command == "plant":
+        from cfot.process_faults import ProcessFaultError, parse_expect
+
+        try:
+            options = dataclasses.replace(options, expect=tuple(parse_expect(spec) for spec in args.expect))
+        except ProcessFaultError as err:
+            raise UsageError(f"plant: --expect {err}") from None
     if args.link_log:
         _make_out(_out_dir(args.link_log, args.link_log, "--link-log"), "--link-log")
     if args.command == "plant" and args.out:
@@ -356,7 +364,13 @@ def _run(args: argparse.Namespace) -> int:
     from cfot.launch import LaunchError, launch, participants
     from cfot.simulation import build
 
+    from cfot.process_faults import ProcessFaultError, parse_faults
+
     config = _config(args)  # refuses a bad file before anything starts
+    try:
+        faults = parse_faults(args.kill, args.freeze, 3)
+    except ProcessFaultError as err:
+        raise UsageError(f"run: {err}") from None
     scenario = config.scenario
     out = _out_dir(args.out, f"runs/{scenario.name}-{args.config}-{args.plant}-distributed")
     options = _options(args, out=str(out), link_log=str(out / "logs"))
@@ -368,7 +382,7 @@ def _run(args: argparse.Namespace) -> int:
     bar, update = _progress_bar(f"{scenario.name} ({args.config}, {args.plant}, distributed)", args.quiet)
     try:
         with bar:
-            outcome = launch(options, n_asv=N_ASV, router=args.router, log_dir=out / "logs", on_progress=update, secure=args.secure)
+            outcome = launch(options, n_asv=N_ASV, router=args.router, log_dir=out / "logs", on_progress=update, secure=args.secure, faults=faults)
     except LaunchError as err:
         print(f"cfot run: {err}; every process it started is stopped", file=sys.stderr)
         _report_partial(results_file, config, out, args)
@@ -520,6 +534,10 @@ def parser() -> argparse.ArgumentParser:
     runp.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
     runp.add_argument("--quiet", action="store_true", help="no progress bar (there is none when standard error is not a terminal)")
     add_secure_argument(runp)
+    runp.add_argument("--kill", action="append", default=[], metavar="NAME@T[:R]",
+                      help="SIGKILL NAME (coordinator, agent/I, plant) at simulated time T s; restart it R simulated s later")
+    runp.add_argument("--freeze", action="append", default=[], metavar="NAME@T:D",
+                      help="SIGSTOP NAME (coordinator, agent/I) at simulated time T s, SIGCONT D simulated s later")
     _log_flag(runp)
     runp.set_defaults(func=_run)
     sim = sub.add_parser("simulate", help="the transport system in one process", description=DESCRIPTIONS["simulate"])
@@ -539,6 +557,8 @@ def parser() -> argparse.ArgumentParser:
         if name == "plant":
             part.add_argument("--out", help="directory for results.npz")
             part.add_argument("--progress", action="store_true", help="write a line of progress per step on standard output (for cfot run)")
+            part.add_argument("--expect", action="append", default=[], metavar="NAME@T",
+                              help="lockstep: at simulated time T s, wait for NAME to be back (restarted by cfot run --kill)")
         if name == "agent":
             part.add_argument("--id", type=int, required=True, help="the ASV's index, 1..N")
         part.set_defaults(func=_participant)

@@ -138,6 +138,7 @@ class ProcessOptions:
     seed: int = 0  # the seed of every participant's fault draws
     faults: str | None = None  # a faults file (TOML [[rule]] tables: a plan per link), beside the flags' rule
     link_log: str | None = None  # directory where each participant writes its fault log and inbox counts at its end
+    expect: tuple[tuple[str, float], ...] = ()  # the plant, lockstep: (participant, simulated s) at which it is waited for (a restart)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cfot.config import ProcessOptions
+from cfot.process_faults import ProcessFault, expect_flags
 from cfot.record import PROGRESS_PREFIX, Progress
 from cfot.stopping import LAUNCHER_ENV, SIGNALS, StopRequests
 
@@ -56,6 +57,7 @@ def free_ports(count: int) -> list[int]:
 class Child:
     name: str
     process: subprocess.Popen
+    gone: str = ""  # why it is not running on purpose (a --kill), "" if it should be
 
 
 def _common(options: ProcessOptions) -> list[str]:
@@ -137,6 +139,7 @@ def launch(
     log_dir: Path | None = None,
     on_progress: Callable[[Progress], None] | None = None,
     secure: str | None = None,
+    faults: tuple[ProcessFault, ...] = (),
 ) -> Outcome:
     """Start everyone, wait for the plant; return how it ended.
 
@@ -146,35 +149,34 @@ def launch(
     with ``stopped`` set. Each participant is told the launcher's pid and stops by
     itself if the launcher dies. ``on_progress`` is called after each step the plant
     reports (in a reader thread). ``secure``: a directory of certificates, for TLS links
-    and access control (checked by the caller).
+    and access control (checked by the caller). ``faults`` are carried out when the plant's
+    simulated time reaches them (``cfot.process_faults``).
     """
     children: list[Child] = []
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
     argvs = commands(options, n_asv, router, secure)
-    argvs["plant"] = argvs["plant"] + ["--progress"]
+    argvs["plant"] = argvs["plant"] + ["--progress"] + expect_flags(faults)
+    clock = _SimulatedTime(on_progress)
+    on_progress = clock.update
     with StopRequests() as stop:
         try:
             for name, argv in argvs.items():
-                stderr = None
-                if log_dir is not None:
-                    log_dir.mkdir(parents=True, exist_ok=True)
-                    stderr = open(log_dir / f"{name.replace('/', '')}.log", "w")
-                stdout = subprocess.PIPE if name == "plant" else subprocess.DEVNULL
-                process = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, start_new_session=True)
-                children.append(Child(name, process))
+                children.append(_start(name, argv, env, log_dir))
             plant = next(c for c in children if c.name == "plant")
             plant_done = threading.Event()
             reader = threading.Thread(target=_read_progress, args=(plant.process.stdout, on_progress, plant_done), name="cfot-progress", daemon=True)
             reader.start()
+            schedule = _Schedule(faults, children, argvs, env, log_dir)
             while stop.reason is None:
+                schedule.run(clock.time)
                 code = plant.process.poll()
                 if code is not None:
                     if code not in PLANT_FINISHED:
-                        raise LaunchError(_death(plant, code, log_dir))
+                        raise LaunchError(_death(plant, code, log_dir) + (f" ({plant.gone})" if plant.gone else ""))
                     break
                 for child in children:
                     rc = child.process.poll()
-                    if child is plant or rc is None:
+                    if child is plant or rc is None or child.gone:
                         continue
                     if rc != 0:
                         raise LaunchError(_death(child, rc, log_dir))
@@ -189,7 +191,7 @@ def launch(
             reader.join(5.0)
             deadline = time.monotonic() + 15.0
             for child in children:
-                if child.name == "router":
+                if child.name == "router" or child.gone:
                     continue
                 try:
                     rc = child.process.wait(max(0.0, deadline - time.monotonic()))
@@ -200,6 +202,58 @@ def launch(
             return Outcome(code)
         finally:
             stop_all(children, STOP_GRACE)
+
+
+class _SimulatedTime:
+    """The run's simulated time as the plant's progress lines tell it (their reader's thread writes it)."""
+
+    def __init__(self, on_progress: Callable[[Progress], None] | None) -> None:
+        self.time = 0.0
+        self._on_progress = on_progress
+
+    def update(self, progress: Progress) -> None:
+        self.time = progress.time
+        if self._on_progress is not None:
+            self._on_progress(progress)
+
+
+class _Schedule:
+    """The process faults still to carry out, each when the simulated time reaches it."""
+
+    def __init__(self, faults, children: list[Child], argvs: dict[str, list[str]], env: dict, log_dir: Path | None) -> None:
+        self._todo = [(f.at, "start", f) for f in faults] + [(f.back_at, "end", f) for f in faults if f.back_at is not None]
+        self._todo.sort(key=lambda item: item[0])
+        self._children, self._argvs, self._env, self._log_dir = children, argvs, env, log_dir
+
+    def run(self, now: float) -> None:
+        while self._todo and self._todo[0][0] <= now:
+            _, what, fault = self._todo.pop(0)
+            index, child = next((i, c) for i, c in enumerate(self._children) if c.name == fault.name)
+            spec = f"--{fault.action} {fault.name}@{fault.at:g}" + (f":{fault.duration:g}" if fault.duration is not None else "")
+            if what == "start" and fault.action == "kill":
+                child.gone = spec
+                _signal(child, signal.SIGKILL)
+                child.process.wait()
+            elif what == "start":
+                _signal(child, signal.SIGSTOP)
+            elif fault.action == "kill":  # the restart: the same command line, its log appended to
+                self._children[index] = _start(fault.name, self._argvs[fault.name], self._env, self._log_dir, append=True)
+            else:
+                _signal(child, signal.SIGCONT)
+            print(f"cfot run: {spec}: {fault.name} {_DONE[(what, fault.action)]} at t = {now:g} s", file=sys.stderr, flush=True)
+
+
+_DONE = {("start", "kill"): "killed", ("start", "freeze"): "frozen", ("end", "kill"): "restarted", ("end", "freeze"): "thawed"}
+
+
+def _start(name: str, argv: list[str], env: dict, log_dir: Path | None, append: bool = False) -> Child:
+    stderr = None
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        stderr = open(log_dir / f"{name.replace('/', '')}.log", "a" if append else "w")
+    stdout = subprocess.PIPE if name == "plant" else subprocess.DEVNULL
+    process = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, start_new_session=True)
+    return Child(name, process)
 
 
 def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = False, early: bool = False) -> str:

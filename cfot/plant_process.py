@@ -37,6 +37,8 @@ from cfot.link_record import write_link_record
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import command_selector, sender_name
 from cfot.protocol.messages import AsvCommand, ObjectCommand, PlantState
+from cfot.plant.autopilot import Autopilot
+from cfot.plant.simulator import saturated_thrust
 from cfot.plant.vessel import ASV_LIMITS
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 from cfot.record import JOURNAL, PROGRESS_PREFIX, Recorder
@@ -134,28 +136,39 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     log.info("everyone joined: %s; %s clock, %d steps at most", ", ".join(everyone), options.clock, step_limit(w))
     last_tau = np.zeros((n, 3))
     last_tow = np.zeros((n, 3))
+    # Each vessel's own autopilot: while its agent's command does not come, it follows the last plan, then holds station.
+    autopilots = [Autopilot(w.asv_model) for _ in range(n)]
+    silent = np.zeros(n, dtype=int)  # steps since each ASV's last command
+    object_silent = 0  # steps since the coordinator's last command
     refused = np.zeros(n, dtype=int)  # commands over the vessel's limits, per ASV
     last_object = None
     reached = False
     limit = step_limit(w)
     tick = time.monotonic()
+    expected = sorted(options.expect, key=lambda e: e[1])  # restarted participants to wait for, and when
     for k in range(limit + 1):
         t = k * dt
         me.set_time(t)
+        while expected and expected[0][1] <= t + 1e-9 and options.clock == "lockstep":
+            name, _ = expected.pop(0)
+            log.info("step %d: waiting for %s to be back", k, name)
+            try:
+                presence.wait_for([name], options.startup)
+            except ReceiveTimeout as err:
+                log.warning("step %d: %s; going on without it", k, err)
         done = reached or k == limit
         if done:
             _announce_done(options)
-        me.publish(
-            PlantState(
-                time=t,
-                object_state=obj,
-                asv_states=asvs,
-                obstacle_positions=scenario.moving_positions(np.array([t]))[:, 0] if scenario.moving_obstacles else np.zeros((0, 2)),
-                done=done,
-            ),
-            step=k,
+        last_word = PlantState(
+            time=t,
+            object_state=obj,
+            asv_states=asvs,
+            obstacle_positions=scenario.moving_positions(np.array([t]))[:, 0] if scenario.moving_obstacles else np.zeros((0, 2)),
+            done=done,
         )
+        me.publish(last_word, step=k)
         if done:
+            _until_everyone_left(presence, everyone, lambda: me.publish(last_word, step=k))
             log.info("done at step %d: %s", k, "the object reached the goal" if reached else "the time limit, the goal not reached")
             if refused.any():
                 log.warning("commands refused as over the vessels' limits, per ASV: %s", refused.tolist())
@@ -166,27 +179,44 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         ticking = options.clock == "realtime" and k > 0
         tick += period
         deadline = tick if ticking else time.monotonic() + options.deadline * (admm.max_iterations + 2)
-        got, object_command = _gather(commands, k, n, deadline, not ticking, options.deadline)
+        got, object_command = _gather(commands, k, n, deadline, not ticking, options.deadline, presence.alive)
         if not ticking:
             tick = time.monotonic()
         for i in range(n):
             if i in got and not _within_limits(got[i]):
-                log.warning("step %d: refused agent/%d's command: thrust %s over Table 2's %s; applying its last", k, i + 1,
+                log.warning("step %d: refused agent/%d's command: thrust %s over Table 2's %s; its autopilot follows its last plan", k, i + 1,
                             np.round(got[i].tau + got[i].tow, 3).tolist(), list(ASV_LIMITS.force_max))
                 refused[i] += 1
             elif i in got:
                 last_tau[i], last_tow[i] = got[i].tau, got[i].tow
+                autopilots[i].give(got[i].states, got[i].inputs)
+                if silent[i] > 1:
+                    log.info("step %d: agent/%d heard again after %d steps", k, i + 1, silent[i])
+                silent[i] = 0
+                continue
             else:
-                log.warning("step %d: no command from agent/%d: applying its last", k, i + 1)
+                log.warning("step %d: no command from agent/%d: its autopilot follows its last plan%s", k, i + 1,
+                            " (past its end: holding station)" if silent[i] + 1 >= w.config.asv.horizon else "")
+            silent[i] += 1
+            if autopilots[i].engaged:  # within the thrust left beside the tow force, as the agent's own commands are
+                tau, _ = saturated_thrust(autopilots[i].input(asvs[i])[None], last_tow[i][None])
+                last_tau[i] = tau[0]
         if object_command is not None:
-            last_object = object_command
+            last_object, object_silent = object_command, 0
+            force = last_object.tau
         elif last_object is None:  # lost at the start: the lines hold nothing until the coordinator is heard
             log.warning("step %d: no word from the coordinator, and none before: no towline force on the object", k)
             last_object = _no_tow(w.geometry.n_lines, recorder.offsets[-1], n)
+            force = last_object.tau
         else:
-            log.warning("step %d: no object command: applying the last", k)
+            object_silent += 1
+            # The ASVs follow their agreed plans, whose tow forces are the allocation's: its force for now, none past it.
+            ahead = last_object.forces
+            force = ahead[object_silent] if object_silent < ahead.shape[0] else np.zeros(3)
+            log.warning("step %d: no object command: the lines give the last allocation's force for now%s", k,
+                        "" if object_silent < ahead.shape[0] else " (past its end: none)")
         oc = last_object
-        step = plant.step(obj, asvs, oc.tau, last_tau.copy(), last_tow.copy())
+        step = plant.step(obj, asvs, force, last_tau.copy(), last_tow.copy())
         obj, asvs = step.object_state, step.asv_states
         fresh = object_command is not None
         recorder.step(
@@ -200,6 +230,21 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         if ticking:
             time.sleep(max(0.0, tick - time.monotonic()))
     return reached
+
+
+DONE_REPEAT = 0.2  # s between two sayings of the last word to participants still there
+DONE_PATIENCE = 5.0  # s the last word is said again at most
+
+
+def _until_everyone_left(presence, everyone: list[str], say) -> None:
+    """Say the last word again (``say()``) until every participant has left: on a lossy link it may be lost."""
+    for _ in range(int(DONE_PATIENCE / DONE_REPEAT)):
+        try:
+            presence.wait_for(everyone, DONE_REPEAT, alive=False)
+            return
+        except ReceiveTimeout:
+            say()
+    log.warning("%s still there %.0f s after the last word", ", ".join(sorted(set(everyone) & presence.alive())), DONE_PATIENCE)
 
 
 def _progress_line(line: dict) -> None:
@@ -222,7 +267,7 @@ def _announce_done(options: ProcessOptions) -> None:
 def _report(options: ProcessOptions, k: int, t: float, duration: float, iterations: int, seconds: float, reused: int, recorder: Recorder) -> None:
     """The step's progress: a JSON line on standard output for the launcher's bar, and a log line now and then."""
     if options.progress:
-        _progress_line({"step": k, "fraction": min(1.0, t / duration) if duration > 0 else 1.0, "iterations": int(iterations), "step_seconds": float(seconds), "reused": reused})
+        _progress_line({"step": k, "fraction": min(1.0, t / duration) if duration > 0 else 1.0, "iterations": int(iterations), "step_seconds": float(seconds), "reused": reused, "time": t})
     if k == 0:
         log.info("first step done: %d ADMM iterations, %.1f ms", iterations, 1e3 * seconds)
     elif (k + 1) % LOG_EVERY == 0:
@@ -238,7 +283,7 @@ def _no_tow(m: int, offsets: np.ndarray, n: int) -> ObjectCommand:
     """The object's command when none has ever come: no force, the formation where it is."""
     zeros = np.zeros(0)
     return ObjectCommand(
-        tau=np.zeros(3), towline_tension=np.zeros(m), towline_span=np.zeros(m), towline_angle=np.zeros(m),
+        tau=np.zeros(3), forces=np.zeros((1, 3)), towline_tension=np.zeros(m), towline_span=np.zeros(m), towline_angle=np.zeros(m),
         formation_offsets=np.asarray(offsets, float), iterations=0, step_seconds=0.0, reused_predictions=np.zeros(n),
         primal_residuals=zeros, dual_residuals=zeros, primal_tolerances=zeros, dual_tolerances=zeros,
     )
@@ -253,19 +298,28 @@ def _within_limits(command: AsvCommand) -> bool:
     return bool(np.all(np.abs(command.tow) <= limit) and np.all(np.abs(command.tau + command.tow) <= limit))
 
 
-def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, straggler: float = math.inf):
+def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, straggler: float = math.inf, alive=None):
     """The step's AsvCommand payloads by ASV (0-based) and its ObjectCommand, as they come until ``deadline``.
 
-    Lockstep returns as soon as everything has come; realtime waits for the tick. Every
-    command of a step follows the same final plan, within milliseconds of each other: once
-    the first has come, the others are waited for ``straggler`` seconds more at most (one
-    round's deadline), so a lost command costs one round, not the whole negotiation's bound.
+    Lockstep returns as soon as everything has come; realtime waits for the tick. The
+    commands that end a negotiation follow the same final plan, within milliseconds of
+    each other: once the first of them has come (the ObjectCommand, or an AsvCommand of
+    iteration >= 1, sent on a final plan), or every agent's, the others are waited for
+    ``straggler`` seconds more at most (one round's deadline), so a lost command costs one
+    round, not the whole negotiation's bound. An AsvCommand of iteration 0 was sent
+    without an agreement (its agent lost the coordinator's word) while the negotiation
+    may go on: it does not start that wait. ``alive()``, if given, names the participants
+    there: one that has left (its process gone) is not waited for.
     """
     got: dict[int, object] = {}
     object_command = None
-    first: float | None = None  # when the first command of the step came
+    first: float | None = None  # when the first command that ends the negotiation came
     while True:
-        complete = len(got) == n and object_command is not None
+        if alive is None:
+            complete = len(got) == n and object_command is not None
+        else:
+            there = alive()
+            complete = all(i in got for i in range(n) if f"agent/{i + 1}" in there) and (object_command is not None or "coordinator" not in there)
         if first is not None:
             deadline = min(deadline, first + straggler)
         remaining = deadline - time.monotonic()
@@ -275,9 +329,11 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, st
             message = commands.receive(remaining, where=lambda m: m.header.step == step)
         except ReceiveTimeout:
             return got, object_command
-        if first is None:
-            first = time.monotonic()
         if isinstance(message.payload, AsvCommand):
             got[message.payload.asv - 1] = message.payload
+            ends = message.header.iteration > 0 or len(got) == n
         else:
             object_command = message.payload
+            ends = True
+        if first is None and ends:
+            first = time.monotonic()

@@ -36,6 +36,7 @@ class Progress:
     iterations: int  # ADMM iterations of that step
     step_seconds: float  # wall time of its negotiation
     reused: int  # predictions that stood in for missing ones in that step
+    time: float = 0.0  # s, the simulated time at the step's end
 
 
 class Recorder:

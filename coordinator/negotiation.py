@@ -30,6 +30,7 @@ from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import Encounter, forecast
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import Plan, shifted
+from cfot.optim.qp import QPError
 from cfot.plant.reference import Reference
 
 
@@ -38,6 +39,7 @@ class StepRecord:
     """The outcome of one negotiation."""
 
     object_force: np.ndarray  # [3] Gamma F at k, body frame
+    forces: np.ndarray  # [H, 3] Gamma F over k..k+H-1 (row 0 is object_force)
     tension: np.ndarray  # [M]
     span: np.ndarray  # [M]
     angle: np.ndarray  # [M]
@@ -83,13 +85,19 @@ class Coordinator:
         self._penalty = np.ones(n_asv)  # rho per ASV is admm.rho times this (residual balancing)
         self._first = True
         self.horizon = H
+        self._opening: Plan | None = None  # this step's seed plan: the previous plan, shifted
+        self.solver_faults = 0  # object QPs or allocations that failed, replaced by the last plan or allocation
+        self.faults: list[str] = []  # what failed, since the process last took them (take_faults)
 
     # ------------------------------------------------------------------ step
     def begin(self, time: float, object_state: np.ndarray, asv_states: np.ndarray) -> list[CoordinatorWord]:
         H = self.horizon
         object_state = np.asarray(object_state, float)
         self._asv_states = np.asarray(asv_states, float)
-        index = self.clock.advance(object_state[:2], first=self._first)
+        if self._first and time > 0:  # started (again) in the middle of a run: resume where the object is
+            index = self.clock.resume(object_state[:2], int(round(time / self.dt)))
+        else:
+            index = self.clock.advance(object_state[:2], first=self._first)
         self._first = False
         position, yaw, velocity, acceleration = self.reference.window(index, H + 1)
         reference_state = np.column_stack([position[1:], yaw[1:], velocity[1:]])
@@ -98,14 +106,56 @@ class Coordinator:
         if self._alloc is None:
             self._alloc = self.allocation.allocate(seed)
         lin = self.controller.linearise(object_state, seed)
+        if not np.isfinite(lin.states).all():  # the seed diverged: the feed-forward along the reference
+            self._fail("the object's seed is not finite")
+            seed = tau_ff.copy()
+            lin = self.controller.linearise(object_state, seed)
         # The QP is built by prepare(): a process sends the opening words first.
         self._pending = (lin, reference_state, tau_ff, time)
         opening = Plan(states=lin.states.copy(), inputs=lin.inputs.copy(), slack=np.zeros(0))
+        self._opening = opening
         self._iteration = 0
         self._history = []
         self._penalty = np.ones(self.n_asv)  # rho per ASV is admm.rho times this (residual balancing)
-        self._words = self._words_for(opening, self.allocation.allocate(seed), asv_yaw=None)
+        self._words = self._words_for(opening, self._allocate(seed), asv_yaw=None)
         return self._words
+
+    def take_faults(self) -> list[str]:
+        """The solver faults since the last call (for the process's log)."""
+        faults, self.faults = self.faults, []
+        return faults
+
+    def _fail(self, reason: str) -> None:
+        self.solver_faults += 1
+        self.faults.append(reason)
+
+    def _solve(self, targets: np.ndarray) -> Plan:
+        """The object QP's plan; if it fails or is not finite, this step's last plan (the shifted previous one at first), counted."""
+        try:
+            plan = self.controller.solve(targets)
+        except QPError as err:
+            self._fail(f"the object QP failed ({err})")
+        else:
+            if np.isfinite(plan.states).all() and np.isfinite(plan.inputs).all():
+                return plan
+            self._fail("the object QP's plan is not finite")
+        return self._plan if self._iteration > 0 and self._plan is not None else self._opening
+
+    def _allocate(self, inputs: np.ndarray) -> Allocation:
+        """The allocation of ``inputs``; if it fails, the last one (counted)."""
+        try:
+            alloc = self.allocation.allocate(inputs)
+        except (QPError, ValueError) as err:
+            if self._alloc is None:
+                raise
+            self._fail(f"the allocation failed ({err})")
+            return self._alloc
+        if not np.isfinite(alloc.tow).all() or not np.isfinite(alloc.offsets).all():
+            if self._alloc is None:
+                raise ValueError("the allocation is not finite")
+            self._fail("the allocation is not finite")
+            return self._alloc
+        return alloc
 
     def prepare(self) -> None:
         """Build the step's object QP (once per step, after begin).
@@ -140,8 +190,8 @@ class Coordinator:
             raise ValueError(f"expected {self.n_asv} replies, got {len(replies)}")
         targets = np.stack([r.prediction.poses + r.scaled_dual for r in replies])
         self.prepare()
-        plan = self.controller.solve(targets)
-        alloc = self.allocation.allocate(plan.inputs)
+        plan = self._solve(targets)
+        alloc = self._allocate(plan.inputs)
         asv_yaw = np.stack([r.prediction.states[:, 2] for r in replies])  # [N, H+1]
         self._plan = plan
         self._alloc = alloc
@@ -179,6 +229,7 @@ class Coordinator:
         self.allocation.shift()
         record = StepRecord(
             object_force=alloc.force[0].copy(),
+            forces=alloc.force.copy(),
             tension=alloc.tension[0].copy(),
             span=alloc.span[0].copy(),
             angle=alloc.angle[0].copy(),

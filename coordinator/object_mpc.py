@@ -55,6 +55,14 @@ class ReferenceClock:
         self.lead = lead
         self.index = 0
 
+    def resume(self, position: np.ndarray, time_index: int) -> int:
+        """Where a coordinator that starts (again) in the middle of a run picks the reference up:
+        at the time's sample, or held back to where the object is if it lags (as ``advance``)."""
+        time_index = min(max(time_index, 0), len(self.reference.t) - 1)
+        nearest = self.reference.closest_index(position, around=time_index, span=len(self.reference.t))
+        self.index = min(time_index, nearest + self.lead)
+        return self.index
+
     def advance(self, position: np.ndarray, first: bool = False) -> int:
         if not first:
             nearest = self.reference.closest_index(position, around=self.index, span=50)

@@ -55,7 +55,15 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
 def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout: float, budget: float | None) -> int:
     """Every step's negotiation until the plant's last word (0), or until it goes quiet (1)."""
     n = w.geometry.n_asv
-    me.watch(lambda key, alive: log.info("%s %s", key.rpartition("alive/")[2], "joined" if alive else "left"))
+    present: set[int] = set()  # the agents whose liveliness tokens are there: one that has left is not waited for
+
+    def changed(key: str, alive: bool) -> None:
+        name = key.rpartition("alive/")[2]
+        log.info("%s %s", name, "joined" if alive else "left")
+        if name.startswith("agent/"):
+            (present.add if alive else present.discard)(int(name.split("/")[1]) - 1)
+
+    me.watch(changed)
     states = me.subscribe(plant_state_key(options.run))
     predictions = me.subscribe(prediction_selector(options.run))
     me.declare_alive()  # after subscribing: the plant starts once everyone is alive
@@ -83,7 +91,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
                 # Realtime: the tick will not wait. The latest plan, answered already, is final.
                 me.publish(plan_payload(words, True), step=k, iteration=s - 1)
                 break
-            got = _gather(predictions, k, s, n, timeout)
+            got = _gather(predictions, k, s, set(present), timeout)
             replies = []
             for i in range(n):
                 if i in got:
@@ -95,6 +103,8 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
                     log.warning("step %d iteration %d: no prediction from agent/%d, reusing its last", k, s, i + 1)
                 replies.append(reply)
             words, final = coordinator.iterate(replies)
+            for fault in coordinator.take_faults():
+                log.warning("step %d iteration %d: %s: fell back to the last plan (%d so far)", k, s, fault, coordinator.solver_faults)
             if final:  # z^s: the agents do step 3 only and apply their plan
                 me.publish(plan_payload(words, True), step=k, iteration=s)
                 break
@@ -107,6 +117,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
         me.publish(
             ObjectCommand(
                 tau=record.object_force,
+                forces=record.forces,
                 towline_tension=record.tension,
                 towline_span=record.span,
                 towline_angle=record.angle,
@@ -124,11 +135,12 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
         )
 
 
-def _gather(subscription, step: int, iteration: int, n: int, timeout: float) -> dict:
-    """The AsvPrediction payloads of (step, iteration) from each agent that sends one in time."""
+def _gather(subscription, step: int, iteration: int, present: set[int], timeout: float) -> dict:
+    """The AsvPrediction payloads of (step, iteration) from each agent that sends one in time;
+    the agents ``present`` (0-based) are waited for, not one that has left."""
     got: dict[int, object] = {}
     deadline = time.monotonic() + timeout
-    while len(got) < n:
+    while not present <= got.keys():
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             break

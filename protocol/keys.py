@@ -174,6 +174,12 @@ def agent_command_selector(run: str) -> str:
     return f"{ROOT}/{check_run_id(run)}/agent/*/command"
 
 
+def upstream_selector(run: str) -> str:
+    """What an agent waits on, in one queue: the plant's and the coordinator's keys
+    (``cfot/<run>/plant/state``, ``cfot/<run>/coordinator/plan``, ...), not the agents'."""
+    return f"{ROOT}/{check_run_id(run)}/*/*"
+
+
 def command_selector(run: str) -> str:
     """``cfot/<run>/**/command``: the ASVs' and the coordinator's commands (the plant listens)."""
     return f"{ROOT}/{check_run_id(run)}/**/command"

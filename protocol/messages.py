@@ -342,9 +342,13 @@ class AsvCommand(Payload):
         Array((3,)), FORCE_UNITS, "own-motion input applied over step k, body frame"
     )
     tow: np.ndarray = wire(Array((3,)), FORCE_UNITS, "tow force delivered, ASV body frame")
-    positions: np.ndarray = wire(
-        Array(("H+1", 2)), "m",
-        "[north, east] of the applied plan at k..k+H; the other ASVs keep clear of it in step k+1",
+    states: np.ndarray = wire(
+        Array(("H+1", 6)), STATE_UNITS,
+        "the applied plan x_i(k..k+H); the other ASVs keep clear of its positions in step k+1",
+    )
+    inputs: np.ndarray = wire(
+        Array(("H", 3)), FORCE_UNITS,
+        "the applied plan's own-motion inputs over k..k+H-1; the vessel's autopilot follows the plan while no command comes",
     )
 
 
@@ -357,6 +361,9 @@ class ObjectCommand(Payload):
     """The force on the object over step k, and the negotiation's outcome."""
 
     tau: np.ndarray = wire(Array((3,)), FORCE_UNITS, "force on the object, its body frame")
+    forces: np.ndarray = wire(
+        Array(("H", 3)), FORCE_UNITS, "the allocated force over k..k+H-1 (row 0 is tau): the lines' while no command comes"
+    )
     towline_tension: np.ndarray = wire(Array(("M",)), "N", "tension of each towline")
     towline_span: np.ndarray = wire(Array(("M",)), "m", "horizontal span D_H of each towline")
     towline_angle: np.ndarray = wire(Array(("M",)), "rad", "angle theta of each towline")

@@ -83,10 +83,11 @@ def sample_payloads(sizes: SampleSizes = SampleSizes(), seed: int = 0) -> dict[K
             stop=False,
         ),
         Kind.ASV_COMMAND: AsvCommand(
-            asv=2, tau=rng.normal(size=3), tow=rng.normal(size=3), positions=rng.normal(size=(h + 1, 2))
+            asv=2, tau=rng.normal(size=3), tow=rng.normal(size=3), states=rng.normal(size=(h + 1, 6)), inputs=rng.normal(size=(h, 3))
         ),
         Kind.OBJECT_COMMAND: ObjectCommand(
             tau=rng.normal(size=3),
+            forces=rng.normal(size=(h, 3)),
             towline_tension=rng.uniform(0.0, 20.0, size=m),
             towline_span=rng.uniform(0.74, 0.77, size=m),
             towline_angle=rng.uniform(-0.5, 0.5, size=m),

@@ -31,7 +31,7 @@ import numpy as np
 from cfot.protocol.errors import InvalidMessage, KeyFormatError, Reject
 from cfot.protocol.keys import MAX_ASVS
 
-SCHEMA_VERSION = 3  # the version this build writes and the only one it accepts (2: AsvCommand.positions; 3: ObjectCommand residuals)
+SCHEMA_VERSION = 4  # the version this build writes and the only one it accepts (2: AsvCommand.positions; 3: ObjectCommand residuals; 4: the plans in the commands)
 
 MAX_PAYLOAD_BYTES = 1 << 20  # bytes, the largest encoded message accepted (1 MiB)
 MAX_ARRAY_ELEMENTS = 1 << 16  # elements in one array

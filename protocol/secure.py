@@ -46,6 +46,7 @@ from cfot.protocol.keys import (
     prediction_selector,
     run_selector,
     sender_name,
+    upstream_selector,
 )
 from cfot.protocol.messages import all_kinds
 
@@ -141,7 +142,7 @@ def _any_run(key: str) -> str:
 SUBSCRIPTIONS: dict[str, tuple[Callable[[str], str], ...]] = {
     "plant": (command_selector,),
     "coordinator": (plant_state_key, prediction_selector),
-    "agent": (plant_state_key, coordinator_plan_key, agent_command_selector),
+    "agent": (upstream_selector, agent_command_selector),  # the plant's and the coordinator's keys, in one queue
     "monitor": (run_selector,),
 }
 """The selectors each role's process subscribes to (a declaration is allowed if one includes it)."""

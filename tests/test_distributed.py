@@ -254,8 +254,8 @@ def test_a_final_plan_that_repeats_the_words_answered_applies_the_plan_they_were
         coordinator.publish(plan_payload(words, True), step=0, iteration=1)
         command = next_from_agent(heard, "ASV_COMMAND")
         assert [first.header.iteration, second.header.iteration, command.header.iteration] == [1, 2, 1]
-        assert np.array_equal(command.payload.positions, first.payload.states[:, :2])
-        assert not np.array_equal(command.payload.positions, second.payload.states[:, :2])
+        assert np.array_equal(command.payload.states, first.payload.states)
+        assert not np.array_equal(command.payload.states, second.payload.states)
 
 
 def test_a_run_that_loses_predictions_on_the_way_completes_and_records_what_was_lost(tmp_path):
@@ -284,3 +284,28 @@ def test_a_run_that_loses_predictions_on_the_way_completes_and_records_what_was_
     assert all(p["injected"]["drop"] == 0 for name, p in link["by_participant"].items() if name != "coordinator")
     assert summary["reused_predictions"] >= len(events)
     assert link["accepted"] > 0 and isinstance(link["refused"], dict)
+
+
+@pytest.mark.slow
+def test_a_run_losing_a_fifth_of_every_links_messages_completes_with_every_clearance_held(tmp_path):
+    """cfot run on Rotterdam, lockstep, --drop 0.2 on every link (--seed 2, --deadline 0.05): each lost
+    message costs at most a round's deadline, the participants reuse the last broadcast predictions,
+    each vessel's autopilot follows its last plan while its command is lost. The run completes, the
+    object within 0.5 m of the goal, every clearance above its safety distance and no solver fault
+    ends a process (benchmarks/bench_lossy.py sweeps five seeds)."""
+    import json
+
+    out = tmp_path / "drop20"
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--out", str(out), "--no-figures", "--quiet", "--run", "drop20",
+         "--deadline", "0.05", "--drop", "0.2", "--seed", "2"],
+        capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"], done.stderr[-2000:]
+    assert summary["final_distance_to_goal_m"] <= 0.5
+    safety = summary["safety_distance_m"]
+    for key, value in summary["clearance_m"].items():
+        assert value is None or value >= safety[key.split("_")[0]], (key, value)
+    assert summary["asv_separation_min_m"] >= safety["asv"]
+    assert summary["link"]["injected"]["drop"] > 1000 and summary["reused_predictions"] > 100

@@ -54,7 +54,7 @@ def test_the_object_receives_no_more_than_the_lines_can_carry():
 
 def test_the_plant_process_refuses_a_command_beyond_the_limits():
     def command(tau, tow):
-        return AsvCommand(asv=2, tau=np.array(tau, float), tow=np.array(tow, float), positions=np.zeros((11, 2)))
+        return AsvCommand(asv=2, tau=np.array(tau, float), tow=np.array(tow, float), states=np.zeros((11, 6)), inputs=np.zeros((10, 3)))
 
     assert _within_limits(command([1.5, 0.0, 0.1], [8.5, 8.5, 0.0]))
     assert not _within_limits(command([1e6, 0.0, 0.0], [0.0, 0.0, 0.0]))
