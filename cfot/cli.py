@@ -265,7 +265,7 @@ def _participant(args: argparse.Namespace) -> int:
         from cfot.process_faults import ProcessFaultError, parse_expect
 
         try:
-            options = dataclasses.replace(options, expect=tuple(parse_expect(spec) for spec in args.expect))
+            options = dataclasses.replace(options, expect=tuple(parse_expect(spec) for spec in args.expect), hold=tuple(args.hold))
         except ProcessFaultError as err:
             raise UsageError(f"plant: --expect {err}") from None
     if args.link_log:
@@ -559,6 +559,8 @@ def parser() -> argparse.ArgumentParser:
             part.add_argument("--progress", action="store_true", help="write a line of progress per step on standard output (for cfot run)")
             part.add_argument("--expect", action="append", default=[], metavar="NAME@T",
                               help="lockstep: at simulated time T s, wait for NAME to be back (restarted by cfot run --kill)")
+            part.add_argument("--hold", action="append", default=[], type=_seconds, metavar="T",
+                              help="lockstep: pause at simulated time T s for cfot run to carry out a process fault")
         if name == "agent":
             part.add_argument("--id", type=int, required=True, help="the ASV's index, 1..N")
         part.set_defaults(func=_participant)

@@ -139,6 +139,7 @@ class ProcessOptions:
     faults: str | None = None  # a faults file (TOML [[rule]] tables: a plan per link), beside the flags' rule
     link_log: str | None = None  # directory where each participant writes its fault log and inbox counts at its end
     expect: tuple[tuple[str, float], ...] = ()  # the plant, lockstep: (participant, simulated s) at which it is waited for (a restart)
+    hold: tuple[float, ...] = ()  # the plant, lockstep: simulated s at which it pauses for the launcher to carry out a process fault
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:

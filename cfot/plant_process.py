@@ -48,6 +48,7 @@ from cfot.world import arrived, build_plant, build_world, initial_states, rest_o
 log = logging.getLogger("cfot.plant")
 
 LOG_EVERY = 50  # steps between two INFO lines of progress
+HOLD = 0.3  # s the plant pauses at a process fault's time (--hold), several of the launcher's looks at it
 
 
 class _Stop(Exception):
@@ -146,9 +147,14 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     limit = step_limit(w)
     tick = time.monotonic()
     expected = sorted(options.expect, key=lambda e: e[1])  # restarted participants to wait for, and when
+    holds = sorted(options.hold)
     for k in range(limit + 1):
         t = k * dt
         me.set_time(t)
+        if holds and holds[0] <= t + 1e-9 and options.clock == "lockstep":
+            while holds and holds[0] <= t + 1e-9:
+                holds.pop(0)
+            time.sleep(HOLD)  # the launcher reads the last progress line and carries out the fault now
         while expected and expected[0][1] <= t + 1e-9 and options.clock == "lockstep":
             name, _ = expected.pop(0)
             log.info("step %d: waiting for %s to be back", k, name)

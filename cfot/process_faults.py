@@ -8,7 +8,8 @@ DURATION later, SIGCONT. The plant cannot be restarted (its state is the run's),
 thawed by simulated time (its clock stops with it): ``--freeze plant`` and ``--kill
 plant@T:R`` are refused. In lockstep the plant waits at T + RESTART_AFTER for the
 restarted participant to be back (``--expect NAME@T``), so that it is gone for that
-long in simulated time however long its process takes to start.
+long in simulated time however long its process takes to start, and it pauses at each
+time the launcher acts (``--hold T``) so that the fault falls on that step.
 """
 
 from __future__ import annotations
@@ -78,11 +79,14 @@ def parse_faults(kills: list[str], freezes: list[str], n_asv: int) -> tuple[Proc
 
 
 def expect_flags(faults: tuple[ProcessFault, ...]) -> list[str]:
-    """The plant's ``--expect NAME@T`` flags: when each restarted participant is back."""
+    """The plant's flags: ``--expect NAME@T`` when each restarted participant is back, and
+    ``--hold T`` at each time the launcher acts (lockstep: the plant pauses there for it)."""
     out: list[str] = []
     for f in faults:
         if f.action == "kill" and f.back_at is not None:
             out += ["--expect", f"{f.name}@{f.back_at!r}"]
+    for t in sorted({f.at for f in faults} | {f.back_at for f in faults if f.action == "freeze"}):
+        out += ["--hold", repr(t)]
     return out
 
 

@@ -1,0 +1,85 @@
+"""Process faults of cfot run (--kill, --freeze): the run rides them out, or says what happened."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cfot.process_faults import ProcessFaultError, expect_flags, parse_faults
+
+
+def cfot_run(tmp_path, name: str, *flags: str, timeout: float = 600) -> tuple[subprocess.CompletedProcess, object]:
+    out = tmp_path / name
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--out", str(out), "--no-figures", "--quiet", "--run", name, "--deadline", "0.2", *flags],
+        capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+    return done, out
+
+
+def assert_ridden_out(done, out) -> None:
+    """Completed, at the goal, every clearance held, and no step missing from results.npz."""
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] and summary["reached_goal"], done.stderr[-2000:]
+    safety = summary["safety_distance_m"]
+    for key, value in summary["clearance_m"].items():
+        assert value is None or value >= safety[key.split("_")[0]], (key, value)
+    assert summary["asv_separation_min_m"] >= safety["asv"] and summary["hull_gap_min_m"] > 0
+    results = np.load(out / "results.npz")
+    steps = results["admm_iterations"].shape[0]
+    assert steps == summary["steps"] and np.allclose(np.diff(results["t"]), 1.0)  # every step, one second apart
+    assert np.all(np.isfinite(results["asv_state"])) and results["asv_state"].shape[1] == steps + 1
+
+
+def test_process_faults_are_parsed_and_bad_ones_refused_in_one_line():
+    faults = parse_faults(["agent/2@120:5", "plant@300"], ["coordinator@50:5"], 3)
+    assert [(f.action, f.name, f.at, f.back_at) for f in faults] == [
+        ("freeze", "coordinator", 50.0, 55.0), ("kill", "agent/2", 120.0, 125.0), ("kill", "plant", 300.0, None)]
+    assert expect_flags(faults) == ["--expect", "agent/2@125.0", "--hold", "50.0", "--hold", "55.0", "--hold", "120.0", "--hold", "300.0"]
+    for kills, freezes, word in [(["agent/4@1"], [], "agent/4"), (["agent/1"], [], "NAME@T"), ([], ["agent/1@3"], "DURATION"),
+                                 (["plant@3:2"], [], "restarted"), (["agent/1@-1"], [], "T must"),
+                                 (["agent/1@10:20", "agent/1@15"], [], "still gone")]:
+        with pytest.raises(ProcessFaultError, match=word):
+            parse_faults(kills, freezes, 3)
+    done = subprocess.run([sys.executable, "-m", "cfot.cli", "run", "--kill", "agent/7@3"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stderr.strip().count("\n") == 0 and done.stderr.startswith("cfot: run: 'agent/7@3'")
+
+
+@pytest.mark.slow
+def test_an_agent_killed_and_restarted_5_s_later_rejoins_and_the_run_completes(tmp_path):
+    """agent/2 SIGKILLed at 120 s: its vessel's autopilot follows its last plan, the others reuse its last
+    prediction; restarted 5 s later it rejoins from the plant's state and the latest plans."""
+    done, out = cfot_run(tmp_path, "kill-agent", "--kill", "agent/2@120:5")
+    assert "agent/2 killed" in done.stderr and "agent/2 restarted" in done.stderr
+    assert_ridden_out(done, out)
+    plant_log = (out / "logs" / "plant.log").read_text()
+    assert "waiting for agent/2 to be back" in plant_log and "agent/2 heard again" in plant_log
+
+
+@pytest.mark.slow
+def test_a_coordinator_killed_and_restarted_5_s_later_resumes_the_negotiation(tmp_path):
+    done, out = cfot_run(tmp_path, "kill-coordinator", "--kill", "coordinator@120:5")
+    assert "coordinator restarted" in done.stderr
+    assert_ridden_out(done, out)
+
+
+@pytest.mark.slow
+def test_an_agent_frozen_for_5_s_catches_up_and_the_run_completes(tmp_path):
+    done, out = cfot_run(tmp_path, "freeze-agent", "--freeze", "agent/1@120:5")
+    assert "agent/1 frozen" in done.stderr and "agent/1 thawed" in done.stderr
+    assert_ridden_out(done, out)
+
+
+@pytest.mark.slow
+def test_the_plant_killed_at_100_s_leaves_its_steps_on_disk_and_cfot_run_says_so(tmp_path):
+    done, out = cfot_run(tmp_path, "kill-plant", "--kill", "plant@100")
+    assert done.returncode == 3
+    assert "plant (pid" in done.stderr and "SIGKILL" in done.stderr and "--kill plant@100" in done.stderr
+    results = np.load(out / "results.npz")  # built from the journal
+    steps = results["admm_iterations"].shape[0]
+    assert not results["complete"] and 100 <= steps < 320
+    assert np.all(np.isfinite(results["object_state"])) and results["object_state"].shape[0] == steps + 1
