@@ -129,8 +129,8 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
     """
     n, dt = w.geometry.n_asv, w.scenario.dt
     upstream = _Backlog(me.subscribe(upstream_selector(options.run)))
-    there: set[str] = set()  # who is there, by their liveliness tokens: the coordinator gone is not waited for
-    me.watch(lambda key, alive: (there.add if alive else there.discard)(key.rpartition("alive/")[2]))
+    left: set[str] = set()  # who has been seen leaving (their liveliness tokens gone), and not back: the coordinator gone is not waited for
+    me.watch(lambda key, alive: (left.discard if alive else left.add)(key.rpartition("alive/")[2]))
     applied = _Plans(me.subscribe(agent_command_selector(options.run), include_own=False))
     me.declare_alive()  # after subscribing: the plant starts once everyone is alive
     log.info("agent/%d: joined run %s", index, options.run)
@@ -142,7 +142,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
         waiting = step is not None and not step.commanded
         try:
             wait = (timeouts[1] if step.opened else timeouts[0]) if waiting else options.startup + options.deadline
-            if waiting and "coordinator" not in there:
+            if waiting and "coordinator" in left:
                 wait = 0.0  # no plan will come: keep to the last one at once
             message = upstream.receive(wait)
         except ReceiveTimeout as err:

@@ -55,13 +55,13 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
 def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout: float, budget: float | None) -> int:
     """Every step's negotiation until the plant's last word (0), or until it goes quiet (1)."""
     n = w.geometry.n_asv
-    present: set[int] = set()  # the agents whose liveliness tokens are there: one that has left is not waited for
+    left: set[int] = set()  # the agents seen leaving (their liveliness tokens gone) and not back: not waited for
 
     def changed(key: str, alive: bool) -> None:
         name = key.rpartition("alive/")[2]
         log.info("%s %s", name, "joined" if alive else "left")
         if name.startswith("agent/"):
-            (present.add if alive else present.discard)(int(name.split("/")[1]) - 1)
+            (left.discard if alive else left.add)(int(name.split("/")[1]) - 1)
 
     me.watch(changed)
     states = me.subscribe(plant_state_key(options.run))
@@ -91,7 +91,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
                 # Realtime: the tick will not wait. The latest plan, answered already, is final.
                 me.publish(plan_payload(words, True), step=k, iteration=s - 1)
                 break
-            got = _gather(predictions, k, s, set(present), timeout)
+            got = _gather(predictions, k, s, set(range(n)) - left, timeout)
             replies = []
             for i in range(n):
                 if i in got:
