@@ -41,7 +41,6 @@ from cfot.protocol.keys import (
     TOPICS,
     agent_command_selector,
     command_selector,
-    coordinator_plan_key,
     plant_state_key,
     prediction_selector,
     run_selector,
