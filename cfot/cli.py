@@ -429,6 +429,10 @@ def _report_partial(results_file: Path, config: Config, out: Path, args: argpars
         except (OSError, ValueError) as err:
             print(f"cfot run: could not read {journal}: {err}", file=sys.stderr)
             return
+        if recorder.steps == 0:
+            journal.unlink()
+            print("cfot run: nothing was recorded (the plant's journal holds no step)", file=sys.stderr)
+            return
         died = f"the plant died after step {recorder.steps}"
         np.savez_compressed(results_file, **recorder.results(False, config.run.damping, died))
         journal.unlink()

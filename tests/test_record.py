@@ -36,3 +36,19 @@ def test_a_journal_replays_to_the_same_results_and_survives_a_cut_record(tmp_pat
     data = path.read_bytes()
     path.write_bytes(data[: len(data) - 7])  # the last step cut short, as by a crash mid-write
     assert replay_journal(sim.world, path).steps == 3
+
+
+def test_a_run_that_died_before_its_first_step_is_reported_in_a_line(tmp_path, capsys):
+    """A journal with no step (a participant died at start-up): `cfot run` says so, not a traceback."""
+    import argparse
+
+    from cfot.cli import _report_partial
+    from cfot.record import JOURNAL
+
+    sim = build(load_config("rotterdam"))
+    obj, asvs, offsets = initial_states(sim)
+    with open(tmp_path / JOURNAL, "wb") as journal:
+        Recorder(sim.world, obj, asvs, offsets, journal)
+    _report_partial(tmp_path / "results.npz", sim.config, tmp_path, argparse.Namespace(no_figures=True))
+    assert "nothing was recorded" in capsys.readouterr().err
+    assert not (tmp_path / "results.npz").exists()
