@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -41,15 +42,34 @@ class LaunchError(RuntimeError):
     """A participant died, or would not start; the message names it."""
 
 
+#: Where listen ports are drawn from: below Linux's ephemeral range (32768-60999), which
+#: the participants' own outgoing connections take their source ports from. A port the
+#: kernel hands out for "port 0" is in that range, and a participant's connection could
+#: take it between the launcher choosing it and its owner binding it (seen: "Address
+#: already in use" from the coordinator at start-up).
+LISTEN_PORTS = range(20000, 32768)
+
+
 def free_ports(count: int) -> list[int]:
+    """``count`` distinct loopback ports that are free now, drawn at random from LISTEN_PORTS."""
+    rng = random.SystemRandom()
     sockets, ports = [], []
-    for _ in range(count):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        sockets.append(s)
-        ports.append(s.getsockname()[1])
-    for s in sockets:
-        s.close()
+    try:
+        while len(ports) < count:
+            port = rng.choice(LISTEN_PORTS)
+            if port in ports:
+                continue
+            s = socket.socket()
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                s.close()
+                continue
+            sockets.append(s)
+            ports.append(port)
+    finally:
+        for s in sockets:
+            s.close()
     return ports
 
 
