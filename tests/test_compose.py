@@ -15,7 +15,6 @@ import fnmatch
 import json
 import re
 import shlex
-import socket
 import threading
 import time
 import tomllib
@@ -199,9 +198,9 @@ def test_every_mounted_zenoh_config_is_in_the_repository_and_zenoh_reads_it(comp
 
 
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    from cfot.launch import free_ports  # below the ephemeral range (see LISTEN_PORTS)
+
+    return free_ports(1)[0]
 
 
 def test_a_process_started_before_the_router_still_joins_it_and_hears_the_others(compose):

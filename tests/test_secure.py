@@ -293,9 +293,9 @@ def _session(directory: Path, name: str | None, connect: Sequence[str], listen: 
 
 
 def _free_tls_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tls/127.0.0.1:{s.getsockname()[1]}"
+    from cfot.launch import free_ports  # below the ephemeral range (see LISTEN_PORTS)
+
+    return f"tls/127.0.0.1:{free_ports(1)[0]}"
 
 
 class Monitor:
