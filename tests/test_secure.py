@@ -11,14 +11,11 @@ plain run's to 1e-6 m.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import datetime
 import json
 import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -35,14 +32,13 @@ from cryptography.x509.oid import NameOID
 from cfot import cli
 from cfot.certs import CA_DAYS, CERTIFICATE_DAYS
 from cfot.protocol.codec import decode, encode
-from cfot.protocol.messages import Heartbeat, Message, Role, with_header
+from cfot.protocol.messages import Heartbeat, Message, Role
 from cfot.protocol.secure import ROUTER, access_control, apply_secure, credentials
 from cfot.protocol.session import ConnectionSettings, zenoh_config
+from live_run import WAIT_S, Monitor, cfot_run, deviation, endpoints, finished, forge
 
-CLI = [sys.executable, "-m", "cfot.cli"]
 AGENTS = 3
 FORGE_PERIOD = 0.01  # s between two rounds of forged messages
-WAIT_S = 5.0  # s, bound on the waits for a link or a sample
 PROBE_RUN = "probe"  # a run id no participant uses: liveliness tokens declared there are the attackers' only
 MAX_DEVIATION = 1e-6  # m between a secure and the plain run's positions
 MIN_STEPS_UNDER_ATTACK = 150  # of Rotterdam's 320: the attackers link while the run has begun
@@ -209,76 +205,15 @@ def test_a_secure_directory_that_cannot_be_used_is_refused_in_one_line_before_an
 # Live runs
 # ---------------------------------------------------------------------------------------
 
-def _cfot_run(out: Path, run: str, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [*CLI, "run", "--quiet", "--no-figures", "--out", str(out), "--run", run, *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-    )
-
-
-def _finished(proc: subprocess.Popen, out: Path) -> dict[str, np.ndarray]:
-    stdout, stderr = proc.communicate(timeout=300)
-    assert proc.returncode == 0, stderr[-3000:]
-    assert "reached the goal" in stdout, stdout
-    return dict(np.load(out / "results.npz"))
-
-
 @pytest.fixture(scope="module")
 def plain_run(tmp_path_factory) -> dict[str, np.ndarray]:
     """Plain mode, as for a first run on one machine: no certificates anywhere."""
     out = tmp_path_factory.mktemp("plain") / "run"
-    return _finished(_cfot_run(out, "plain"), out)
-
-
-def _deviation(a: dict, b: dict) -> float:
-    """m: the largest difference between two runs' positions (object and ASVs, north and east)."""
-    assert a["object_state"].shape == b["object_state"].shape and a["asv_state"].shape == b["asv_state"].shape
-    return max(float(np.max(np.abs(a[key][..., :2] - b[key][..., :2]))) for key in ("object_state", "asv_state"))
+    return finished(cfot_run(out, "plain"), out)
 
 
 def test_plain_mode_needs_no_certificate(plain_run):
     assert bool(plain_run["complete"]) and bool(plain_run["reached_goal"])
-
-
-def _children(pid: int) -> dict[str, list[str]]:
-    """The command lines of the processes ``pid`` started, by participant name."""
-    found = {}
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            argv = [a.decode() for a in (proc / "cmdline").read_bytes().split(b"\0") if a]
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid != pid or argv[1:3] != ["-m", "cfot.cli"]:
-            continue
-        role = argv[3]
-        found[f"agent/{argv[argv.index('--id') + 1]}" if role == "agent" else role] = argv
-    return found
-
-
-def _listening(endpoint: str) -> bool:
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    try:
-        with socket.create_connection((host, int(port)), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
-def _endpoints(proc: subprocess.Popen, expected: set[str]) -> dict[str, str]:
-    """Each listening process's endpoint (every participant's, or the router's only), once it listens."""
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        children = _children(proc.pid)
-        if set(children) == expected:
-            endpoints = {name: argv[argv.index("--listen") + 1] for name, argv in children.items() if "--listen" in argv}
-            if all(_listening(e) for e in endpoints.values()):
-                return endpoints
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.05)
-    pytest.fail(f"the run's processes did not all listen within 60 s (found {sorted(_children(proc.pid))})")
 
 
 def _session(directory: Path, name: str | None, connect: Sequence[str], listen: Sequence[str] = (), mode: str = "peer") -> zenoh.Config:
@@ -298,43 +233,6 @@ def _free_tls_endpoint() -> str:
     return f"tls/127.0.0.1:{free_ports(1)[0]}"
 
 
-class Monitor:
-    """The legitimate observer: every sample of the run, and the liveliness tokens of the probe run."""
-
-    def __init__(self, session: zenoh.Session, run: str) -> None:
-        self.samples: list[tuple[str, bytes]] = []
-        self.latest: dict[str, bytes] = {}
-        self.tokens: set[str] = set()
-        self._lock = threading.Lock()
-        self._subscriber = session.declare_subscriber(f"cfot/{run}/**", self._sample)
-        self._alive = session.liveliness().declare_subscriber(f"cfot/{PROBE_RUN}/alive/**", self._token, history=True)
-
-    def _sample(self, sample: zenoh.Sample) -> None:
-        key, data = str(sample.key_expr), sample.payload.to_bytes()
-        with self._lock:
-            self.samples.append((key, data))
-            self.latest[key] = data
-
-    def _token(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            with self._lock:
-                self.tokens.add(str(sample.key_expr).rsplit("alive/", 1)[1])
-
-    def last(self, key: str) -> bytes | None:
-        with self._lock:
-            return self.latest.get(key)
-
-    def received(self) -> list[tuple[str, bytes]]:
-        with self._lock:
-            return list(self.samples)
-
-    def wait_for(self, key: str) -> None:
-        deadline = time.monotonic() + WAIT_S
-        while self.last(key) is None:
-            assert time.monotonic() < deadline, f"the monitor saw nothing on {key} within {WAIT_S} s"
-            time.sleep(0.01)
-
-
 def _forgeries(monitor: Monitor, run: str) -> dict[str, bytes]:
     """What the issue's attacker sent, made from the newest real message on each victim's key,
     with the next sequence number (so that an inbox would take it over the real one)."""
@@ -349,11 +247,8 @@ def _forgeries(monitor: Monitor, run: str) -> dict[str, bytes]:
     out = {}
     for key, changes in keys.items():
         data = monitor.last(key)
-        if data is None:
-            continue
-        real = decode(data, key)
-        payload = dataclasses.replace(real.payload, **{field: change(real.payload) if callable(change) else change for field, change in changes.items()})
-        out[key] = encode(with_header(dataclasses.replace(real, payload=payload), seq=real.header.seq + 1), key)
+        if data is not None:
+            out[key] = forge(data, key, changes)
     return out
 
 
@@ -398,11 +293,11 @@ def test_a_secure_run_under_attack_is_the_plain_run(fleet, stranger, plain_run, 
     None arrives, and the run is the plain run."""
     run = "secure-router" if router else "secure-peers"
     out = tmp_path / "run"
-    proc = _cfot_run(out, run, "--secure", str(fleet), *(["--router"] if router else []))
+    proc = cfot_run(out, run, "--secure", str(fleet), *(["--router"] if router else []))
     try:
         names = {"plant", "coordinator", *(f"agent/{i}" for i in range(1, AGENTS + 1))} | ({"router"} if router else set())
-        endpoints = _endpoints(proc, names)
-        every = [endpoints["router"]] if router else sorted(endpoints.values())
+        listen = endpoints(proc, names)
+        every = [listen["router"]] if router else sorted(listen.values())
         mode = "client" if router else "peer"
         monitor_listen = [] if router else [_free_tls_endpoint()]
         attack_at = every + monitor_listen  # the attackers link to the legitimate monitor too
@@ -411,7 +306,7 @@ def test_a_secure_run_under_attack_is_the_plain_run(fleet, stranger, plain_run, 
         configs = {"monitor/1": _session(fleet, "monitor/1", every, monitor_listen, mode)}
         with contextlib.ExitStack() as stack:
             watching = _open_all(configs, stack)["monitor/1"]
-            monitor = Monitor(watching, run)
+            monitor = Monitor(watching, run, PROBE_RUN)
             configs = {
                 "agent/1": _session(fleet, "agent/1", attack_at, mode=mode),
                 "monitor/2": _session(fleet, "monitor/2", attack_at, mode=mode),
@@ -453,7 +348,7 @@ def test_a_secure_run_under_attack_is_the_plain_run(fleet, stranger, plain_run, 
             reading.undeclare()
             received = monitor.received()
             tokens_seen = set(monitor.tokens)
-        results = _finished(proc, out)
+        results = finished(proc, out)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -472,8 +367,8 @@ def test_a_secure_run_under_attack_is_the_plain_run(fleet, stranger, plain_run, 
     assert read_only, "a monitor's certificate could not even read"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["link"]["refused"] == {}, f"the participants' inboxes refused {summary['link']['refused']}: forged messages reached them"
-    deviation = _deviation(results, plain_run)
-    assert deviation <= MAX_DEVIATION, f"the secure run left the plain run's trajectories by {deviation:.3g} m"
+    left = deviation(results, plain_run)
+    assert left <= MAX_DEVIATION, f"the secure run left the plain run's trajectories by {left:.3g} m"
 
 
 def _steps(monitor: Monitor, run: str) -> int:
