@@ -45,13 +45,18 @@ class Inbox:
     """Turns ``(key, payload bytes)`` into a checked Message, or drops it.
 
     A message is stale (dropped) unless its ``seq`` is above the last one accepted from
-    the same sender for the same kind in the same run. A sender's seq starts at its start
-    time in microseconds since the epoch and counts one a message, so it never runs ahead
-    of the clock: a seq more than ``seq_skew`` seconds ahead of the receiver's clock is
-    refused (``seq_ahead``) rather than taken as the stream's last, which would have
-    locked the real sender out; a sender that restarts starts above its old seq. Streams are tracked per kind, not
-    only per sender, so that a sender's messages on two keys (which zenoh may deliver
-    in either order if their priorities differ) do not shadow each other.
+    the same sender for the same kind in the same run. A sender's seq is its wall clock
+    in microseconds since the epoch at sending, so it never runs ahead of the clock: a
+    seq more than ``seq_skew`` seconds ahead of the receiver's clock is refused
+    (``seq_ahead``) rather than taken as the stream's last, which would have locked the
+    real sender out. One ahead by less (a sender whose clock runs ahead, or a forgery:
+    they look alike) is accepted, but remembered as no later than the receiver's clock,
+    so that the real sender's next seq is above it again (a forged one within the skew
+    would otherwise lock it out for as long as it was ahead); the price is that a
+    duplicate of a message from a clock ahead of ours, coming back within that lead,
+    is taken again. A sender that restarts starts above its old seq. Streams are tracked
+    per kind, not only per sender, so that a sender's messages on two keys (which zenoh
+    may deliver in either order if their priorities differ) do not shadow each other.
 
     Args:
         name: Used in log lines ("coordinator inbox dropped ...").
@@ -97,7 +102,8 @@ class Inbox:
                 self.count_drop(error.reason, key_text, error.detail)
                 return None
             header = message.header
-            limit = self._wall_clock() // 1000 + self._seq_skew_us
+            now_us = self._wall_clock() // 1000
+            limit = now_us + self._seq_skew_us
             if header.seq > limit:
                 self.count_drop(Reject.SEQ_AHEAD, key_text, f"seq {header.seq} from {header.sender}, over {limit} (the clock + {self._seq_skew_us / 1e6:g} s)")
                 return None
@@ -108,7 +114,7 @@ class Inbox:
                     stale = f"seq {header.seq} from {header.sender}, last accepted {last}"
                 else:
                     stale = None
-                    self._last_seq[stream] = header.seq
+                    self._last_seq[stream] = min(header.seq, now_us)  # a seq ahead of our clock locks no one out
                     self._last_seq.move_to_end(stream)
                     if len(self._last_seq) > MAX_TRACKED_STREAMS:
                         self._last_seq.popitem(last=False)

@@ -439,9 +439,12 @@ class Participant:
         session: An open zenoh session; the caller closes it.
         run: The run id.
         role, index: Who this participant is (index for agents and monitors).
-        first_seq: The first sequence number. By default the start time in microseconds
-            since the epoch, so that a restarted process keeps counting upwards and is
-            not mistaken by receivers for a stale one.
+        first_seq: The first sequence number, counted up by one a message. By default
+            the seq is the wall clock in microseconds since the epoch at sending (one above
+            the last if the clock has not moved on), so that a restarted process goes on
+            upwards and is not mistaken by receivers for a stale one, and so that a seq
+            forged ahead of the clock, which a receiver remembers as no later than its
+            own clock (``Inbox``), is soon passed by the real sender's.
         clock: Wall clock for ``sent_at`` (s since the epoch).
         faults: The message faults of the run (``protocol.faults``): injected into the
             samples this participant's subscriptions take, by the rules whose receiver
@@ -466,6 +469,7 @@ class Participant:
         self.sender = sender_name(role, index)
         self._clock = clock
         self._seq = time.time_ns() // 1000 if first_seq is None else first_seq
+        self._seq_follows_clock = first_seq is None
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._keys: dict[Kind, str] = {}  # the key of each kind this participant has published
@@ -525,9 +529,10 @@ class Participant:
         that kind, or the message breaks the schema.
         """
         with self._lock:
+            seq = max(self._seq, time.time_ns() // 1000) if self._seq_follows_clock else self._seq
             message = Message.create(
                 payload, run=self.run, sender=self.sender, step=step, iteration=iteration,
-                seq=self._seq, sent_at=self._clock(),
+                seq=seq, sent_at=self._clock(),
             )  # refuses a kind this role does not publish
             key = self._keys.get(message.kind)
             if key is None:
@@ -536,7 +541,7 @@ class Participant:
                 raise SessionError(f"{self.sender} is closed: cannot publish on {key!r}")
             data = encode(message)  # the key is the message's own (run, sender, kind): no check
 
-            self._seq += 1
+            self._seq = seq + 1
             publisher = self._publisher(key, isinstance(payload, Heartbeat))
             try:
                 publisher.put(data)

@@ -54,7 +54,7 @@ def test_duplicate_and_out_of_order_messages_are_stale():
 
 def test_a_seq_far_ahead_of_the_clock_is_refused_and_does_not_lock_the_real_sender_out():
     """A forged message with seq 10^18 (a valid one otherwise) is refused; the real sender, whose
-    seq counts up from its start time in microseconds, goes on being accepted; one that restarts too."""
+    seq follows its clock in microseconds, goes on being accepted; one that restarts too."""
     now_ns = 1_800_000_000 * 10**9
     inbox = Inbox(wall_clock=lambda: now_ns)
     started_us = now_ns // 1000 - 5_000_000  # started 5 s ago
@@ -66,6 +66,21 @@ def test_a_seq_far_ahead_of_the_clock_is_refused_and_does_not_lock_the_real_send
     assert inbox.accept(KEY, with_seq(PREDICTION, restarted)) is not None
     stats = inbox.stats()
     assert stats.by_reason == {Reject.SEQ_AHEAD: 1} and stats.accepted == 4
+
+
+def test_a_seq_forged_within_the_skew_does_not_lock_the_real_sender_out():
+    """A forged seq 9 s ahead of the clock (under SEQ_SKEW) cannot be told from a sender whose
+    clock runs ahead: it is taken, but the real sender's next seq, its clock a few
+    microseconds on, is taken too; a duplicate of it is still stale."""
+    now_us = [1_800_000_000 * 10**6]
+    inbox = Inbox(wall_clock=lambda: now_us[0] * 1000)
+    assert inbox.accept(KEY, with_seq(PREDICTION, now_us[0] - 10)) is not None  # the real sender
+    assert inbox.accept(KEY, with_seq(PREDICTION, now_us[0] + 9_000_000)) is not None  # forged
+    now_us[0] += 5
+    real = now_us[0] - 1
+    assert inbox.accept(KEY, with_seq(PREDICTION, real)) is not None, "the real sender was locked out"
+    assert inbox.accept(KEY, with_seq(PREDICTION, real)) is None
+    assert inbox.stats().by_reason == {Reject.STALE: 1}
 
 
 def test_seq_is_tracked_per_sender_and_kind_and_run():

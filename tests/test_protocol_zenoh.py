@@ -103,6 +103,21 @@ def test_seq_increases_with_every_message_of_a_sender(sessions):
     assert [m.payload.action for m in sent] == ["begin", "iterate", "end"]
 
 
+def test_seq_follows_the_clock_by_default(sessions):
+    """In microseconds since the epoch at sending, one above the last at least."""
+    near, _ = sessions
+    with Participant(near, RUN, "coordinator") as coordinator:
+        before = time.time_ns() // 1000
+        sent = [coordinator.publish(StepControl(action="begin"), step=0) for _ in range(50)]
+        after = time.time_ns() // 1000
+    seqs = [m.header.seq for m in sent]
+    assert all(b > a for a, b in zip(seqs, seqs[1:]))
+    assert before <= seqs[0] and seqs[-1] <= after + len(seqs)
+    time.sleep(0.01)
+    with Participant(near, RUN, "coordinator") as restarted:
+        assert restarted.publish(StepControl(action="begin"), step=0).header.seq > seqs[-1] + 5_000
+
+
 def test_a_role_cannot_publish_another_roles_kind(sessions):
     near, _ = sessions
     state = sample_payloads()[Kind.PLANT_STATE]
