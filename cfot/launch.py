@@ -6,7 +6,8 @@ router process is started too and the others join it as clients. With ``secure``
 directory of certificates, ``cfot certs``) every endpoint is ``tls/`` and every
 process is told ``--secure DIR``. The launcher watches its children: when the plant
 finishes it collects results.npz; when any process dies first it names it at once
-(exit code or signal, the end of its log) and stops the others; on SIGINT, SIGTERM or
+(exit code or signal, the end of its log; after a forged 'done', every participant that
+took it) and stops the others; on SIGINT, SIGTERM or
 SIGHUP it stops every process it started, the plant writing what it had recorded.
 Each child is told the launcher's pid (``CFOT_LAUNCHER_PID``) and stops by itself if
 the launcher dies, even by SIGKILL (``cfot.stopping``). The plant reports each step on
@@ -164,6 +165,7 @@ def launch(
     """Start everyone, wait for the plant; return how it ended.
 
     Raises LaunchError, at once, naming a participant that dies before the run's end
+    (all of those that exited before the plant ended the run, if they exited 0)
     (its exit code or signal, and the end of its log). On SIGINT, SIGTERM or SIGHUP it
     tells every participant to stop (the plant writes what it recorded) and returns
     with ``stopped`` set. Each participant is told the launcher's pid and stops by
@@ -201,7 +203,7 @@ def launch(
                     if rc != 0:
                         raise LaunchError(_death(child, rc, log_dir))
                     if not plant_done.wait(POLL):  # 0, but before the plant ended the run (its word may be in the pipe still)
-                        raise LaunchError(_death(child, rc, log_dir, early=True))
+                        raise LaunchError(_early([c for c in children if c is not plant and not c.gone], log_dir))
                 time.sleep(POLL)
             if stop.reason is not None:  # passed on as it came, so that the plant records the same reason
                 forwarded = stop.exit_code - 128 if stop.exit_code - 128 in SIGNALS else signal.SIGTERM
@@ -276,13 +278,31 @@ def _start(name: str, argv: list[str], env: dict, log_dir: Path | None, append: 
     return Child(name, process)
 
 
-def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = False, early: bool = False) -> str:
+def _how(code: int) -> str:
+    return f"was killed by {_signal_name(-code)}" if code < 0 else f"exited with code {code}"
+
+
+def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = False) -> str:
     """What to say of a participant that ended as it should not have."""
-    how = f"was killed by {_signal_name(-code)}" if code < 0 else f"exited with code {code}"
     when = "after the run ended" if after_end else "before the run ended"
-    if early:
-        when = "before the plant ended the run (told by a forged 'done'?)"
-    return f"{child.name} (pid {child.process.pid}) {how} {when}{_tail(log_dir, child)}"
+    return f"{child.name} (pid {child.process.pid}) {_how(code)} {when}{_tail(log_dir, child)}"
+
+
+EARLY_GRACE = 0.5  # s the others that heard the same word (a forged 'done') have to exit too, to be named with the first
+
+
+def _early(others: list[Child], log_dir: Path | None) -> str:
+    """What to say when participants (of ``others``, the plant's fellows) exited before the
+    plant ended the run: every one that has, once those still running had a moment to follow."""
+    deadline = time.monotonic() + EARLY_GRACE
+    while any(c.process.poll() is None for c in others) and time.monotonic() < deadline:
+        time.sleep(POLL)
+    ended = [c for c in others if c.process.poll() is not None]
+    codes = {c.process.returncode for c in ended}
+    named = [f"{c.name} (pid {c.process.pid})" + ("" if len(codes) == 1 else f" {_how(c.process.returncode)}") for c in ended]
+    who = named[0] if len(named) == 1 else ", ".join(named[:-1]) + " and " + named[-1]
+    how = f" {_how(codes.pop())}" if len(codes) == 1 else ""
+    return f"{who}{how} before the plant ended the run (told by a forged 'done'?){_tail(log_dir, ended[0])}"
 
 
 def _signal_name(number: int) -> str:

@@ -208,13 +208,13 @@ def test_the_launcher_passes_every_fault_flag_to_every_participant_and_each_acce
         assert told.fault_plan() == options.fault_plan()
 
 
-def _fake_run(monkeypatch, tmp_path, plant: str, agent: str):
-    """launch() over stand-in participants (real processes): a plant and an agent given as Python code."""
+def _fake_run(monkeypatch, tmp_path, plant: str, agent: str, coordinator: str = "import time; time.sleep(0.6)"):
+    """launch() over stand-in participants (real processes): a plant, an agent and a coordinator given as Python code."""
     import cfot.launch
     from cfot.config import ProcessOptions
 
     py = [sys.executable, "-c"]
-    monkeypatch.setattr(cfot.launch, "commands", lambda *a, **k: {"coordinator": py + ["import time; time.sleep(0.6)"], "agent/1": py + [agent], "plant": py + [plant]})
+    monkeypatch.setattr(cfot.launch, "commands", lambda *a, **k: {"coordinator": py + [coordinator], "agent/1": py + [agent], "plant": py + [plant]})
     return lambda: cfot.launch.launch(ProcessOptions(run="fake", out=str(tmp_path)), 1, log_dir=tmp_path / "logs")
 
 
@@ -227,6 +227,15 @@ def test_a_participant_that_exits_before_the_plant_ends_the_run_is_named_at_once
     with pytest.raises(LaunchError, match=r"agent/1 \(pid \d+\) exited with code 0 before the plant ended the run"):
         launch()
     assert time.monotonic() - started < 10.0
+
+
+def test_every_participant_that_exits_before_the_plant_ends_the_run_is_named(monkeypatch, tmp_path):
+    """As after a forged 'done', which every agent and the coordinator take: both are named, not the first seen only."""
+    from cfot.launch import LaunchError
+
+    launch = _fake_run(monkeypatch, tmp_path, plant="import time; time.sleep(60)", agent="import time; time.sleep(0.2)", coordinator="pass")
+    with pytest.raises(LaunchError, match=r"^coordinator \(pid \d+\) and agent/1 \(pid \d+\) exited with code 0 before the plant ended the run"):
+        launch()
 
 
 def test_participants_that_exit_after_the_plants_last_word_end_the_run_well(monkeypatch, tmp_path):
