@@ -50,13 +50,15 @@ class Inbox:
     seq more than ``seq_skew`` seconds ahead of the receiver's clock is refused
     (``seq_ahead``) rather than taken as the stream's last, which would have locked the
     real sender out. One ahead by less (a sender whose clock runs ahead, or a forgery:
-    they look alike) is accepted, but remembered as no later than the receiver's clock,
-    so that the real sender's next seq is above it again (a forged one within the skew
-    would otherwise lock it out for as long as it was ahead); the price is that a
-    duplicate of a message from a clock ahead of ours, coming back within that lead,
-    is taken again. A sender that restarts starts above its old seq. Streams are tracked
-    per kind, not only per sender, so that a sender's messages on two keys (which zenoh
-    may deliver in either order if their priorities differ) do not shadow each other.
+    they look alike) is accepted, but kept apart: a stream remembers the last seq it
+    accepted that was not ahead of the receiver's clock (its floor) and the last that was
+    (its ceiling). A seq not ahead needs only to be above the floor, so a forged seq
+    within the skew locks no real message out, not even one queued behind it; a seq
+    ahead must be above both. The price: a duplicate or a straggler of a message that was
+    ahead, read once the receiver's clock has passed it and before a later one of its
+    stream, is taken again. A sender that restarts starts above its old seq. Streams are
+    tracked per kind, not only per sender, so that a sender's messages on two keys (which
+    zenoh may deliver in either order if their priorities differ) do not shadow each other.
 
     Args:
         name: Used in log lines ("coordinator inbox dropped ...").
@@ -88,7 +90,7 @@ class Inbox:
         self._accepted = 0
         self._by_reason: Counter[Reject] = Counter()
         self._by_key: dict[str, Counter[Reject]] = {}
-        self._last_seq: OrderedDict[tuple[str, str, Kind], int] = OrderedDict()
+        self._last_seq: OrderedDict[tuple[str, str, Kind], tuple[int, int]] = OrderedDict()  # (floor, ceiling), -1 for none
         self._last_logged: dict[Reject, float] = {}
         self._unlogged: Counter[Reject] = Counter()
 
@@ -108,13 +110,15 @@ class Inbox:
                 self.count_drop(Reject.SEQ_AHEAD, key_text, f"seq {header.seq} from {header.sender}, over {limit} (the clock + {self._seq_skew_us / 1e6:g} s)")
                 return None
             stream = (header.run, header.sender, header.kind)
+            ahead = header.seq > now_us
             with self._lock:
-                last = self._last_seq.get(stream)
-                if last is not None and header.seq <= last:
-                    stale = f"seq {header.seq} from {header.sender}, last accepted {last}"
+                floor, ceiling = self._last_seq.get(stream, (-1, -1))
+                last = max(floor, ceiling) if ahead else floor
+                if header.seq <= last:
+                    stale = f"seq {header.seq} from {header.sender}, last accepted {last}{' (ahead of the clock)' if ahead else ''}"
                 else:
                     stale = None
-                    self._last_seq[stream] = min(header.seq, now_us)  # a seq ahead of our clock locks no one out
+                    self._last_seq[stream] = (floor, header.seq) if ahead else (header.seq, ceiling)
                     self._last_seq.move_to_end(stream)
                     if len(self._last_seq) > MAX_TRACKED_STREAMS:
                         self._last_seq.popitem(last=False)

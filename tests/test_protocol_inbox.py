@@ -70,17 +70,31 @@ def test_a_seq_far_ahead_of_the_clock_is_refused_and_does_not_lock_the_real_send
 
 def test_a_seq_forged_within_the_skew_does_not_lock_the_real_sender_out():
     """A forged seq 9 s ahead of the clock (under SEQ_SKEW) cannot be told from a sender whose
-    clock runs ahead: it is taken, but the real sender's next seq, its clock a few
-    microseconds on, is taken too; a duplicate of it is still stale."""
+    clock runs ahead: it is taken, but the real sender's seqs, its clock at sending, are taken
+    too, even one sent before the forgery was read; duplicates of either are still stale."""
     now_us = [1_800_000_000 * 10**6]
     inbox = Inbox(wall_clock=lambda: now_us[0] * 1000)
-    assert inbox.accept(KEY, with_seq(PREDICTION, now_us[0] - 10)) is not None  # the real sender
-    assert inbox.accept(KEY, with_seq(PREDICTION, now_us[0] + 9_000_000)) is not None  # forged
+    assert inbox.accept(KEY, with_seq(PREDICTION, now_us[0] - 100)) is not None  # the real sender
+    forged = now_us[0] + 9_000_000
+    assert inbox.accept(KEY, with_seq(PREDICTION, forged)) is not None
+    assert inbox.accept(KEY, with_seq(PREDICTION, forged)) is None
     now_us[0] += 5
-    real = now_us[0] - 1
-    assert inbox.accept(KEY, with_seq(PREDICTION, real)) is not None, "the real sender was locked out"
-    assert inbox.accept(KEY, with_seq(PREDICTION, real)) is None
-    assert inbox.stats().by_reason == {Reject.STALE: 1}
+    queued = now_us[0] - 50  # sent before the forgery was read, queued behind it
+    assert inbox.accept(KEY, with_seq(PREDICTION, queued)) is not None, "the real sender was locked out"
+    assert inbox.accept(KEY, with_seq(PREDICTION, queued)) is None
+    assert inbox.accept(KEY, with_seq(PREDICTION, now_us[0] - 1)) is not None
+    assert inbox.stats().by_reason == {Reject.STALE: 2}
+
+
+def test_a_sender_whose_clock_runs_ahead_is_still_kept_in_order():
+    now_us = 1_800_000_000 * 10**6
+    inbox = Inbox(wall_clock=lambda: now_us * 1000)
+    ahead = [now_us + 2_000 + i for i in range(3)]  # 2 ms ahead of ours
+    assert inbox.accept(KEY, with_seq(PREDICTION, ahead[0])) is not None
+    assert inbox.accept(KEY, with_seq(PREDICTION, ahead[2])) is not None
+    assert inbox.accept(KEY, with_seq(PREDICTION, ahead[2])) is None  # duplicate
+    assert inbox.accept(KEY, with_seq(PREDICTION, ahead[1])) is None  # older
+    assert inbox.stats().by_reason == {Reject.STALE: 2}
 
 
 def test_seq_is_tracked_per_sender_and_kind_and_run():
