@@ -34,7 +34,8 @@ import numpy as np
 
 from cfot.config import Config, ProcessOptions
 from cfot.link_record import write_link_record
-from cfot.protocol.errors import Interrupted, ReceiveTimeout
+from cfot.protocol.codec import message_key
+from cfot.protocol.errors import Interrupted, ReceiveTimeout, Reject
 from cfot.protocol.keys import command_selector, sender_name
 from cfot.protocol.messages import AsvCommand, ObjectCommand, PlantState
 from cfot.plant.autopilot import Autopilot
@@ -141,7 +142,6 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     autopilots = [Autopilot(w.asv_model) for _ in range(n)]
     silent = np.zeros(n, dtype=int)  # steps since each ASV's last command
     object_silent = 0  # steps since the coordinator's last command
-    refused = np.zeros(n, dtype=int)  # commands over the vessel's limits, per ASV
     last_object = None
     reached = False
     limit = step_limit(w)
@@ -176,8 +176,6 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         if done:
             _until_everyone_left(presence, everyone, lambda: me.publish(last_word, step=k))
             log.info("done at step %d: %s", k, "the object reached the goal" if reached else "the time limit, the goal not reached")
-            if refused.any():
-                log.warning("commands refused as over the vessels' limits, per ASV: %s", refused.tolist())
             return reached
         # Lockstep: the coordinator may wait out a deadline in every round of the negotiation.
         # Realtime: a tick every period; the first step, which carries every process's
@@ -189,11 +187,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         if not ticking:
             tick = time.monotonic()
         for i in range(n):
-            if i in got and not _within_limits(got[i]):
-                log.warning("step %d: refused agent/%d's command: thrust %s over Table 2's %s; its autopilot follows its last plan", k, i + 1,
-                            np.round(got[i].tau + got[i].tow, 3).tolist(), list(ASV_LIMITS.force_max))
-                refused[i] += 1
-            elif i in got:
+            if i in got:
                 last_tau[i], last_tow[i] = got[i].tau, got[i].tow
                 autopilots[i].give(got[i].states, got[i].inputs)
                 if silent[i] > 1:
@@ -298,8 +292,10 @@ def _no_tow(m: int, offsets: np.ndarray, n: int) -> ObjectCommand:
 def _within_limits(command: AsvCommand) -> bool:
     """Whether an ASV's command asks only for what its thrusters can give (Table 2, to rounding).
 
-    A command beyond is refused on receipt: no controller of ours sends one. Whatever is
-    applied is saturated by the plant all the same (cfot.plant.simulator)."""
+    A command beyond is refused on receipt (``over_limits``, counted by the commands'
+    inbox), so that it neither stands for its ASV's command of the step nor displaces the
+    real one: no controller of ours sends one. Whatever is applied is saturated by the
+    plant all the same (cfot.plant.simulator)."""
     limit = np.asarray(ASV_LIMITS.force_max) * (1 + 1e-9)
     return bool(np.all(np.abs(command.tow) <= limit) and np.all(np.abs(command.tau + command.tow) <= limit))
 
@@ -315,7 +311,8 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, st
     round, not the whole negotiation's bound. An AsvCommand of iteration 0 was sent
     without an agreement (its agent lost the coordinator's word) while the negotiation
     may go on: it does not start that wait. ``alive()``, if given, names the participants
-    there: one that has left (its process gone) is not waited for.
+    there: one that has left (its process gone) is not waited for. An AsvCommand over the
+    vessel's limits is refused as it comes (``over_limits``): its ASV's command is still waited for.
     """
     got: dict[int, object] = {}
     object_command = None
@@ -336,6 +333,11 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, st
         except ReceiveTimeout:
             return got, object_command
         if isinstance(message.payload, AsvCommand):
+            if not _within_limits(message.payload):
+                thrust = np.round(message.payload.tau + message.payload.tow, 3).tolist()
+                commands.inbox.count_drop(Reject.OVER_LIMITS, message_key(message), f"step {step}: thrust {thrust}, tow {np.round(message.payload.tow, 3).tolist()} "
+                                          f"from {message.header.sender}, over Table 2's {list(ASV_LIMITS.force_max)}")
+                continue
             got[message.payload.asv - 1] = message.payload
             ends = message.header.iteration > 0 or len(got) == n
         else:

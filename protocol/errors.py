@@ -75,11 +75,16 @@ class Reject(enum.Enum):
     SEQ_AHEAD = (
         "seq_ahead",
         "Inbox only: a seq beyond the receiver's clock (microseconds since the epoch) by more "
-        "than SEQ_SKEW: no sender counts that far, and accepting it would lock the real one out.",
+        "than SEQ_SKEW: no sender's clock runs that far ahead, and accepting it would lock the real one out.",
     )
     OVERFLOW = (
         "overflow",
         "Inbox only: the receiver's queue was full and the oldest message was dropped.",
+    )
+    OVER_LIMITS = (
+        "over_limits",
+        "Plant only: an AsvCommand asks for more thrust or tow force than the vessel's "
+        "thrusters give (Table 2): no controller sends one; the step goes on without it.",
     )
     INTERNAL = (
         "internal",

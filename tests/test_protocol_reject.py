@@ -246,10 +246,11 @@ CASES: dict[Reject, list[tuple[str, bytes, str | None]]] = {
 }
 
 INBOX_ONLY = {Reject.STALE, Reject.SEQ_AHEAD, Reject.OVERFLOW, Reject.INTERNAL}  # tested in the inbox tests
+PLANT_ONLY = {Reject.OVER_LIMITS}  # tested in tests/test_plant_limits.py and tests/test_forged.py
 
 
 def test_every_reason_has_cases():
-    assert set(CASES) | INBOX_ONLY == set(Reject)
+    assert set(CASES) | INBOX_ONLY | PLANT_ONLY == set(Reject)
 
 
 @pytest.mark.parametrize(
