@@ -36,9 +36,12 @@ def cfot_run(out: Path, run: str, *extra: str) -> subprocess.Popen:
     )
 
 
-def finished(proc: subprocess.Popen, out: Path) -> dict[str, np.ndarray]:
-    """The results of a run that must have ended well, the goal reached."""
-    stdout, stderr = proc.communicate(timeout=300)
+def finished(proc: subprocess.Popen, out: Path, timeout: float = 300.0) -> dict[str, np.ndarray]:
+    """The results of a run that must end well within ``timeout`` s, the goal reached."""
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the run did not end within {timeout:g} s")
     assert proc.returncode == 0, stderr[-3000:]
     assert "reached the goal" in stdout, stdout
     return dict(np.load(out / "results.npz"))
