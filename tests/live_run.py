@@ -42,7 +42,7 @@ def finished(proc: subprocess.Popen, out: Path, timeout: float = 300.0) -> dict[
         stdout, stderr = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         pytest.fail(f"the run did not end within {timeout:g} s")
-    assert proc.returncode == 0, stderr[-3000:]
+    assert proc.returncode == 0, f"cfot run exited with {proc.returncode}: {stdout[-1000:]}{stderr[-3000:]}"
     assert "reached the goal" in stdout, stdout
     return dict(np.load(out / "results.npz"))
 
