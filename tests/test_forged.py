@@ -139,9 +139,10 @@ def test_a_command_with_a_seq_far_ahead_is_refused_and_the_real_agent_2_keeps_wo
 
 
 def test_a_forged_done_ends_cfot_run_at_once_naming_the_participants_that_ended_early(tmp_path):
-    """The plant's newest state, copied with ``done`` true: the coordinator and the agents take
-    it and exit, the plant runs on. cfot run must stop within a few seconds, fail, and name
-    every participant that ended before the plant did, not hang or pass."""
+    """The plant's newest state, copied with ``done`` true: the agents take it and exit (the
+    coordinator too, unless a newer real state has come before it reads), the plant runs on.
+    cfot run must stop within a few seconds, fail, and name every participant that ended on
+    the forged word (as their logs say), not hang or pass."""
     run, out = "forged-done", tmp_path / "run"
     state = f"cfot/{run}/plant/state"
     with attacked(out, run) as (proc, session, monitor):
@@ -158,8 +159,10 @@ def test_a_forged_done_ends_cfot_run_at_once_naming_the_participants_that_ended_
     assert took <= STOP_S, f"cfot run took {took:.1f} s to stop after a forged 'done'"
     said = next((line for line in stderr.splitlines() if line.startswith("cfot run: ")), "")
     assert "before the plant ended the run" in said, stderr[-2000:]
-    ended = {name for name in PARTICIPANTS - {"plant"} if f"{name} (pid " in said}
-    assert ended == PARTICIPANTS - {"plant"}, f"named as ended early: {sorted(ended)}: {said}"
+    named = {name for name in PARTICIPANTS if f"{name} (pid " in said}
+    took = {name for name in PARTICIPANTS - {"plant"} if "the plant's last word at step" in _log(out, name)}
+    assert took, "no participant took the forged 'done'"  # the agents at least (the coordinator skips a state a newer one has followed)
+    assert named == took, f"named as ended early: {sorted(named)}, ended on the forged 'done': {sorted(took)}: {said}"
     results = np.load(out / "results.npz")
     assert not bool(results["complete"]), "the run was recorded as complete"
 
