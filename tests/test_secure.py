@@ -15,7 +15,6 @@ import datetime
 import json
 import os
 import signal
-import socket
 import threading
 import time
 from collections.abc import Sequence
