@@ -40,8 +40,7 @@ Two parts, each the smallest change to the paper's reference that makes it safe:
 
 What the passage cannot resolve is reported (``Passage.unresolved``) and left to the
 MPCs' half-planes. The margins are the planner's, on top of the safety distances the
-run is judged by: the MPC tracks its reference to centimetres on open water, tens of
-centimetres while turning.
+run is judged by, for what tracking adds.
 """
 
 from __future__ import annotations
@@ -115,6 +114,8 @@ class Disc:
     key: str
     centre: np.ndarray  # [2]
     radius: float
+    vessel: int | None = None  # the moving obstacle whose waiting or resting place it is
+    waiting: bool = False  # True: where it waits before departing; False: where it stays after arriving
 
 
 @dataclass
@@ -126,11 +127,6 @@ class Passage:
     detours: list[str] = field(default_factory=list)  # the discs the path deviates for
     give_way: list[str] = field(default_factory=list)  # the vessels the time law waits for, and when
     unresolved: list[str] = field(default_factory=list)  # meetings left to the MPCs
-
-    @property
-    def hold_point(self) -> np.ndarray | None:
-        """Where the transport stops when the passage is held."""
-        return self.reference.position[-1].copy() if self.held_reason else None
 
 
 # ---------------------------------------------------------------------------------
@@ -331,16 +327,20 @@ def _knot_curvature(knots: _Knots) -> np.ndarray:
 
 
 def _deformed_path(knots: _Knots, deviation: np.ndarray, base: Path, resolution: float) -> Path:
-    """The path through the moved knots, its heading and curvature by differences."""
+    """The path through the moved knots to the goal (``base`` itself when nothing moved)."""
     if not np.any(deviation):
         return base
-    points = knots.base + deviation
+    return _through(knots.base + deviation, base.heading[0], base.heading[-1], resolution, end=base.position[-1])
+
+
+def _through(points: np.ndarray, first_heading: float, last_heading: float | None, resolution: float, end=None) -> Path:
+    """The path through ``points`` [K, 2]: heading by differences (the given ones at the ends;
+    ``last_heading`` None: the last segment's), curvature by the heading's differences."""
     step = np.diff(points, axis=0)
     heading = np.unwrap(np.arctan2(step[:, 1], step[:, 0]))
-    knot_heading = np.concatenate([[heading[0]], 0.5 * (heading[1:] + heading[:-1]), [heading[-1]]])
-    knot_heading[0], knot_heading[-1] = base.heading[0], base.heading[-1]
+    knot_heading = np.concatenate([[first_heading], 0.5 * (heading[1:] + heading[:-1]), [heading[-1] if last_heading is None else last_heading]])
     curvature = np.diff(knot_heading) / np.maximum(np.hypot(step[:, 0], step[:, 1]), 1e-9)
-    return path_from_polyline(points, knot_heading, curvature, resolution, end=base.position[-1])
+    return path_from_polyline(points, knot_heading, curvature, resolution, end=end)
 
 
 # ---------------------------------------------------------------------------------
@@ -448,14 +448,13 @@ class _Traffic:
 
 
 def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, traffic: _Grid, ps: PassageSettings):
-    """Arc length and speed at t = k dt, giving way; and the (s, t) the transport could not keep clear at."""
+    """Arc length and speed at t = k dt, giving way (what it could not keep clear of is judged after, by ``_meetings``)."""
     v_limit = speed_limit(path, speed, settings)
     a_up, a_down = settings.max_acceleration, settings.max_deceleration
     h = dt / ps.substeps
     candidates = (a_up, 0.5 * a_up, 0.0, -0.5 * a_down, -a_down)
     s, v, t = 0.0, 0.0, 0.0
     samples_s, samples_u = [0.0], [0.0]
-    stuck_s, stuck_t = [], []
     total = path.length
     for k in range(1, int(traffic.limit / h) + 1):
         chosen = None
@@ -471,13 +470,9 @@ def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, 
             # Waiting here would be run over, going on at full speed is not: go (out of the vessel's way).
             v1 = min(v + a_up * h, float(np.interp(s + v * h, path.s, v_limit)) + 1e-3 * a_up)
             chosen = (min(s + 0.5 * (v + v1) * h, total), v1)
-        if chosen is None:  # nothing keeps clear: brake as hard as the reference may, and say so
+        if chosen is None:  # nothing keeps clear: brake as hard as the reference may
             v1 = min(max(v - a_down * h, 0.0), float(np.interp(s, path.s, v_limit)) + 1e-3 * a_up)
-            s1 = min(s + 0.5 * (v + v1) * h, total)
-            if traffic.strictly_blocked(s1, t + h):
-                stuck_s.append(s1)
-                stuck_t.append(t + h)
-            chosen = (s1, v1)
+            chosen = (min(s + 0.5 * (v + v1) * h, total), v1)
         s, v = chosen
         t += h
         if total - s < 0.005:  # at the end: at rest there (the limit is 0 on the last point)
@@ -489,7 +484,7 @@ def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, 
                 break
     s_t, u = np.array(samples_s), np.array(samples_u)
     s_t[-1], u[-1] = total, 0.0
-    return s_t, u, np.array(stuck_s), np.array(stuck_t)
+    return s_t, u
 
 
 class _Grid:
@@ -508,8 +503,6 @@ class _Grid:
         self.limit = limit
         self.blocks = []  # (vessel, s0, t0, blocked [S, T])
         ps = traffic.settings
-        half = replace(ps, moving_margin=0.5 * ps.moving_margin, time_margin=0.5 * ps.time_margin, give_way_lead=0.0)
-        self.strict = _Traffic(traffic.movings, traffic.path, traffic.footprint, half)
         path = traffic.path
         for i in vessels:
             o = traffic.movings[i]
@@ -549,11 +542,6 @@ class _Grid:
 
     def blocked(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.blocking(s, t) >= 0
-
-    def strictly_blocked(self, s: float, t: float) -> bool:
-        """Whether the transport at (s, t) is too close to a vessel with half the margins, computed exactly (not on the grid)."""
-        sa, ta = np.array([s]), np.array([t])
-        return any(bool(self.strict.blocking_one(i, sa, ta)[0]) for i, *_ in self.blocks)
 
     def clear_going(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float) -> bool:
         """Whether from (s, v) at t the transport, speeding up as fast as the reference may, stays clear of every vessel until all have gone."""
@@ -606,25 +594,25 @@ def _arc_of(reference: Reference, path: Path) -> np.ndarray:
 # The passage
 
 
-def _discs(statics: np.ndarray, movings, reference: Reference | None) -> list[Disc]:
+def _discs(statics: np.ndarray, movings) -> list[Disc]:
     """The static obstacles, and where moving ones wait and rest, as discs."""
     out = [Disc(f"static_obstacles[{i}]", np.asarray(row[:2], float), float(row[2])) for i, row in enumerate(np.asarray(statics, float).reshape(-1, 3))]
     for i, o in enumerate(movings):
-        out.append(Disc(f"moving_obstacles[{i}] (where it stays)", np.asarray(o.end, float), float(o.radius)))
+        out.append(Disc(f"moving_obstacles[{i}] (where it stays)", np.asarray(o.end, float), float(o.radius), vessel=i))
         if o.depart > 0.0:
-            out.append(Disc(f"moving_obstacles[{i}] (where it waits)", np.asarray(o.start, float), float(o.radius)))
+            out.append(Disc(f"moving_obstacles[{i}] (where it waits)", np.asarray(o.start, float), float(o.radius), vessel=i, waiting=True))
     return out
 
 
 def _waiting_relevant(disc: Disc, movings, reference: Reference, half_width: float) -> bool:
     """A vessel's waiting place matters only if the transport may pass it before the vessel
     leaves, its resting place only if after it arrives (on the nominal timing, with a minute's slack)."""
-    if not disc.key.startswith("moving"):
+    if disc.vessel is None:
         return True
-    o = movings[int(disc.key.split("[")[1].split("]")[0])]
+    o = movings[disc.vessel]
     d = np.hypot(*(reference.position - disc.centre).T)
     near = d < disc.radius + half_width + 3.0
-    if "(where it waits)" in disc.key:
+    if disc.waiting:
         return bool(np.any(near & (reference.t <= o.depart + 60.0)))
     return bool(np.any(near & (reference.t >= o.arrival - 60.0))) or bool(near[-1])
 
@@ -645,7 +633,7 @@ def plan_passage(
     knots = _Knots.of(base, settings.spacing)
     fixed = 2
     nominal = timed_reference(base, speed, dt, reference_settings)
-    discs = [d for d in _discs(statics, movings, nominal) if _waiting_relevant(d, movings, nominal, footprint.half_width)]
+    discs = [d for d in _discs(statics, movings) if _waiting_relevant(d, movings, nominal, footprint.half_width)]
     half = footprint.half_width
     base_traffic = _Traffic(movings, base, footprint, settings)
     along = [i for i in range(len(movings)) if base_traffic.along_track(i)]
@@ -677,8 +665,7 @@ def plan_passage(
                 f"no passage near ({knots.base[bad][0]:.1f}, {knots.base[bad][1]:.1f}) by {', '.join(owners) or 'the obstacles'}: "
                 f"{room} the transport needs {2 * half:.2f} m plus {2 * settings.margin:.2f} m of margin; held {knots.s[bad] - knots.s[stop]:.1f} m before it"
             )
-            knots_cut = _Knots(knots.s[: stop + 1], knots.base[: stop + 1], knots.tangent[: stop + 1], knots.normal[: stop + 1])
-            path = _truncated(base, knots_cut, deviation[: stop + 1], reference_settings.resolution)
+            path = _through(knots.base[: stop + 1] + deviation[: stop + 1], base.heading[0], None, reference_settings.resolution)
         else:
             path = _deformed_path(knots, deviation, base, reference_settings.resolution)
         passage.detours = sorted({rows.owner[r] for r in range(len(rows)) if abs(deviation[rows.knot[r]]).max() > 1e-3})
@@ -687,25 +674,26 @@ def plan_passage(
         reference = timed_reference(path, speed, dt, reference_settings)
         passage.give_way = []
         if _nominal_meetings(reference, path, grid):
-            s_t, u, _stuck_s, _stuck_t = _time_law(path, speed, dt, reference_settings, grid, settings)
+            s_t, u = _time_law(path, speed, dt, reference_settings, grid, settings)
+            nominal_here = reference
             reference = reference_along(path, s_t, u, dt)
-            passage.give_way = _give_way_notes(reference, timed_reference(path, speed, dt, reference_settings).duration)
+            passage.give_way = _give_way_notes(reference, nominal_here.duration)
         # The vessels met along the route: where they are while the transport is there.
-        met = _meetings(reference, path, traffic, along, strict=False)
+        met = _meetings(reference, path, traffic, along)
         if not met or held or not _add_along_rows(knots, deviation, reference, path, traffic, met, half, settings, extra):
             break
     # What is left, judged with half the margins and no time margin: for the MPCs' half-planes to keep.
     traffic = _Traffic(movings, path, footprint, replace(settings, moving_margin=0.5 * settings.moving_margin, time_margin=0.0, give_way_lead=0.0))
     passage.unresolved = [
         f"moving_obstacles[{i}] comes within its clearance of the planned transport at {t0:.0f}-{t1:.0f} s; left to the MPCs"
-        for i, (t0, t1) in _meetings(reference, path, traffic, range(len(movings)), strict=True).items()
+        for i, (t0, t1) in _meetings(reference, path, traffic, range(len(movings))).items()
     ]
     passage.reference = reference
     passage.held_reason = held
     return passage
 
 
-def _meetings(reference: Reference, path: Path, traffic: _Traffic, vessels, strict: bool) -> dict[int, tuple[float, float]]:
+def _meetings(reference: Reference, path: Path, traffic: _Traffic, vessels) -> dict[int, tuple[float, float]]:
     """The vessels too close to the transport on ``reference``, each with the first and last time it is."""
     s_t = _arc_of(reference, path)
     out = {}
@@ -816,10 +804,3 @@ def _stop_knot(knots: _Knots, deviation: np.ndarray, discs: list[Disc], footprin
     return 2
 
 
-def _truncated(base: Path, knots: _Knots, deviation: np.ndarray, resolution: float) -> Path:
-    points = knots.base + deviation
-    step = np.diff(points, axis=0)
-    heading = np.unwrap(np.arctan2(step[:, 1], step[:, 0]))
-    knot_heading = np.concatenate([[base.heading[0]], 0.5 * (heading[1:] + heading[:-1]), [heading[-1]]])
-    curvature = np.diff(knot_heading) / np.maximum(np.hypot(step[:, 0], step[:, 1]), 1e-9)
-    return path_from_polyline(points, knot_heading, curvature, resolution)
