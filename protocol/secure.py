@@ -22,7 +22,6 @@ is still checked by each inbox (the sender named in a message must be the key's)
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from typing import Any
 
 import zenoh
 
+from cfot.protocol import zconfig
 from cfot.protocol.errors import ConfigError
 from cfot.protocol.keys import (
     ALIVE,
@@ -215,18 +215,6 @@ def access_control(trust_router: bool) -> dict[str, Any]:
 # The config
 # ---------------------------------------------------------------------------------------
 
-def _get(config: zenoh.Config, key: str) -> Any:
-    try:
-        return json.loads(config.get_json(key))
-    except (zenoh.ZError, ValueError):
-        return None
-
-
-def _insert(config: zenoh.Config, key: str, value: Any, what: str) -> None:
-    try:
-        config.insert_json5(key, json.dumps(value))
-    except zenoh.ZError as error:
-        raise ConfigError(f"{what}: zenoh refused it: {error}") from error
 
 
 def check_tls(endpoints: Iterable[str], what: str) -> None:
@@ -241,17 +229,17 @@ def apply_secure(config: zenoh.Config, creds: Credentials) -> zenoh.Config:
 
     Refuses (ConfigError) an endpoint that is not ``tls/``: secure mode opens no other link.
     """
-    mode = _get(config, "mode") or "peer"
+    mode = zconfig.read(config, "mode") or "peer"
     for key in ("listen/endpoints", "connect/endpoints"):
-        endpoints = _get(config, key)
+        endpoints = zconfig.read(config, key)
         if isinstance(endpoints, dict):  # zenoh's default, one list per mode
             endpoints = endpoints.get(mode, [])
             if key.startswith("listen"):  # zenoh would listen on tcp by default: on nothing instead
-                _insert(config, key, [], f"--secure: {key}")
+                zconfig.write(config, key, [], f"--secure: {key}")
                 endpoints = []
         check_tls(endpoints or (), key.split("/")[0])
     for key, value in secure_settings(creds, mode).items():
-        _insert(config, key, value, f"--secure: {key} of {creds.name}")
+        zconfig.write(config, key, value, f"--secure: {key} of {creds.name}")
     return config
 
 

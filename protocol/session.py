@@ -16,16 +16,15 @@ session:`` so that it is always closed (an open session keeps Python from exitin
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import zenoh
 
+from cfot.protocol import zconfig
 from cfot.protocol.errors import ConfigError, SessionError
 from cfot.protocol.participant import Participant, Presence, Subscription
 from cfot.protocol.secure import apply_secure, credentials
@@ -118,12 +117,6 @@ def check_endpoint(endpoint: str, flag: str) -> str:
     return endpoint
 
 
-def _insert(config: zenoh.Config, key: str, value: Any, what: str) -> None:
-    try:
-        config.insert_json5(key, json.dumps(value))
-    except zenoh.ZError as error:
-        raise ConfigError(f"{what}: zenoh refused it: {error}") from error
-
 
 def _load_file(path: str, origin: str) -> zenoh.Config:
     where = f"zenoh config file {path!r} (from {origin})"
@@ -162,31 +155,25 @@ def apply_settings(config: zenoh.Config, settings: ConnectionSettings) -> zenoh.
     if settings.mode is not None:
         if settings.mode not in MODES:
             raise ConfigError(f"--mode {settings.mode!r} is not one of {', '.join(MODES)}")
-        _insert(config, "mode", settings.mode, f"--mode {settings.mode!r}")
+        zconfig.write(config, "mode", settings.mode, f"--mode {settings.mode!r}")
     for flag, endpoints in (("--listen", settings.listen), ("--connect", settings.connect)):
         if not endpoints:
             continue
         key = f"{flag[2:]}/endpoints"
         for endpoint in endpoints:  # one by one first, so that a refusal names the endpoint
             check_endpoint(endpoint, flag)
-            _insert(config, key, [endpoint], f"{flag} endpoint {endpoint!r}")
-        _insert(config, key, list(endpoints), f"{flag} {list(endpoints)}")
+            zconfig.write(config, key, [endpoint], f"{flag} endpoint {endpoint!r}")
+        zconfig.write(config, key, list(endpoints), f"{flag} {list(endpoints)}")
     if not settings.multicast_scouting:
-        _insert(config, "scouting/multicast/enabled", False, "--no-multicast-scouting")
+        zconfig.write(config, "scouting/multicast/enabled", False, "--no-multicast-scouting")
     return config
 
-
-def _get(config: zenoh.Config, key: str) -> Any:
-    try:
-        return json.loads(config.get_json(key))
-    except (zenoh.ZError, ValueError):
-        return None
 
 
 def describe_config(config: zenoh.Config) -> str:
     """``mode=peer listen=[...] connect=[...]``, for error messages and logs."""
-    mode = _get(config, "mode") or "peer"
-    listen, connect = _get(config, "listen/endpoints"), _get(config, "connect/endpoints")
+    mode = zconfig.read(config, "mode") or "peer"
+    listen, connect = zconfig.read(config, "listen/endpoints"), zconfig.read(config, "connect/endpoints")
     if isinstance(listen, dict):  # zenoh's default: one list per mode
         listen = listen.get(mode, listen)
     if isinstance(connect, dict):
