@@ -50,23 +50,8 @@ def _refusal(argv: list[str], capsys) -> tuple[int, str]:
     return code, capsys.readouterr().err
 
 
-@pytest.fixture
-def no_session(monkeypatch):
-    """Every process shell's open_session fails the test: a refusal must come before it."""
-
-    def opened(*_args, **_kw):
-        raise AssertionError("a Zenoh session was opened for a configuration that is refused")
-
-    import cfot.agents.process
-    import cfot.coordinator.process
-    import cfot.plant_process
-
-    for module in (cfot.agents.process, cfot.coordinator.process, cfot.plant_process):
-        monkeypatch.setattr(module, "open_session", opened)
-
-
 @pytest.mark.parametrize("participant", [["coordinator"], ["agent", "--id", "2"], ["plant"]], ids=lambda p: p[0])
-def test_each_process_refuses_what_simulate_refuses_with_the_same_message_before_opening_a_session(bad_file, participant, no_session, capsys, tmp_path):
+def test_each_process_refuses_what_simulate_refuses_with_the_same_message_before_opening_a_session(bad_file, participant, nothing_starts, capsys, tmp_path):
     path, expected = bad_file
     simulated = _refusal(["simulate", "--scenario", str(path), "--out", str(tmp_path / "sim"), "--quiet"], capsys)
     alone = _refusal([*participant, "--scenario", str(path)], capsys)

@@ -135,24 +135,6 @@ def test_secure_mode_opens_no_plain_link(fleet, endpoint):
 # Bad input: one line, exit 2, before any session opens
 # ---------------------------------------------------------------------------------------
 
-@pytest.fixture
-def nothing_starts(monkeypatch):
-    """Every way a command could open a session or start a process fails the test."""
-
-    def started(*_args, **_kw):
-        raise AssertionError("a session was opened or a process started for a refused --secure")
-
-    import cfot.agents.process
-    import cfot.coordinator.process
-    import cfot.launch
-    import cfot.plant_process
-
-    for module in (cfot.agents.process, cfot.coordinator.process, cfot.plant_process):
-        monkeypatch.setattr(module, "open_session", started)
-    monkeypatch.setattr(cfot.launch, "launch", started)
-    monkeypatch.setattr(cfot.launch, "router_main", started)
-
-
 def _partial(fleet: Path, tmp_path: Path, drop: list[str]) -> Path:
     """A copy of the fleet's directory without the files named."""
     directory = tmp_path / "partial"

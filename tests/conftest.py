@@ -1,0 +1,24 @@
+"""Fixtures shared by the test modules."""
+
+from __future__ import annotations
+
+import pytest
+
+
+@pytest.fixture
+def nothing_starts(monkeypatch):
+    """Every way a command could open a Zenoh session or start a process fails the test:
+    a refusal (of a configuration, of a --secure directory) must come before any of them."""
+
+    def started(*_args, **_kw):
+        raise AssertionError("a Zenoh session was opened or a process started for input that is refused")
+
+    import cfot.agents.process
+    import cfot.coordinator.process
+    import cfot.launch
+    import cfot.plant_process
+
+    for module in (cfot.agents.process, cfot.coordinator.process, cfot.plant_process):
+        monkeypatch.setattr(module, "open_session", started)
+    monkeypatch.setattr(cfot.launch, "launch", started)
+    monkeypatch.setattr(cfot.launch, "router_main", started)
