@@ -15,7 +15,7 @@ from cfot.optim.avoidance import (
     plan_encounters,
     separation_halfplanes,
     starboard_of,
-    static_halfplanes,
+    tangent_halfplanes,
 )
 from cfot.plant.scenario import MovingObstacle
 
@@ -74,70 +74,27 @@ def test_plan_encounters_on_a_diagonal_path():
 @pytest.mark.parametrize("obstacle_east", [0.8, -0.5, 0.0])
 @pytest.mark.parametrize("safety", [0.6275, 2.51])
 def test_static_rows_keep_the_disc_out(obstacle_east, safety):
-    """Along a straight path past a disc, each row of static_halfplanes excludes the disc grown by the safety
-    distance: a position meeting any one row is at least radius + safety from the centre."""
+    """Along a straight path past a disc, each row of tangent_halfplanes excludes the disc grown by the safety
+    distance, and is the separating tangent at its predicted position (its normal points from the centre there)."""
     path = straight_path((0.0, 0.0), (40.0, 0.0))
     centre = np.array([20.0, obstacle_east])
     encounters = plan_encounters(path, centre[None], np.array([0.6]))
-    predicted = straight_path((5.0, 0.0), (35.0, 0.0), count=30)
-    hp = static_halfplanes(predicted, encounters, safety)
+    predicted = straight_path((5.0, 3.5), (35.0, 3.5), count=30)
+    hp = tangent_halfplanes(predicted, encounters, safety)
+    assert hp.step.shape[0] > 0
     rows_keep_disc_out(hp, centre, 0.6 + safety)
-    np.testing.assert_allclose(np.hypot(hp.normal[:, 0], hp.normal[:, 1]), 1.0, rtol=1e-14)
-    # Every row on the trapezoid pushes towards the chosen side; beyond the ramps' ends the rows are the
-    # separating tangents, pointing from the centre to the predicted position.
-    enc = encounters[0]
-    side = enc.side * starboard_of(enc.tangent)
-    L = (predicted[hp.step] - centre) @ -enc.tangent
-    on_ramp = np.abs(L) <= 2.0 + (0.6 + safety) / math.tan(math.radians(13.0))
-    assert on_ramp.any()
-    assert np.all(hp.normal[on_ramp] @ side > 0.9)
-    toward = predicted[hp.step[~on_ramp]] - centre
-    np.testing.assert_allclose(hp.normal[~on_ramp], toward / np.hypot(*toward.T)[:, None], atol=1e-12)
-
-
-def test_static_rows_form_the_trapezoid():
-    """Abreast of the obstacle (|L| <= flat) the row is y >= clearance on the chosen side; before and after it the
-    normals lean by the cone angle towards and away from the obstacle."""
-    enc = Encounter(centre=np.array([20.0, 0.0]), radius=1.0, tangent=np.array([1.0, 0.0]), side=1.0)
-    predicted = np.array([[10.0, 0.0], [19.0, 0.0], [21.0, 0.0], [30.0, 0.0]])
-    hp = static_halfplanes(predicted, [enc], safety=1.0, flat=3.0, cone=10.0)
-    np.testing.assert_array_equal(hp.step, [0, 1, 2, 3])
-    s, c = math.sin(math.radians(10.0)), math.cos(math.radians(10.0))
-    np.testing.assert_allclose(hp.normal, [[-s, c], [0.0, 1.0], [0.0, 1.0], [s, c]], atol=1e-15)
-    np.testing.assert_allclose(hp.bound[1:3], 2.0, atol=1e-14)  # east >= clearance
-    # The ramp before the obstacle passes through the trapezoid's corner (17, 2).
-    assert hp.normal[0] @ np.array([17.0, 2.0]) == pytest.approx(hp.bound[0], abs=1e-13)
-
-
-@pytest.mark.parametrize("clearance", [1.0, 5.0, 17.0])
-def test_static_ramp_rows_keep_the_disc_out_below_the_bound(clearance):
-    """At the default cone and flat, for clearances up to flat / tan(cone / 2) (17.6 m), the ramp rows before and
-    after the obstacle exclude the disc."""
-    enc = Encounter(centre=np.array([0.0, 0.0]), radius=clearance - 0.5, tangent=np.array([1.0, 0.0]), side=-1.0)
-    predicted = np.array([[-20.0, 0.0], [-1.0, 0.0], [20.0, 0.0]])
-    hp = static_halfplanes(predicted, [enc], safety=0.5)
-    assert hp.step.shape[0] == 3
-    for n, b in zip(hp.normal, hp.bound):
-        assert n @ enc.centre + clearance <= b + 1e-9
+    toward = predicted[hp.step] - centre
+    np.testing.assert_allclose(hp.normal, toward / np.hypot(*toward.T)[:, None], atol=1e-12)
+    np.testing.assert_allclose(hp.bound, hp.normal @ centre + 0.6 + safety, atol=1e-12)
 
 
 def test_static_rows_only_near_the_obstacle():
     """Steps whose predicted position is beyond reach of the disc get no row; no encounters, no rows."""
     enc = Encounter(centre=np.array([0.0, 0.0]), radius=1.0, tangent=np.array([1.0, 0.0]), side=1.0)
     predicted = np.array([[-100.0, 0.0], [-5.0, 0.0], [100.0, 0.0]])
-    hp = static_halfplanes(predicted, [enc], safety=1.0, reach=10.0)
+    hp = tangent_halfplanes(predicted, [enc], safety=1.0, reach=10.0)
     np.testing.assert_array_equal(hp.step, [1])
-    assert static_halfplanes(predicted, [], safety=1.0).step.shape == (0,)
-
-
-def test_static_ramp_rows_keep_a_large_disc_out():
-    """A large clearance (radius 30 m + safety 10 m), default cone and flat: the ramp rows before and after the
-    obstacle still exclude the disc."""
-    enc = Encounter(centre=np.array([0.0, 0.0]), radius=30.0, tangent=np.array([1.0, 0.0]), side=1.0)
-    predicted = np.array([[-20.0, 0.0], [20.0, 0.0]])
-    hp = static_halfplanes(predicted, [enc], safety=10.0)
-    for n, b in zip(hp.normal, hp.bound):
-        assert n @ enc.centre + 40.0 <= b + 1e-9
+    assert tangent_halfplanes(predicted, [], safety=1.0).step.shape == (0,)
 
 
 def moving_case():

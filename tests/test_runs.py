@@ -178,7 +178,7 @@ def test_an_obstacle_just_past_a_corner_is_passed():
     """An anchored vessel 13 m past a corner, another mid-leg: the transport reaches the goal, clear of both.
 
     (This scenario once deadlocked: the object came wide out of the corner into the next
-    obstacle's ramp rows and stopped dead; see cfot.optim.avoidance.static_halfplanes.)
+    obstacle's ramp rows, which were drawn about the route, and stopped dead.)
     """
     scenario = load_scenario(str(HERE / "corner_obstacle.toml"))
     results = run(build(config_from_scenario(scenario)))

@@ -4,10 +4,11 @@ A circular keep-out disc (centre c, radius R) becomes, at each predicted step, t
 half-plane n' P >= n' c + R with n a unit normal chosen from the predicted position
 P_bar: for a separating tangent, n = (P_bar - c)/|P_bar - c|. That plain choice
 makes a vessel that approaches head on stop dead in front of a static obstacle (its
-half-plane only says "go no further"), so a static obstacle is passed on a side
-chosen once for the encounter, by rows whose normals lie within ``cone`` degrees of
-the perpendicular to the path (NOTES, "What made the trial pass"), shaped as a
-trapezoid (``static_halfplanes``). For a moving
+half-plane only says "go no further"). The passage (cfot.optim.passage) plans a path
+that clears every static disc on a side chosen once for the encounter
+(``plan_encounters``), so the controllers' static rows are the separating tangents
+about the predicted positions (``tangent_halfplanes``), which the planned path meets
+without being fenced off. For a moving
 obstacle with right of way the normal is kept from pointing ahead of it: the vessel
 may stay on its side of the obstacle's track or pass astern, never cross its bow.
 
@@ -79,63 +80,6 @@ def plan_encounters(path: np.ndarray, centres: np.ndarray, radii: np.ndarray) ->
         side = -1.0 if offset > 0 else 1.0
         out.append(Encounter(centre=c.copy(), radius=float(r), tangent=tangent, side=side))
     return out
-
-
-def static_halfplanes(
-    predicted: np.ndarray,
-    encounters: list[Encounter],
-    safety: float,
-    reach: float = 25.0,
-    cone: float = 13.0,
-    flat: float = 2.0,
-    penalty: SlackPenalty = SlackPenalty(),
-) -> HalfPlanes:
-    """Half-planes keeping predicted positions [H, 2] ``safety`` m off each obstacle's edge.
-
-    In the frame of the encounter (L along the path towards the obstacle, y to the
-    chosen side) the rows ask y >= clearance while |L| <= ``flat`` and a ramp of
-    ``cone`` degrees before and after it: a trapezoid that holds the whole disc out
-    (at |L| <= flat the offset is the full clearance; beyond, no row asks less than
-    the disc's support along its normal), which the vessels can follow with gentle
-    heading changes. A separating
-    tangent that follows the disc round would ask for the turn of a circle of radius
-    ``clearance`` at the apex, which the directionally unstable object cannot make.
-
-    Beyond the ramps' ends (|L| > flat + clearance / tan(cone)) a ramp row would only
-    fence off the far side of the path: after a corner it squeezed the vessel between
-    an obstacle passed on one side and the next one to be passed on the other, and
-    the object stopped dead. There the rows are the separating tangents instead.
-    """
-    steps, normals, bounds = [], [], []
-    slope = np.deg2rad(cone)
-    for enc in encounters:
-        clearance = enc.radius + safety
-        rel = predicted - enc.centre
-        dist = np.hypot(rel[:, 0], rel[:, 1])
-        near = np.nonzero(dist < clearance + flat + reach)[0]
-        if near.size == 0:
-            continue
-        back = -enc.tangent
-        side = enc.side * starboard_of(enc.tangent)
-        L = rel[near] @ back  # > 0 before the obstacle
-        y = rel[near] @ side  # > 0 on the chosen side
-        # A side row only where the vessel approaches along the encounter's path: one
-        # already a clearance beyond the obstacle on the other side (coming from another
-        # leg, or starting there) would be asked to cross to the chosen side at once, an
-        # infeasible row whose slack (one per group) then freed every other row too.
-        on_ramp = (np.abs(L) <= flat + clearance / np.tan(slope)) & (y >= -clearance)
-        tangent = rel[near] / np.maximum(dist[near], 1e-9)[:, None]
-        sign = np.where(L > flat, 1.0, np.where(L < -flat, -1.0, 0.0))
-        n = np.sin(slope) * sign[:, None] * back + np.cos(slope * np.abs(sign))[:, None] * side
-        anchor = enc.centre + sign[:, None] * flat * back + clearance * side  # the trapezoid's corner
-        # A ramp through the corner clears the disc by flat sin(cone) - clearance (1 - cos(cone)),
-        # negative for a disc wider than flat / tan(cone / 2): never ask less than the disc's support.
-        ramp_bound = np.maximum(np.einsum("ij,ij->i", n, anchor), n @ enc.centre + clearance)
-        n = np.where(on_ramp[:, None], n, tangent)
-        steps.append(near)
-        normals.append(n)
-        bounds.append(np.where(on_ramp, ramp_bound, tangent @ enc.centre + clearance))
-    return _rows(steps, normals, bounds, penalty)
 
 
 def moving_halfplanes(
@@ -224,8 +168,9 @@ def tangent_halfplanes(
     What the controllers use since the reference is planned round the discs
     (``cfot.optim.passage``): the planned path already passes each disc on its side
     with room to spare, so the rows need only keep out what tracking adds, and must not
-    ask the vessel to be anywhere else (the trapezoid of ``static_halfplanes``, drawn
-    about the route, fenced the planned path off in places and stopped the object dead).
+    ask the vessel to be anywhere else (a trapezoid of rows drawn about the route, used
+    before the passage existed, fenced the planned path off in places and stopped the
+    object dead).
     """
     H = predicted.shape[0]
     if not encounters:
