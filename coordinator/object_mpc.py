@@ -35,7 +35,7 @@ class ObjectSettings:
     obstacle_reach: float = 25.0  # m: static discs' half-planes only where the prediction comes this close
     moving_reach: float = 6.0  # m: a moving vessel's only this close (its rule "never ahead of its bow" holds across its whole track: from afar it herded the object off a planned passage)
     clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
-    velocity_margin: float = 0.01  # m/s kept inside the ASVs' velocity limits at their formation points
+    velocity_margin: float = 0.01  # m/s kept inside the ASVs' sway limits at their formation points
     slack: SlackPenalty = field(default_factory=SlackPenalty)
 
     def weights(self) -> np.ndarray:
@@ -205,7 +205,11 @@ class ObjectController:
         An ASV at body offset o moves with nu_i = [u - r o_y, v + r o_x, r]: when the
         object turns slowly, an ASV abeam on the inside of the turn would have to go
         astern, which it cannot (u_min = 0, Table 2). Rows on the object's state:
-        u - r o_y >= u_min + margin, and v + r o_x within the sway limits.
+        u - r o_y >= u_min, and v + r o_x within the sway limits less ``velocity_margin``.
+        The surge row has no margin: with u_min = 0 a margin would forbid the transport to
+        stop (it crept on at the margin's speed past every point where its reference
+        waited, and stopped dead when the reference went on without it). The ASVs' own
+        velocity filter holds u >= 0 in the plant.
         """
         H = self.horizon
         lo = np.asarray(self.asv_limits.velocity_min)
@@ -218,7 +222,7 @@ class ObjectController:
             one = np.ones(H)
             surge = np.stack([zero, zero, zero, one, zero, -oy], axis=1)
             sway = np.stack([zero, zero, zero, zero, one, ox], axis=1)
-            for normal, bound in ((surge, lo[0] + margin), (sway, lo[1] + margin), (-sway, -hi[1] + margin)):
+            for normal, bound in ((surge, lo[0]), (sway, lo[1] + margin), (-sway, -hi[1] + margin)):
                 steps.append(np.arange(H))
                 normals.append(normal)
                 bounds.append(np.full(H, bound))

@@ -106,7 +106,8 @@ class Reference:
 
     def closest_index(self, point, around: int | None = None, span: int = 50) -> int:
         """Index of the sample nearest to ``point`` [north, east] (searching only
-        around-span..around+span when ``around`` is given)."""
+        around-span..around+span when ``around`` is given); of samples equally near
+        (a reference at rest), the last."""
         point = np.asarray(point, dtype=float)
         if point.shape != (2,):
             raise ValueError(f"point must have shape (2,), got {point.shape}")
@@ -117,7 +118,7 @@ class Reference:
             lo = min(max(0, around - span), len(self.t) - 1)
             hi = max(lo + 1, min(len(self.t), around + span + 1))
         d2 = np.sum((self.position[lo:hi] - point) ** 2, axis=1)
-        return lo + int(np.argmin(d2))
+        return lo + int(np.flatnonzero(d2 <= d2.min() + 1e-12)[-1])
 
 
 def _check_waypoints(waypoints) -> np.ndarray:
