@@ -579,8 +579,21 @@ def _nominal_meetings(reference: Reference, path: Path, traffic: _Grid) -> bool:
     """Whether the transport on ``reference`` comes too close to a vessel on the grid."""
     if not traffic.blocks:
         return False
-    s_t = _arc_of(reference, path)
-    return bool(np.any(traffic.blocked(s_t, reference.t)))
+    s_t, t = _samples(reference, path, traffic.traffic.movings)
+    return bool(np.any(traffic.blocked(s_t, t)))
+
+
+def _samples(reference: Reference, path: Path, movings) -> tuple[np.ndarray, np.ndarray]:
+    """The arc length and time of each reference sample, and then of the transport at rest at the
+    goal until every vessel has arrived (and a minute more): a vessel that sails through the goal
+    after the transport has arrived meets it there."""
+    s_t, t = _arc_of(reference, path), reference.t
+    end = max((o.arrival for o in movings), default=0.0) + 60.0
+    if end > t[-1]:
+        step = float(t[1] - t[0]) if len(t) > 1 else 1.0
+        after = np.arange(t[-1] + step, end + step, step)
+        s_t, t = np.concatenate([s_t, np.full(after.shape, s_t[-1])]), np.concatenate([t, after])
+    return s_t, t
 
 
 def _arc_of(reference: Reference, path: Path) -> np.ndarray:
@@ -683,7 +696,19 @@ def plan_passage(
         if not met or held or not _add_along_rows(knots, deviation, reference, path, traffic, met, half, settings, extra):
             break
     # What is left, judged with half the margins and no time margin: for the MPCs' half-planes to keep.
-    traffic = _Traffic(movings, path, footprint, replace(settings, moving_margin=0.5 * settings.moving_margin, time_margin=0.0, give_way_lead=0.0))
+    lenient = _Traffic(movings, path, footprint, replace(settings, moving_margin=0.5 * settings.moving_margin, time_margin=0.0, give_way_lead=0.0))
+    if not held and along:
+        # A vessel met along the route that the path could not step aside of (its track through the
+        # goal, or the water too narrow): the time law waits for it too, where that leaves less unresolved.
+        left = sorted(_meetings(reference, path, traffic, along))
+        if left:
+            grid = _Grid(traffic, crossing + left, limit=4 * 3600.0)
+            s_t, u = _time_law(path, speed, dt, reference_settings, grid, settings)
+            timed = reference_along(path, s_t, u, dt)
+            if _meeting_count(timed, path, lenient) < _meeting_count(reference, path, lenient):
+                passage.give_way = _give_way_notes(timed, timed_reference(path, speed, dt, reference_settings).duration)
+                reference = timed
+    traffic = lenient
     passage.unresolved = [
         f"moving_obstacles[{i}] comes within its clearance of the planned transport at {t0:.0f}-{t1:.0f} s; left to the MPCs"
         for i, (t0, t1) in _meetings(reference, path, traffic, range(len(movings))).items()
@@ -695,14 +720,20 @@ def plan_passage(
 
 def _meetings(reference: Reference, path: Path, traffic: _Traffic, vessels) -> dict[int, tuple[float, float]]:
     """The vessels too close to the transport on ``reference``, each with the first and last time it is."""
-    s_t = _arc_of(reference, path)
+    s_t, t = _samples(reference, path, traffic.movings)
     out = {}
     for i in vessels:
-        hit = traffic.blocking_one(i, s_t, reference.t)
+        hit = traffic.blocking_one(i, s_t, t)
         if hit.any():
-            times = reference.t[hit]
+            times = t[hit]
             out[i] = (float(times.min()), float(times.max()))
     return out
+
+
+def _meeting_count(reference: Reference, path: Path, traffic: _Traffic) -> int:
+    """The reference samples at which the transport is too close to some vessel."""
+    s_t, t = _samples(reference, path, traffic.movings)
+    return sum(int(np.count_nonzero(traffic.blocking_one(i, s_t, t))) for i in range(len(traffic.movings)))
 
 
 def _add_along_rows(knots, deviation, reference: Reference, path: Path, traffic: _Traffic, met, half, settings: PassageSettings, extra: _Rows) -> bool:
