@@ -150,7 +150,8 @@ class Recorder:
         if held and reached:  # at rest where the passage holds, short of the goal
             out["held_reason"] = np.array(held)
         passage = self.world.passage
-        notes = ([f"detours for {', '.join(passage.detours)}"] if passage.detours else []) + passage.give_way + passage.unresolved
+        notes = [f"the route taken round {owners}" for owners in passage.rerouted]
+        notes += ([f"detours for {', '.join(passage.detours)}"] if passage.detours else []) + passage.give_way + passage.unresolved
         out["passage_notes"] = np.array("; ".join(notes))
         out["reused_predictions"] = np.array(self.reused).reshape(K, -1)
         out["complete"] = np.array(not stop_reason)

@@ -19,11 +19,11 @@ from cfot.coordinator.allocation import ConstantAllocation, TowlineAllocation
 from cfot.coordinator.negotiation import Coordinator
 from cfot.coordinator.object_mpc import ObjectController
 from cfot.optim.avoidance import Encounter, plan_encounters
-from cfot.optim.passage import Footprint, Passage, plan_passage
+from cfot.optim.passage import Footprint, Passage, plan_route
 from cfot.plant.catenary import MODEL_SCALE, Catenary
 from cfot.plant.discrete import DiscreteModel
 from cfot.plant.formation import TowGeometry
-from cfot.plant.reference import Reference, smoothed_path
+from cfot.plant.reference import Reference
 from cfot.plant.scenario import Scenario
 from cfot.plant.simulator import CoupledPlant, IdealPlant, Plant
 from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, Hull, froude_scaled
@@ -72,8 +72,7 @@ def build_world(config: Config) -> World:
     hull_asv = Hull(CYBERSHIP_II, run.damping)
     hull_obj = Hull(froude_scaled(CYBERSHIP_II, run.object_scale, "object"), run.damping)
     statics = scenario.static_array()
-    base = smoothed_path(scenario.waypoints_array(), scenario.speed, config.reference)
-    passage = plan_passage(base, scenario.speed, scenario.dt, statics, scenario.moving_obstacles, footprint(config), config.reference, config.passage)
+    passage = plan_route(scenario.waypoints_array(), scenario.speed, scenario.dt, statics, scenario.moving_obstacles, footprint(config), config.reference, config.passage)
     path = passage.reference
     return World(
         config=config,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cfot.config import config_from_scenario
-from cfot.optim.passage import Footprint, PassageSettings, plan_passage
+from cfot.optim.passage import Footprint, PassageSettings, plan_passage, plan_route
 from cfot.outcome import Limits, judge
 from cfot.plant.formation import TowGeometry
 from cfot.plant.reference import ReferenceSettings, make_reference, smoothed_path
@@ -131,3 +131,36 @@ def test_a_run_into_a_gate_too_narrow_ends_held_with_no_violation():
     assert verdict.outcome == "held", verdict
     assert verdict.violations == ("not_arrived",)
     assert verdict.held_reason.startswith("no passage near")
+
+
+def route_plan(waypoints, statics=(), settings=SETTINGS):
+    return plan_route(np.asarray(waypoints, float), SPEED, 1.0, np.array(statics, float).reshape(-1, 3), [], FOOTPRINT, ReferenceSettings(), settings)
+
+
+@pytest.mark.parametrize("where", [30.0, 54.0])
+def test_a_cluster_across_the_route_is_gone_round(where):
+    """Three touching discs across the route, 8.4 m wide, mid-route or 6 m before the goal: the sideways
+    deviation alone cannot pass them (the goal is fixed, the curvature bounded), the route is taken round
+    them, and the object's centre keeps the transport's half-width and margin off every edge."""
+    cluster = [(where, -3.0, 1.2), (where, 0.0, 1.2), (where, 3.0, 1.2)]
+    route = np.array([[0.0, 0.0], [60.0, 0.0]])
+    alone = plan(route, cluster)
+    passage = route_plan(route, cluster)
+    assert passage.held_reason == "", passage.held_reason
+    if where > 50.0:
+        assert alone.held_reason.startswith("no passage near"), "the deviation alone was expected to hold"
+    assert bool(passage.rerouted) == bool(alone.held_reason)
+    for disc in cluster:
+        assert clearance(passage.reference.position, disc) >= FOOTPRINT.half_width + SETTINGS.margin - 0.05
+    np.testing.assert_allclose(passage.reference.position[-1], route[-1], atol=1e-9)
+
+
+def test_a_wall_beyond_the_reroute_reach_still_holds():
+    """A wall of discs 100 m long across the route with a gap narrower than the transport: no way round
+    within reroute_reach of the route, so the passage holds before it, naming the gate's discs."""
+    wall = [(22.0, sign * (3.0 + 2.0 * k), 1.0) for k in range(25) for sign in (1, -1)]
+    passage = route_plan([[0.0, 0.0], [30.0, 0.0]], wall)
+    assert passage.held_reason.startswith("no passage near"), passage.held_reason
+    assert passage.rerouted == []
+    wider = route_plan([[0.0, 0.0], [30.0, 0.0]], wall, PassageSettings(reroute_reach=80.0))
+    assert wider.held_reason == "" and len(wider.rerouted) == 1

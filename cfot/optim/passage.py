@@ -50,10 +50,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import sparse
+from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
 
 from cfot.optim.avoidance import starboard_of
 from cfot.optim.qp import QP, SolverError, solve
-from cfot.plant.reference import Path, Reference, ReferenceSettings, path_from_polyline, reference_along, speed_limit, timed_reference
+from cfot.plant.reference import Path, Reference, ReferenceSettings, path_from_polyline, reference_along, smoothed_path, speed_limit, timed_reference
 
 
 @dataclass(frozen=True)
@@ -96,13 +98,16 @@ class PassageSettings:
     head_on_angle: float = 30.0  # deg off the reciprocal course within which a vessel is met head-on
     substeps: int = 4  # of the time law per sample of the reference
     rounds: int = 6  # of re-linearisation of the path's half-planes
+    reroutes: int = 3  # times the route may be taken round a cluster that blocks it (``plan_route``)
+    reroute_spare: float = 1.0  # m of water beyond the clearance that a re-routed leg keeps, for its corners
+    reroute_reach: float = 25.0  # m off the route that a re-routed leg may go (the scenario knows no land: the route's water is the harbour's)
     iterations: int = 4  # of path and time law, for meetings resolved in space
 
     def __post_init__(self) -> None:
-        for name in ("spacing", "ramp", "added_curvature"):
+        for name in ("spacing", "ramp", "added_curvature", "reroute_reach"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PassageSettings.{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("margin", "moving_margin", "time_margin", "give_way_lead"):
+        for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PassageSettings.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -127,6 +132,9 @@ class Passage:
     detours: list[str] = field(default_factory=list)  # the discs the path deviates for
     give_way: list[str] = field(default_factory=list)  # the vessels the time law waits for, and when
     unresolved: list[str] = field(default_factory=list)  # meetings left to the MPCs
+    blocked_at: float | None = None  # m along the base path of the first knot no deviation clears (held)
+    blocked_by: list[str] = field(default_factory=list)  # the discs there
+    rerouted: list[str] = field(default_factory=list)  # the clusters the route was taken round (``plan_route``)
 
 
 # ---------------------------------------------------------------------------------
@@ -679,8 +687,10 @@ def plan_passage(
                 f"{room} the transport needs {2 * half:.2f} m plus {2 * settings.margin:.2f} m of margin; held {knots.s[bad] - knots.s[stop]:.1f} m before it"
             )
             path = _through(knots.base[: stop + 1] + deviation[: stop + 1], base.heading[0], None, reference_settings.resolution)
+            passage.blocked_at, passage.blocked_by = float(knots.s[bad]), owners
         else:
             path = _deformed_path(knots, deviation, base, reference_settings.resolution)
+            passage.blocked_at, passage.blocked_by = None, []
         passage.detours = sorted({rows.owner[r] for r in range(len(rows)) if abs(deviation[rows.knot[r]]).max() > 1e-3})
         traffic = _Traffic(movings, path, footprint, settings)
         grid = _Grid(traffic, crossing, limit=4 * 3600.0)
@@ -835,3 +845,185 @@ def _stop_knot(knots: _Knots, deviation: np.ndarray, discs: list[Disc], footprin
     return 2
 
 
+
+
+# ---------------------------------------------------------------------------------
+# Round a cluster: the route itself re-planned through the free water
+
+
+def plan_route(
+    waypoints: np.ndarray,
+    speed: float,
+    dt: float,
+    statics: np.ndarray,
+    movings,
+    footprint: Footprint,
+    reference_settings: ReferenceSettings = ReferenceSettings(),
+    settings: PassageSettings = PassageSettings(),
+) -> Passage:
+    """The passage along the route through ``waypoints`` [W, 2]; where static discs block it
+    (discs too close to pass between, a disc the sideways deviation cannot clear near a corner,
+    the start or the goal), the route round them through the free water instead.
+
+    The stretch of route about the blocking cluster is replaced by the shortest way round it on
+    a grid of the water, every cell of which keeps the transport's centre its half-width, the
+    margin and ``reroute_spare`` off every disc's edge, shortened to the fewest straight legs
+    that keep it; the new route is smoothed and planned again (the deviation, the time law).
+    Kept if it is no longer blocked, or blocked by other discs (which the next round takes
+    the route round); at most ``reroutes`` times.
+    """
+    movings = list(movings)
+    waypoints = np.asarray(waypoints, float)
+    statics = np.asarray(statics, float).reshape(-1, 3)
+    base = smoothed_path(waypoints, speed, reference_settings)
+    passage = plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings)
+    rerouted: list[str] = []
+    for _ in range(settings.reroutes):
+        if not passage.held_reason or passage.blocked_at is None or not passage.blocked_by:
+            break
+        if not all(k.startswith("static_obstacles[") for k in passage.blocked_by):
+            break  # a vessel's waiting or resting place: it will not stay there
+        clearance = footprint.half_width + settings.margin
+        new = _round_the_block(waypoints, base, passage.blocked_at, statics, clearance, settings.reroute_spare, settings.reroute_reach)
+        if new is None:
+            break
+        base2 = smoothed_path(new, speed, reference_settings)
+        again = plan_passage(base2, speed, dt, statics, movings, footprint, reference_settings, settings)
+        if again.held_reason and set(again.blocked_by) == set(passage.blocked_by):
+            break  # still blocked by the same discs: no better
+        rerouted.append(", ".join(passage.blocked_by))
+        waypoints, base, passage = new, base2, again
+    passage.rerouted = rerouted
+    return passage
+
+
+def _clearance_field(points: np.ndarray, statics: np.ndarray) -> np.ndarray:
+    """[K]: the distance from each point to the nearest disc's edge (inf without discs)."""
+    if len(statics) == 0:
+        return np.full(len(points), np.inf)
+    d = np.hypot(points[:, None, 0] - statics[None, :, 0], points[:, None, 1] - statics[None, :, 1]) - statics[None, :, 2]
+    return d.min(axis=1)
+
+
+def _cluster(statics: np.ndarray, point: np.ndarray, clearance: float) -> np.ndarray:
+    """The indices of the discs about ``point``: the nearest one, and every disc too close to it
+    (or to one of them) for the transport to pass between, 2 ``clearance`` of water."""
+    edge = np.hypot(*(statics[:, :2] - point).T) - statics[:, 2]
+    members = {int(np.argmin(edge))} | {int(i) for i in np.nonzero(edge < clearance)[0]}
+    grew = True
+    while grew:
+        grew = False
+        for i in range(len(statics)):
+            if i in members:
+                continue
+            gap = np.hypot(*(statics[list(members), :2] - statics[i, :2]).T) - statics[list(members), 2] - statics[i, 2]
+            if np.any(gap < 2.0 * clearance):
+                members.add(i)
+                grew = True
+    return np.array(sorted(members))
+
+
+def _round_the_block(waypoints: np.ndarray, base: Path, blocked_at: float, statics: np.ndarray, clearance: float, spare: float, reach: float) -> np.ndarray | None:
+    """New waypoints: the route with its stretch about the cluster blocking it at ``blocked_at``
+    replaced by the shortest way round through water ``clearance + spare`` off every disc and
+    within ``reach`` of the route (None if there is none)."""
+    point = np.array([np.interp(blocked_at, base.s, base.position[:, 0]), np.interp(blocked_at, base.s, base.position[:, 1])])
+    cluster = statics[_cluster(statics, point, clearance)]
+    need = clearance + spare
+    # The stretch of route that comes near the cluster, and a few metres either side.
+    dense = base.position[::10]
+    dense_s = base.s[::10]
+    near = _clearance_field(dense, cluster) < need + 2.0
+    if not near.any():
+        return None
+    lead = 6.0
+    s_in, s_out = max(float(dense_s[near].min()) - lead, 0.0), min(float(dense_s[near].max()) + lead, base.length)
+    free_route = _clearance_field(dense, statics) >= need
+    # Enter and leave the new stretch where the route is in free water (or at the start, the goal).
+    before = np.nonzero(free_route & (dense_s <= s_in))[0]
+    after = np.nonzero(free_route & (dense_s >= s_out))[0]
+    s_in = float(dense_s[before[-1]]) if before.size else 0.0
+    s_out = float(dense_s[after[0]]) if after.size else base.length
+    entry = np.array([np.interp(s_in, base.s, base.position[:, 0]), np.interp(s_in, base.s, base.position[:, 1])])
+    exit_ = np.array([np.interp(s_out, base.s, base.position[:, 0]), np.interp(s_out, base.s, base.position[:, 1])])
+    corridor = _free_way(entry, exit_, statics, cluster, need, base.position[::100], reach)
+    if corridor is None:
+        return None
+    # The route's waypoints before and after the stretch (by where they come nearest the path).
+    at = np.array([float(base.s[np.argmin(np.hypot(*(base.position - w).T))]) for w in waypoints])
+    head = [w for w, a in zip(waypoints, at) if a < s_in - 0.5]
+    tail = [w for w, a in zip(waypoints, at) if a > s_out + 0.5]
+    if s_in <= 0.0:
+        head = []
+    if s_out >= base.length:
+        tail = []
+    route = head + [entry] + list(corridor[1:-1]) + [exit_] + tail
+    if s_out >= base.length:
+        route[-1] = waypoints[-1]
+    if s_in <= 0.0:
+        route[0] = waypoints[0]
+    out = [np.asarray(route[0], float)]
+    for w in route[1:]:
+        if np.hypot(*(np.asarray(w, float) - out[-1])) > 0.5:
+            out.append(np.asarray(w, float))
+    return np.array(out) if len(out) >= 2 else None
+
+
+def _free_way(entry: np.ndarray, exit_: np.ndarray, statics: np.ndarray, cluster: np.ndarray, need: float, route: np.ndarray, reach: float, cell: float = 0.4) -> np.ndarray | None:
+    """The shortest way [K, 2] from ``entry`` to ``exit_`` through cells ``need`` off every disc's edge
+    and within ``reach`` of the ``route``'s points [R, 2], in a box about the cluster and the two ends,
+    shortened to the fewest straight legs that stay ``need`` off."""
+    room = min(float(np.max(cluster[:, 2])) + 2.0 * need + 10.0, reach)
+    lo = np.minimum(np.minimum(entry, exit_), cluster[:, :2].min(axis=0)) - room
+    hi = np.maximum(np.maximum(entry, exit_), cluster[:, :2].max(axis=0)) + room
+    nx, ny = int(math.ceil((hi[0] - lo[0]) / cell)) + 1, int(math.ceil((hi[1] - lo[1]) / cell)) + 1
+    if nx * ny > 400_000:
+        return None
+    gx, gy = np.meshgrid(lo[0] + cell * np.arange(nx), lo[1] + cell * np.arange(ny), indexing="ij")
+    centres = np.column_stack([gx.ravel(), gy.ravel()])
+    free = (_clearance_field(centres, statics) >= need) & (cKDTree(route).query(centres, distance_upper_bound=reach)[0] <= reach)
+
+    def cell_of(p: np.ndarray) -> int:
+        i, j = int(round((p[0] - lo[0]) / cell)), int(round((p[1] - lo[1]) / cell))
+        return i * ny + j
+
+    a, b = cell_of(entry), cell_of(exit_)
+    free[a] = free[b] = True  # the ends are on the route, in the water it had
+    index = np.arange(nx * ny).reshape(nx, ny)
+    rows, cols, cost = [], [], []
+    for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+        i0, i1 = max(0, -di), nx - max(0, di)
+        j0, j1 = max(0, -dj), ny - max(0, dj)
+        u = index[i0:i1, j0:j1].ravel()
+        v = index[i0 + di : i1 + di, j0 + dj : j1 + dj].ravel()
+        ok = free[u] & free[v]
+        rows.append(u[ok])
+        cols.append(v[ok])
+        cost.append(np.full(int(ok.sum()), cell * math.hypot(di, dj)))
+    graph = sparse.csr_matrix((np.concatenate(cost), (np.concatenate(rows), np.concatenate(cols))), shape=(nx * ny, nx * ny))
+    dist, pred = csgraph.dijkstra(graph, directed=False, indices=a, return_predecessors=True)
+    if not np.isfinite(dist[b]):
+        return None
+    chain = [b]
+    while chain[-1] != a:
+        chain.append(int(pred[chain[-1]]))
+    cells = centres[chain[::-1]]
+    cells[0], cells[-1] = entry, exit_
+    # Fewest straight legs: from each corner, the farthest cell in sight.
+    out, k = [cells[0]], 0
+    while k < len(cells) - 1:
+        far = k + 1
+        for m in range(len(cells) - 1, k + 1, -1):
+            if _leg_clear(cells[k], cells[m], statics, need - 0.5 * cell):
+                far = m
+                break
+        out.append(cells[far])
+        k = far
+    return np.array(out)
+
+
+def _leg_clear(a: np.ndarray, b: np.ndarray, statics: np.ndarray, need: float) -> bool:
+    count = max(int(np.hypot(*(b - a)) / 0.2), 1) + 1
+    pts = a + np.linspace(0.0, 1.0, count)[:, None] * (b - a)
+    inner = pts[1:-1] if count > 2 else pts[:0]
+    return bool(np.all(_clearance_field(inner, statics) >= need)) if len(inner) else True
