@@ -36,6 +36,7 @@ class ObjectSettings:
     moving_reach: float = 6.0  # m: a moving vessel's only this close (its rule "never ahead of its bow" holds across its whole track: from afar it herded the object off a planned passage)
     clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
     velocity_margin: float = 0.01  # m/s kept inside the ASVs' sway limits at their formation points
+    sideslip_limit: float = 0.05  # m/s of sway the object may plan (ObjectController.velocity_lower)
     slack: SlackPenalty = field(default_factory=SlackPenalty)
 
     def weights(self) -> np.ndarray:
@@ -190,14 +191,35 @@ class ObjectController:
             input_weight=self.R,
             input_lower=np.broadcast_to(self.force_lower, (H, 3)),
             input_upper=np.broadcast_to(self.force_upper, (H, 3)),
-            velocity_lower=np.asarray(lim.velocity_min),
-            velocity_upper=np.asarray(lim.velocity_max),
+            velocity_lower=self.velocity_lower,
+            velocity_upper=self.velocity_upper,
             velocity_penalty=s.slack,
             consensus=consensus,
             halfplanes=halfplanes,
         )
         self._qp.warm = warm
         self.lin = lin
+
+    @property
+    def velocity_lower(self) -> np.ndarray:
+        """The planned velocity box: Table 2's, with the sway held to ``sideslip_limit``.
+
+        A hull that sideslips at v while it makes way at u feels the Munk moment
+        (m22 - m11) u v, which turns it further across its course: for the object
+        (m22 - m11 = 64 kg) at 0.6 m/s and 0.05 m/s of sway it is 1.9 N m, all of the
+        2 N m of yaw moment its ASVs may give it (Table 2). Planned past that, the object
+        was carried round broadside in a sharp corner (harbour 100043: sway 0.6 m/s,
+        heading 1.1 rad off the path) and the negotiation ran at its cap.
+        """
+        lower = np.array(self.limits.velocity_min, float)
+        lower[1] = max(lower[1], -self.settings.sideslip_limit)
+        return lower
+
+    @property
+    def velocity_upper(self) -> np.ndarray:
+        upper = np.array(self.limits.velocity_max, float)
+        upper[1] = min(upper[1], self.settings.sideslip_limit)
+        return upper
 
     def _formation_velocity_rows(self, offsets: np.ndarray) -> HalfPlanes:
         """Keep the ASVs' formation points within the ASVs' surge and sway limits.
