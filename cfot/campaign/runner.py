@@ -2,7 +2,8 @@
 
 ``run_campaign`` writes into ``out``:
 
-- ``campaign.csv``: one row per scenario run (``CSV_COLUMNS``);
+- ``campaign.csv``: one row per scenario run (``CSV_COLUMNS``), rewritten as each run ends,
+  so that a campaign stopped part way keeps the rows it ran;
 - ``summary.md`` and ``outcomes.png`` (``cfot.campaign.report``);
 - ``failed/<seed>.toml``: every scenario that did not end ``reached``, a scenario file
   that ``cfot simulate --scenario`` runs alone.
@@ -174,6 +175,7 @@ def run_campaign(
                 row = {"seed": s, "outcome": "failed", "violations": f"error: worker: {type(err).__name__}: {err}".replace("\n", " ")}
                 text = scenario_toml(generate(s, settings).scenario, [f"Campaign scenario, seed {s}; its worker died: {row['violations']}"])
             rows.append(row)
+            write_csv(out / CSV_NAME, rows)  # as it goes: a campaign stopped keeps the rows it ran
             if row["outcome"] != "reached":
                 (failed_dir / f"{row['seed']}.toml").write_text(text)
             if progress is not None:
