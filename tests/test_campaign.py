@@ -324,3 +324,16 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_a_goal_walled_in_is_dropped_and_a_wall_with_a_way_round_kept():
+    """A ring of 14 discs round the goal, 2.5 m of water between neighbours where the object needs 5.02 m,
+    one of them on the route (so no gate is threaded): no way to the goal, dropped as enclosed. The same ring
+    opened on its far side (two discs gone: 11.5 m) is kept: the transport can go round to it."""
+    r, count = 1.0, 14
+    R = (2 * r + 2.5) / (2 * math.sin(math.pi / count))  # neighbours' centres 4.5 m apart
+    angles = math.pi + 2 * math.pi * np.arange(count) / count  # the first on the route, south of the goal
+    ring = [((40.0 + R * math.cos(a), R * math.sin(a)), r) for a in angles]
+    assert reasons(harbour(ring)) == ["enclosed"]
+    opened = [d for k, d in enumerate(ring) if k not in (count // 2, count // 2 + 1)]
+    assert reasons(harbour(opened)) == []

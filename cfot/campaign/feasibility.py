@@ -17,6 +17,10 @@ controller might find it hard:
   fairway: a controller is not expected to leave it to go round the pair. A disc that
   covers the route has to be passed on one side or the other anyway; a narrow gap on
   one side of it is not a discard (the other side may be free).
+- ``enclosed``: no way at all, on open water, leads from the start to the goal keeping
+  the object's centre its safety distance off every static obstacle's edge
+  (``cfot.optim.passage.water_connects``, on a grid that errs towards a way): the start
+  or the goal is walled in.
 
 The numbers come from the code: the safety distances from ``plant.vessel`` (the ones
 the avoidance rows of ``cfot.optim.avoidance`` are given), the ASVs' places from
@@ -33,12 +37,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.config import RunSettings
+from cfot.optim.passage import water_connects
 from cfot.plant.formation import TowGeometry
 from cfot.plant.reference import cross_track_error
 from cfot.plant.scenario import Scenario, start_overlaps
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
 
-REASONS = ("start", "goal", "gate")
+REASONS = ("start", "goal", "gate", "enclosed")
 
 
 @dataclass(frozen=True)
@@ -132,4 +137,6 @@ def discards(scenario: Scenario, needs: TransportNeeds = TransportNeeds()) -> li
             gap = float(np.hypot(*(p - q))) - statics[i].radius - statics[j].radius
             if gap < needs.gate_width:
                 found.append(Discard("gate", f"static_obstacles[{i}] and [{j}]: the route goes between them through {gap:.2f} m, the transport needs {needs.gate_width:.2f} m"))
+    if not found and statics and not water_connects(w[0], w[-1], scenario.static_array(), needs.object_safety):
+        found.append(Discard("enclosed", f"no way from the start to the goal keeps the object {needs.object_safety} m off every static obstacle's edge"))
     return found

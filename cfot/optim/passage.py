@@ -969,16 +969,15 @@ def _round_the_block(waypoints: np.ndarray, base: Path, blocked_at: float, stati
     return np.array(out) if len(out) >= 2 else None
 
 
-def _free_way(entry: np.ndarray, exit_: np.ndarray, statics: np.ndarray, cluster: np.ndarray, need: float, route: np.ndarray, reach: float, cell: float = 0.4) -> np.ndarray | None:
+def _free_way(entry: np.ndarray, exit_: np.ndarray, statics: np.ndarray, cluster: np.ndarray, need: float, route: np.ndarray, reach: float, cell: float = 0.4, shorten: bool = True) -> np.ndarray | None:
     """The shortest way [K, 2] from ``entry`` to ``exit_`` through cells ``need`` off every disc's edge
     and within ``reach`` of the ``route``'s points [R, 2], in a box about the cluster and the two ends,
     shortened to the fewest straight legs that stay ``need`` off."""
     room = min(float(np.max(cluster[:, 2])) + 2.0 * need + 10.0, reach)
     lo = np.minimum(np.minimum(entry, exit_), cluster[:, :2].min(axis=0)) - room
     hi = np.maximum(np.maximum(entry, exit_), cluster[:, :2].max(axis=0)) + room
+    cell = max(cell, math.sqrt(float(np.prod(hi - lo)) / 400_000))  # a large box on a coarser grid
     nx, ny = int(math.ceil((hi[0] - lo[0]) / cell)) + 1, int(math.ceil((hi[1] - lo[1]) / cell)) + 1
-    if nx * ny > 400_000:
-        return None
     gx, gy = np.meshgrid(lo[0] + cell * np.arange(nx), lo[1] + cell * np.arange(ny), indexing="ij")
     centres = np.column_stack([gx.ravel(), gy.ravel()])
     free = (_clearance_field(centres, statics) >= need) & (cKDTree(route).query(centres, distance_upper_bound=reach)[0] <= reach)
@@ -1009,6 +1008,8 @@ def _free_way(entry: np.ndarray, exit_: np.ndarray, statics: np.ndarray, cluster
         chain.append(int(pred[chain[-1]]))
     cells = centres[chain[::-1]]
     cells[0], cells[-1] = entry, exit_
+    if not shorten:
+        return cells
     # Fewest straight legs: from each corner, the farthest cell in sight.
     out, k = [cells[0]], 0
     while k < len(cells) - 1:
@@ -1020,6 +1021,25 @@ def _free_way(entry: np.ndarray, exit_: np.ndarray, statics: np.ndarray, cluster
         out.append(cells[far])
         k = far
     return np.array(out)
+
+
+def water_connects(a: np.ndarray, b: np.ndarray, statics: np.ndarray, need: float, cell: float = 1.0) -> bool:
+    """Whether some way leads from ``a`` to ``b`` [2] keeping ``need`` m off every static disc's edge
+    (``statics`` [S, 3]), anywhere on open water; on a grid, erring towards yes (its cells are judged
+    at their centres with 0.75 of a cell less, more than a cell's half-diagonal), so that a no means
+    no way at all."""
+    statics = np.asarray(statics, float).reshape(-1, 3)
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(statics) == 0:
+        return True
+    if _leg_clear(a, b, statics, need):
+        return True
+    room = float(np.max(statics[:, 2])) + 2.0 * need + 10.0
+    lo = np.minimum(np.minimum(a, b), statics[:, :2].min(axis=0)) - room
+    hi = np.maximum(np.maximum(a, b), statics[:, :2].max(axis=0)) + room
+    cell = max(cell, math.sqrt(float(np.prod(hi - lo)) / 400_000))
+    route = np.array([a, b])
+    return _free_way(a, b, statics, statics, need - 0.75 * cell, route, reach=float(np.hypot(*(hi - lo))) + 1.0, cell=cell, shorten=False) is not None
 
 
 def _leg_clear(a: np.ndarray, b: np.ndarray, statics: np.ndarray, need: float) -> bool:
