@@ -104,10 +104,10 @@ class Reference:
         acceleration[past] = 0.0
         return self.position[rows].copy(), self.yaw[rows].copy(), velocity, acceleration
 
-    def closest_index(self, point, around: int | None = None, span: int = 50) -> int:
+    def closest_index(self, point, around: int | None = None, span: int = 50, tie: float = 0.01) -> int:
         """Index of the sample nearest to ``point`` [north, east] (searching only
-        around-span..around+span when ``around`` is given); of samples equally near
-        (a reference at rest), the last."""
+        around-span..around+span when ``around`` is given); of samples as near to within
+        ``tie`` m (a reference at rest, or creeping towards a stop), the last."""
         point = np.asarray(point, dtype=float)
         if point.shape != (2,):
             raise ValueError(f"point must have shape (2,), got {point.shape}")
@@ -117,8 +117,8 @@ class Reference:
                 raise ValueError(f"span must be >= 0, got {span!r}")
             lo = min(max(0, around - span), len(self.t) - 1)
             hi = max(lo + 1, min(len(self.t), around + span + 1))
-        d2 = np.sum((self.position[lo:hi] - point) ** 2, axis=1)
-        return lo + int(np.flatnonzero(d2 <= d2.min() + 1e-12)[-1])
+        d = np.sqrt(np.sum((self.position[lo:hi] - point) ** 2, axis=1))
+        return lo + int(np.flatnonzero(d <= d.min() + tie)[-1])
 
 
 def _check_waypoints(waypoints) -> np.ndarray:
