@@ -32,6 +32,7 @@ from cfot.protocol.faults import FaultInjector, FaultLink, FaultPlan
 from cfot.protocol.inbox import DropStats, Inbox
 from cfot.protocol.keys import ROOT, alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
 from cfot.protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
+from cfot.protocol.silence import SilenceWatch
 
 DEFAULT_CAPACITY = 256  # messages a subscription queue holds before dropping the oldest
 CHANNEL_FACTOR = 4  # the zenoh channel behind a queue holds this many times its capacity
@@ -68,6 +69,7 @@ class Subscription:
         capacity: int = DEFAULT_CAPACITY,
         skip_prefix: str | None = None,
         faults: FaultLink | None = None,
+        heard: Callable[[str], None] | None = None,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"a subscription holds at least one message, not {capacity}")
@@ -83,6 +85,7 @@ class Subscription:
         self._wake_key = wake_key(selector)
         self._skip = skip_prefix  # samples on keys that start so are dropped unread (not counted)
         self._faults = faults  # the injected faults every sample taken passes through (None: none)
+        self._heard = heard  # told the sender of every message accepted (the silence watch)
         self._closed = False
         handler = self._on_sample if callback is not None else zenoh.handlers.RingChannel(CHANNEL_FACTOR * capacity)
         try:
@@ -118,6 +121,8 @@ class Subscription:
             message = self.inbox.accept(key, data)
             if message is None:
                 continue
+            if self._heard is not None:
+                self._heard(message.header.sender)
             try:
                 self._callback(message)
             except Exception:
@@ -212,6 +217,8 @@ class Subscription:
             while self._pending:
                 key, data = self._pending.popleft()
                 message = self.inbox.accept(key, data)
+                if message is not None and self._heard is not None:
+                    self._heard(message.header.sender)
                 if message is not None and (where is None or where(message)):
                     return message
                 if time.monotonic() >= deadline:  # a stream of samples that do not match
@@ -244,7 +251,11 @@ class Subscription:
             raise SessionError(f"subscription to {self.selector!r} is closed")
         self._pull()
         samples, self._pending = self._pending, deque()
-        return [m for m in (self.inbox.accept(key, data) for key, data in samples) if m is not None]
+        messages = [m for m in (self.inbox.accept(key, data) for key, data in samples) if m is not None]
+        if self._heard is not None:
+            for message in messages:
+                self._heard(message.header.sender)
+        return messages
 
     def close(self) -> None:
         """Undeclare the subscriber (idempotent); a wait in :meth:`receive` ends with SessionError."""
@@ -449,6 +460,12 @@ class Participant:
         faults: The message faults of the run (``protocol.faults``): injected into the
             samples this participant's subscriptions take, by the rules whose receiver
             pattern names it. None: none.
+        best_effort: Publish best effort: Zenoh retransmits nothing,
+            and on a transport with a best-effort link beside a reliable one (``udp/`` beside
+            ``tcp/``) the samples take the best-effort link. False: reliable.
+        silence: Seconds of wall time after which a peer heard from and then not is logged
+            as silent, and its return when it is heard again (``protocol.silence``), with the
+            liveliness changes :meth:`watch` sees. None: no watch.
     """
 
     def __init__(
@@ -461,8 +478,11 @@ class Participant:
         first_seq: int | None = None,
         clock: Callable[[], float] = time.time,
         faults: FaultPlan | None = None,
+        silence: float | None = None,
+        best_effort: bool = False,
     ) -> None:
         self.session = session
+        self.best_effort = best_effort
         self.run = check_run_id(run)
         self.role = role
         self.index = index
@@ -480,6 +500,8 @@ class Participant:
         self._closed = False
         self.faults = FaultInjector(faults or FaultPlan(), self.sender)
         """What this participant's links inject, and the record of it (``faults.events``, ``faults.totals()``)."""
+        self.silence = None if silence is None else SilenceWatch(self.sender, silence, lambda: self.faults.time).start()
+        """Who of its peers has gone silent, and the record of it (``silence.silences``); None: not watched."""
 
     def set_time(self, t: float) -> None:
         """The run's simulated time now (s): the time of the fault rules' windows."""
@@ -514,6 +536,7 @@ class Participant:
                         zenoh.CongestionControl.DROP if heartbeat else zenoh.CongestionControl.BLOCK
                     ),
                     express=not heartbeat,  # no batching: ADMM rounds are latency-bound
+                    reliability=zenoh.Reliability.BEST_EFFORT if self.best_effort else zenoh.Reliability.RELIABLE,
                 )
             except zenoh.ZError as error:
                 raise SessionError(f"could not declare a publisher on {key!r}: {error}") from error
@@ -590,7 +613,7 @@ class Participant:
         subscription = Subscription(
             self.session, selector, inbox=inbox, alarm=self._alarm, callback=callback,
             capacity=capacity, skip_prefix=None if include_own else f"{ROOT}/{self.run}/{self.sender}/",
-            faults=self.faults.link(selector),
+            faults=self.faults.link(selector), heard=None if self.silence is None else self.silence.heard,
         )
         with self._lock:
             self._subscriptions.append(subscription)
@@ -614,6 +637,8 @@ class Participant:
         this participant's inboxes (its seq may start again if it comes back)."""
 
         def changed(key: str, alive: bool) -> None:
+            if self.silence is not None:
+                self.silence.presence(parse_key(key).sender, alive)
             if not alive:
                 sender = parse_key(key).sender
                 with self._lock:
@@ -645,6 +670,8 @@ class Participant:
         for entity in entities:
             entity.close()
         self._alarm.close()
+        if self.silence is not None:
+            self.silence.close()
         for publisher in publishers:
             publisher.undeclare()
         if token is not None:

@@ -3,11 +3,14 @@
 Every process takes the same flags::
 
     --mode peer|client  --listen ENDPOINT ...  --connect ENDPOINT ...
-    --zenoh-config FILE  --no-multicast-scouting  --secure DIR
+    --zenoh-config FILE  --no-multicast-scouting  --best-effort  --secure DIR
 
 The config is read from ``--zenoh-config``, else from the file named by the
 ``ZENOH_CONFIG`` environment variable, else zenoh's defaults; the other flags then
-override what the file says. ``--secure DIR`` then makes every link TLS, mutually
+override what the file says. ``--best-effort`` publishes the samples best effort and lets a
+transport hold two links, so that with a ``tcp/`` and a ``udp/`` endpoint to a peer the
+declarations and liveliness travel on TCP (retransmitted) and the samples on UDP, where
+a lost packet stays lost (``BEST_EFFORT_LINKS``). ``--secure DIR`` then makes every link TLS, mutually
 authenticated with the certificates in DIR, under Zenoh's access control
 (``protocol.secure``). Open the session with ``with open_session(config) as
 session:`` so that it is always closed (an open session keeps Python from exiting).
@@ -32,6 +35,7 @@ from cfot.protocol.secure import apply_secure, credentials
 ENV_CONFIG = "ZENOH_CONFIG"  # environment variable naming a zenoh config file
 MODES = ("peer", "client")
 _HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+BEST_EFFORT_LINKS = 2  # transport/unicast/max_links with --best-effort: a reliable link and a best-effort one per peer
 _HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[^\[\]:/?#]+):([0-9]+)")
 
 
@@ -51,6 +55,8 @@ class ConnectionSettings:
     """False turns multicast scouting off (True keeps the file's setting)."""
     secure: str | None = None
     """A directory of certificates (``cfot certs``): TLS links and access control; None: plain."""
+    best_effort: bool = False
+    """Publish samples best effort, on a transport of up to two links (a udp/ endpoint beside a tcp/ one carries them)."""
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ConnectionSettings:
@@ -62,6 +68,7 @@ class ConnectionSettings:
             config_file=getattr(args, "zenoh_config", None),
             multicast_scouting=not getattr(args, "no_multicast_scouting", False),
             secure=getattr(args, "secure", None),
+            best_effort=getattr(args, "best_effort", False),
         )
 
 
@@ -84,6 +91,11 @@ def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--no-multicast-scouting", action="store_true", default=False,
         help="do not discover peers by multicast",
+    )
+    group.add_argument(
+        "--best-effort", action="store_true", default=False,
+        help="publish samples best effort, each peer on up to two links: give a tcp/ endpoint (declarations, liveliness) "
+        "and a udp/ one (the samples, not retransmitted), e.g. --connect 'tcp/h:7447?rel=1' --connect 'udp/h:7447?rel=0'",
     )
     add_secure_argument(group)
 
@@ -166,6 +178,10 @@ def apply_settings(config: zenoh.Config, settings: ConnectionSettings) -> zenoh.
         zconfig.write(config, key, list(endpoints), f"{flag} {list(endpoints)}")
     if not settings.multicast_scouting:
         zconfig.write(config, "scouting/multicast/enabled", False, "--no-multicast-scouting")
+    if settings.best_effort:
+        if settings.secure is not None:
+            raise ConfigError("--best-effort: secure mode's links are tls/ only, which is reliable; there is no udp/ link to carry samples best effort")
+        zconfig.write(config, "transport/unicast/max_links", BEST_EFFORT_LINKS, "--best-effort")
     return config
 
 
@@ -202,6 +218,7 @@ def parse_connection(argv: Sequence[str] | None = None) -> ConnectionSettings:
 
 
 __all__ = [
+    "BEST_EFFORT_LINKS",
     "ENV_CONFIG",
     "ConnectionSettings",
     "Participant",
