@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from cfot.config import Config, ProcessOptions
-from cfot.link_record import write_link_record
+from cfot.link_record import LinkReport, write_link_record
 from cfot.optim.avoidance import forecast
 from cfot.optim.exchange import positions_ahead, shifted_word
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
@@ -87,7 +87,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     # The others' commands of the last step reach the plant and this agent at about the same
     # time; one that has not come within this grace is taken as lost (its sender is quiet).
     grace = 0.25 * options.round_timeout(dt)
-    with StopRequests() as stop, open_session(zenoh_config(connection, sender_name("agent", index))) as session, Participant(session, options.run, "agent", index, faults=options.fault_plan()) as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection, sender_name("agent", index))) as session, Participant(session, options.run, "agent", index, faults=options.fault_plan(), silence=options.silence_after(dt), best_effort=connection.best_effort) as me:
         stop.on_stop(me.interrupt)
         try:
             return _follow(w, asv, options, me, index, (timeout, negotiation), grace)
@@ -138,6 +138,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
     word, commanded = None, -1  # the word of the last command, and its step
     step: _Step | None = None
     positions = None  # [N, 2] the ASVs where the last state saw them
+    links = LinkReport(me, options.link_log, log)
     while True:
         waiting = step is not None and not step.commanded
         try:
@@ -162,7 +163,10 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
             me.set_time(payload.time)
             if payload.done:
                 log.info("agent/%d: the plant's last word at step %d: done", index, k)
+                if me.silence is not None:
+                    me.silence.end()
                 return 0
+            links.step(k, payload.time)
             positions = payload.asv_states[:, :2].copy()
             if step is not None and k == step.k:
                 continue  # the plan of this step came first (the state was late): already opened
@@ -176,6 +180,8 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
                 positions = payload.asv_states[:, :2].copy()
                 if payload.done:
                     log.info("agent/%d: the plant's last word at step %d: done", index, k)
+                    if me.silence is not None:
+                        me.silence.end()
                     return 0
             elif asv.prediction is None:
                 continue  # a plan before any state: nothing to start the step from

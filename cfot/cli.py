@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cfot.config import CLOCKS, CONFIGURATIONS, Config, load_config
+from cfot.config import CLOCKS, CONFIGURATIONS, LINKS, Config, load_config
 from cfot.plant.scenario import ScenarioError, builtin_scenarios
 from cfot.plant.simulator import PLANT_KINDS
 from cfot.protocol.session import add_connection_arguments, add_secure_argument
@@ -228,6 +228,7 @@ def _options(args: argparse.Namespace, out: str | None = None, progress: bool = 
         seed=args.seed,
         faults=args.faults,
         link_log=link_log if link_log is not None else getattr(args, "link_log", None),
+        silence=args.silence,
     )
 
 
@@ -304,7 +305,7 @@ def _router(args: argparse.Namespace) -> int:
         return _write_router_config(args, listen)
     _secure(args.secure, [ROUTER])
     try:
-        config = router_config(listen, args.secure)
+        config = router_config(listen, args.secure, args.best_effort)
     except ConfigError as err:
         raise UsageError(f"router: {err}") from None
     try:
@@ -375,6 +376,8 @@ def _run(args: argparse.Namespace) -> int:
     out = _out_dir(args.out, f"runs/{scenario.name}-{args.config}-{args.plant}-distributed")
     options = _options(args, out=str(out), link_log=str(out / "logs"))
     _fault_plan(args, options)
+    if args.secure and args.links != "tcp":
+        raise UsageError("run: --links udp is for plain runs: secure mode's links are tls/ only")
     _secure(args.secure, participants(N_ASV, args.router))
     _make_out(out)
     results_file = out / "results.npz"
@@ -382,7 +385,7 @@ def _run(args: argparse.Namespace) -> int:
     bar, update = _progress_bar(f"{scenario.name} ({args.config}, {args.plant}, distributed)", args.quiet)
     try:
         with bar:
-            outcome = launch(options, n_asv=N_ASV, router=args.router, log_dir=out / "logs", on_progress=update, secure=args.secure, faults=faults)
+            outcome = launch(options, n_asv=N_ASV, router=args.router, log_dir=out / "logs", on_progress=update, secure=args.secure, faults=faults, links=args.links)
     except LaunchError as err:
         print(f"cfot run: {err}; every process it started is stopped", file=sys.stderr)
         _report_partial(results_file, config, out, args)
@@ -498,6 +501,8 @@ def _process_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-scale", type=_seconds, default=1.0, help="realtime: simulated seconds per wall second (positive)")
     p.add_argument("--deadline", type=_seconds, default=10.0, help="s a lockstep wait lasts before a message counts as lost")
     p.add_argument("--startup", type=_seconds, default=60.0, help="s the plant waits for every participant to join")
+    p.add_argument("--silence", type=_seconds, default=None, metavar="S",
+                   help="s of wall time without a message before a peer is logged as silent, and its return (default 2, at least three realtime ticks)")
     faults = p.add_argument_group("message faults (injected where each participant receives; protocol/README.md)")
     faults.add_argument("--drop", type=_probability, default=0.0, metavar="P", help="probability that a sample is lost, on every link")
     faults.add_argument("--delay", type=_delay, default=(0.0, 0.0), metavar="S[:J]", help="s every sample is held, plus up to J s drawn uniformly")
@@ -535,6 +540,9 @@ def parser() -> argparse.ArgumentParser:
     _process_flags(runp)
     runp.add_argument("--out", help="output directory (default runs/<scenario>-<config>-<plant>-distributed)")
     runp.add_argument("--router", action="store_true", help="start a Zenoh router process too; the others join it as clients")
+    runp.add_argument("--links", choices=LINKS, default="tcp",
+                      help="tcp (default), or udp: the samples best effort on Zenoh UDP links (lost packets stay lost), "
+                      "declarations and liveliness on a TCP link beside each (plain mode only)")
     runp.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
     runp.add_argument("--quiet", action="store_true", help="no progress bar (there is none when standard error is not a terminal)")
     add_secure_argument(runp)
@@ -571,6 +579,8 @@ def parser() -> argparse.ArgumentParser:
     router = sub.add_parser("router", help="a Zenoh router in a process of its own", description=DESCRIPTIONS["router"])
     router.add_argument("--listen", action="append", help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447, tls/ with --secure)")
     add_secure_argument(router)
+    router.add_argument("--best-effort", action="store_true", default=False,
+                        help="two links per peer, for participants that carry their samples best effort on a udp/ endpoint (cfot run --links udp)")
     router.add_argument("--write-config", metavar="FILE", default=None, help="write this router's zenoh config into FILE, for zenohd -c FILE, instead of running it")
     _log_flag(router)
     router.set_defaults(func=_router)

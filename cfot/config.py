@@ -31,6 +31,7 @@ from cfot.plant.scenario import Scenario, ScenarioError, load_scenario, override
 from cfot.plant.simulator import PLANT_KINDS
 from cfot.plant.vessel import DAMPING_KINDS
 from cfot.protocol.faults import Fault, FaultPlan, FaultRule, load_rules
+from cfot.protocol.silence import DEFAULT_THRESHOLD as DEFAULT_SILENCE
 
 #: The paper's two configurations: "constant" (straight massless lines at fixed offsets)
 #: and "towline" (the side lines sized by the elastic catenary, Eqs. (6)-(7)).
@@ -39,6 +40,10 @@ CONFIGURATIONS: tuple[str, ...] = ("constant", "towline")
 #: How a distributed run keeps time: "lockstep" (the plant waits for every command:
 #: reproducible) or "realtime" (a tick every Ts / time_scale of wall time).
 CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+
+#: What carries the samples of ``cfot run``: "tcp" (reliable), or "udp": best effort on Zenoh
+#: UDP links, a lost packet lost, the declarations and liveliness on a TCP link beside each.
+LINKS: tuple[str, ...] = ("tcp", "udp")
 
 #: The optional tables a scenario file may hold, each the field of ``Config`` it overrides.
 TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "reference", "passage")
@@ -140,6 +145,7 @@ class ProcessOptions:
     link_log: str | None = None  # directory where each participant writes its fault log and inbox counts at its end
     expect: tuple[tuple[str, float], ...] = ()  # the plant, lockstep: (participant, simulated s) at which it is waited for (a restart)
     hold: tuple[float, ...] = ()  # the plant, lockstep: simulated s at which it pauses for the launcher to carry out a process fault
+    silence: float | None = None  # s of wall time without a message before a peer is logged as silent; None: silence_after's default
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -148,6 +154,8 @@ class ProcessOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+        if self.silence is not None and not (math.isfinite(self.silence) and self.silence > 0):
+            raise ValueError(f"silence must be a positive number of seconds, got {self.silence!r}")
         Fault(drop=self.drop, delay=self.delay, jitter=self.jitter, duplicate=self.duplicate, reorder=self.reorder)  # FaultError
 
     def fault_plan(self) -> FaultPlan:
@@ -164,6 +172,13 @@ class ProcessOptions:
     def config(self) -> Config:
         """The run's configuration, from the scenario and the choices these options name."""
         return load_config(self.scenario, self.configuration, self.plant)
+
+    def silence_after(self, dt: float) -> float:
+        """Seconds of wall time without a message after which a peer is logged as silent:
+        ``silence`` if given, else 2 s, and at least three realtime ticks (a peer may speak once a tick)."""
+        if self.silence is not None:
+            return self.silence
+        return max(DEFAULT_SILENCE, 3 * dt / self.time_scale) if self.clock == "realtime" else DEFAULT_SILENCE
 
     def round_timeout(self, dt: float) -> float:
         """How long a participant waits for one message of a negotiation round."""

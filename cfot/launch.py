@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cfot.config import ProcessOptions
+from cfot.config import LINKS, ProcessOptions
 from cfot.process_faults import ProcessFault, expect_flags
 from cfot.record import PROGRESS_PREFIX, Progress
 from cfot.stopping import LAUNCHER_ENV, SIGNALS, StopRequests
@@ -51,8 +51,9 @@ class LaunchError(RuntimeError):
 LISTEN_PORTS = range(20000, 32768)
 
 
-def free_ports(count: int) -> list[int]:
-    """``count`` distinct loopback ports that are free now, drawn at random from LISTEN_PORTS."""
+def free_ports(count: int, udp: bool = False) -> list[int]:
+    """``count`` distinct loopback ports that are free now, drawn at random from LISTEN_PORTS
+    (with ``udp``, free for UDP as well as TCP)."""
     rng = random.SystemRandom()
     sockets, ports = [], []
     try:
@@ -60,13 +61,15 @@ def free_ports(count: int) -> list[int]:
             port = rng.choice(LISTEN_PORTS)
             if port in ports:
                 continue
-            s = socket.socket()
+            taken = [socket.socket()] + ([socket.socket(type=socket.SOCK_DGRAM)] if udp else [])
             try:
-                s.bind(("127.0.0.1", port))
+                for s in taken:
+                    s.bind(("127.0.0.1", port))
             except OSError:
-                s.close()
+                for s in taken:
+                    s.close()
                 continue
-            sockets.append(s)
+            sockets.extend(taken)
             ports.append(port)
     finally:
         for s in sockets:
@@ -96,7 +99,7 @@ def _common(options: ProcessOptions) -> list[str]:
         "--duplicate", repr(options.duplicate),
         "--reorder", repr(options.reorder),
         "--seed", str(options.seed),
-    ] + (["--faults", options.faults] if options.faults else []) + (
+    ] + (["--silence", repr(options.silence)] if options.silence is not None else []) + (["--faults", options.faults] if options.faults else []) + (
         ["--link-log", options.link_log] if options.link_log else []
     )  # fmt: skip
 
@@ -106,27 +109,43 @@ def participants(n_asv: int, router: bool = False) -> list[str]:
     return ["coordinator"] + [f"agent/{i}" for i in range(1, n_asv + 1)] + ["plant"] + (["router"] if router else [])
 
 
-def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: str | None = None) -> dict[str, list[str]]:
+def endpoints_of(host_port: str, links: str = "tcp", secure: bool = False) -> list[str]:
+    """The endpoints of a participant at ``host:port``: ``tls/`` in secure mode, else ``tcp/``;
+    with ``links`` "udp" a ``tcp/`` one for the declarations and liveliness (reliable) and a
+    ``udp/`` one on the same port for the samples (best effort: a lost packet stays lost)."""
+    if links not in LINKS:
+        raise ValueError(f"links must be one of {', '.join(LINKS)}, not {links!r}")
+    if secure:
+        if links != "tcp":
+            raise ValueError("secure mode's links are tls/ only: --links udp is for plain runs")
+        return [f"tls/{host_port}"]
+    if links == "udp":
+        return [f"tcp/{host_port}?rel=1", f"udp/{host_port}?rel=0"]
+    return [f"tcp/{host_port}"]
+
+
+def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: str | None = None, links: str = "tcp") -> dict[str, list[str]]:
     """The command line of every participant (and of the router), by name."""
     names = participants(n_asv)
-    ports = free_ports(len(names) + 1)
+    ports = free_ports(len(names) + 1, udp=links == "udp")
     base = [sys.executable, "-m", "cfot.cli"]
-    protocol = "tls" if secure else "tcp"
     secure_flags = ["--secure", secure] if secure else []
+    link_flags = ["--best-effort"] if links == "udp" else []
     out: dict[str, list[str]] = {}
     if router:
-        router_endpoint = f"{protocol}/127.0.0.1:{ports[-1]}"
-        out["router"] = base + ["router", "--listen", router_endpoint] + secure_flags
-        links = {name: ["--mode", "client", "--connect", router_endpoint, "--no-multicast-scouting"] for name in names}
+        router_endpoints = endpoints_of(f"127.0.0.1:{ports[-1]}", links, bool(secure))
+        out["router"] = base + ["router"] + [f for e in router_endpoints for f in ("--listen", e)] + secure_flags + link_flags
+        connect = [f for e in router_endpoints for f in ("--connect", e)]
+        links_of = {name: ["--mode", "client", *connect, "--no-multicast-scouting"] for name in names}
     else:
-        endpoints = {name: f"{protocol}/127.0.0.1:{port}" for name, port in zip(names, ports)}
-        links = {}
+        endpoints = {name: endpoints_of(f"127.0.0.1:{port}", links, bool(secure)) for name, port in zip(names, ports)}
+        links_of = {}
         for name in names:
-            flags = ["--mode", "peer", "--listen", endpoints[name], "--no-multicast-scouting"]
+            flags = ["--mode", "peer", *[f for e in endpoints[name] for f in ("--listen", e)], "--no-multicast-scouting"]
             for other in names:
                 if other != name:
-                    flags += ["--connect", endpoints[other]]
-            links[name] = flags
+                    flags += [f for e in endpoints[other] for f in ("--connect", e)]
+            links_of[name] = flags
     for name in names:
         if name == "plant":
             role = ["plant", "--plant", options.plant] + (["--out", options.out] if options.out else [])
@@ -134,7 +153,7 @@ def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: 
             role = ["coordinator"]
         else:
             role = ["agent", "--id", name.split("/")[1]]
-        out[name] = base + role + _common(options) + links[name] + secure_flags
+        out[name] = base + role + _common(options) + links_of[name] + secure_flags + link_flags
     return out
 
 
@@ -161,6 +180,7 @@ def launch(
     on_progress: Callable[[Progress], None] | None = None,
     secure: str | None = None,
     faults: tuple[ProcessFault, ...] = (),
+    links: str = "tcp",
 ) -> Outcome:
     """Start everyone, wait for the plant; return how it ended.
 
@@ -172,11 +192,12 @@ def launch(
     itself if the launcher dies. ``on_progress`` is called after each step the plant
     reports (in a reader thread). ``secure``: a directory of certificates, for TLS links
     and access control (checked by the caller). ``faults`` are carried out when the plant's
-    simulated time reaches them (``cfot.process_faults``).
+    simulated time reaches them (``cfot.process_faults``). ``links``: "tcp", or "udp" for the
+    samples best effort on Zenoh UDP links (``endpoints_of``).
     """
     children: list[Child] = []
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
-    argvs = commands(options, n_asv, router, secure)
+    argvs = commands(options, n_asv, router, secure, links)
     argvs["plant"] = argvs["plant"] + ["--progress"] + expect_flags(faults)
     clock = _SimulatedTime(on_progress)
     on_progress = clock.update
@@ -365,31 +386,37 @@ def _signal(child: Child, sig: int) -> None:
         pass
 
 
-def _router_settings(listen: list[str], creds: Credentials | None) -> dict[str, Any]:
+def _router_settings(listen: list[str], creds: Credentials | None, best_effort: bool = False) -> dict[str, Any]:
     """The config keys of ``cfot router``, by path: router mode, listening on ``listen``, no
-    multicast; with ``creds``, TLS and the access control. Raises ConfigError naming what is refused."""
+    multicast; with ``creds``, TLS and the access control; with ``best_effort``, two links per
+    peer (a tcp/ and a udp/ one). Raises ConfigError naming what is refused."""
+    from cfot.protocol.errors import ConfigError
     from cfot.protocol.secure import check_tls, secure_settings
-    from cfot.protocol.session import check_endpoint
+    from cfot.protocol.session import BEST_EFFORT_LINKS, check_endpoint
 
     settings: dict[str, Any] = {
         "mode": "router",
         "listen/endpoints": [check_endpoint(e, "--listen") for e in listen],
         "scouting/multicast/enabled": False,
     }
+    if best_effort:
+        if creds is not None:
+            raise ConfigError("--best-effort: secure mode's links are tls/ only, which is reliable; there is no udp/ link to carry samples best effort")
+        settings["transport/unicast/max_links"] = BEST_EFFORT_LINKS
     if creds is not None:
         check_tls(listen, "listen")
         settings |= secure_settings(creds, "router")
     return settings
 
 
-def router_config(listen: list[str], secure: str | None = None):
+def router_config(listen: list[str], secure: str | None = None, best_effort: bool = False):
     """The zenoh config of ``cfot router``; with ``secure``, the router's files in it are checked."""
     import zenoh
 
     from cfot.protocol.secure import ROUTER, credentials
 
     config = zenoh.Config()
-    for key, value in _router_settings(listen, credentials(secure, ROUTER) if secure else None).items():
+    for key, value in _router_settings(listen, credentials(secure, ROUTER) if secure else None, best_effort).items():
         config.insert_json5(key, json.dumps(value))
     return config
 

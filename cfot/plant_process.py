@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from cfot.config import Config, ProcessOptions
-from cfot.link_record import write_link_record
+from cfot.link_record import LinkReport, write_link_record
 from cfot.protocol.codec import message_key
 from cfot.protocol.errors import Interrupted, ReceiveTimeout, Reject
 from cfot.protocol.keys import command_selector, sender_name
@@ -76,7 +76,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
         journal = open(out / JOURNAL, "wb")  # every step, flushed: a crash loses at most the step in progress
     recorder = Recorder(w, obj, asvs, offsets, journal)
     reached, reason, code = False, "", 0
-    with StopRequests() as stop, open_session(zenoh_config(connection, "plant")) as session, Participant(session, options.run, "plant", faults=options.fault_plan()) as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection, "plant")) as session, Participant(session, options.run, "plant", faults=options.fault_plan(), silence=options.silence_after(w.scenario.dt), best_effort=connection.best_effort) as me:
         stop.on_stop(me.interrupt)
         try:
             reached = _run(w, options, me, recorder, obj, asvs)
@@ -127,7 +127,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     period = dt / options.time_scale
     # The agents' and the coordinator's commands, in one queue.
     commands = me.subscribe(command_selector(options.run))
-    presence = me.watch(lambda key, alive: log.info("%s %s", key.rpartition("alive/")[2], "joined" if alive else "left"))
+    presence = me.watch()  # who joins and leaves is logged by the silence watch, with the times
     me.declare_alive()
     everyone = ["coordinator"] + [sender_name("agent", i) for i in range(1, n + 1)]
     try:
@@ -146,11 +146,14 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     reached = False
     limit = step_limit(w)
     tick = time.monotonic()
+    late: list[float] = []  # realtime: by how much each late tick was passed (s)
     expected = sorted(options.expect, key=lambda e: e[1])  # restarted participants to wait for, and when
     holds = sorted(options.hold)
+    links = LinkReport(me, options.link_log, log)
     for k in range(limit + 1):
         t = k * dt
         me.set_time(t)
+        links.step(k, t)
         if holds and holds[0] <= t + 1e-9 and options.clock == "lockstep":
             while holds and holds[0] <= t + 1e-9:
                 holds.pop(0)
@@ -165,6 +168,8 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         done = reached or k == limit
         if done:
             _announce_done(options)
+            if me.silence is not None:
+                me.silence.end()
         last_word = PlantState(
             time=t,
             object_state=obj,
@@ -228,8 +233,22 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         _report(options, k, t + dt, w.reference.duration, oc.iterations, oc.step_seconds, reused, recorder)
         reached = arrived(w, t + dt, obj)
         if ticking:
-            time.sleep(max(0.0, tick - time.monotonic()))
+            behind = time.monotonic() - tick
+            if behind > 0:
+                late.append(behind)
+            else:
+                time.sleep(-behind)
+            if (k + 1) % LOG_EVERY == 0 or behind > period:
+                _log_late(k, late, period)
     return reached
+
+
+def _log_late(k: int, late: list[float], period: float) -> None:
+    """Realtime: how many ticks the plant has passed late so far (it never waits for a message past its tick)."""
+    worst = max(late, default=0.0)
+    (log.warning if worst > period else log.info)(
+        "step %d: %d of %d ticks passed late so far, the worst by %.1f ms (a tick is %.0f ms)", k + 1, len(late), k, 1e3 * worst, 1e3 * period,
+    )
 
 
 DONE_REPEAT = 0.2  # s between two sayings of the last word to participants still there

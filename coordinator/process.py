@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from cfot.config import Config, ProcessOptions
-from cfot.link_record import write_link_record
+from cfot.link_record import LinkReport, write_link_record
 from cfot.optim.admm import Residuals
 from cfot.optim.exchange import AsvReply, stand_in
 from cfot.optim.mpc import Plan
@@ -41,7 +41,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     timeout = options.round_timeout(scenario.dt)
     # Realtime: the negotiation must end well inside the plant's tick.
     budget = 0.5 * scenario.dt / options.time_scale if options.clock == "realtime" else None
-    with StopRequests() as stop, open_session(zenoh_config(connection, "coordinator")) as session, Participant(session, options.run, "coordinator", faults=options.fault_plan()) as me:
+    with StopRequests() as stop, open_session(zenoh_config(connection, "coordinator")) as session, Participant(session, options.run, "coordinator", faults=options.fault_plan(), silence=options.silence_after(scenario.dt), best_effort=connection.best_effort) as me:
         stop.on_stop(me.interrupt)
         try:
             return _negotiate(coordinator, w, options, me, timeout, budget)
@@ -58,8 +58,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
     left: set[int] = set()  # the agents seen leaving (their liveliness tokens gone) and not back: not waited for
 
     def changed(key: str, alive: bool) -> None:
-        name = key.rpartition("alive/")[2]
-        log.info("%s %s", name, "joined" if alive else "left")
+        name = key.rpartition("alive/")[2]  # logged by the silence watch, with the times
         if name.startswith("agent/"):
             (left.discard if alive else left.add)(int(name.split("/")[1]) - 1)
 
@@ -68,6 +67,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
     predictions = me.subscribe(prediction_selector(options.run))
     me.declare_alive()  # after subscribing: the plant starts once everyone is alive
     last: list[tuple[int, AsvReply] | None] = [None] * n
+    links = LinkReport(me, options.link_log, log)
     while True:
         try:
             message = states.receive_latest(options.startup + options.deadline)
@@ -78,8 +78,11 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
         me.set_time(state.time)
         if state.done:
             log.info("the plant's last word at step %d: done", message.header.step)
+            if me.silence is not None:
+                me.silence.end()
             return 0
         k = message.header.step
+        links.step(k, state.time)
         started = time.perf_counter()
         words = coordinator.begin(state.time, state.object_state, state.asv_states)
         me.publish(plan_payload(words, False), step=k, iteration=0, computing_next=True)
