@@ -140,9 +140,13 @@ def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: 
     else:
         endpoints = {name: endpoints_of(f"127.0.0.1:{port}", links, bool(secure)) for name, port in zip(names, ports)}
         links_of = {}
-        for name in names:
+        for n, name in enumerate(names):
             flags = ["--mode", "peer", *[f for e in endpoints[name] for f in ("--listen", e)], "--no-multicast-scouting"]
-            for other in names:
+            # Over TCP each connects to every other (either link will do). With UDP, only to those
+            # started before it: each pair then opens exactly one tcp/ and one udp/ link, the two a
+            # transport admits. Connected both ways, a pair could end up with two udp/ links, its
+            # declarations on them and lost (seen: an agent never sent a plan).
+            for other in names[:n] if links == "udp" else names:
                 if other != name:
                     flags += [f for e in endpoints[other] for f in ("--connect", e)]
             links_of[name] = flags

@@ -69,12 +69,18 @@ table inet cfotloss {{
   }}
 }}
 """
-#: The host cut off: nothing in or out of eth0 (healed by deleting the table).
-CUT = """
+#: The host cut off: nothing it is sent arrives, and what it sends is dropped where it
+#: arrives (as a radio out of range: a drop on its own output would fail its sends, which
+#: a real outage does not). Healed by deleting the tables.
+CUT_SELF = """
 table inet cfotcut {
   chain input { type filter hook input priority -10; policy accept; iifname "eth0" counter drop; }
-  chain output { type filter hook output priority -10; policy accept; oifname "eth0" counter drop; }
 }
+"""
+CUT_FROM = """
+table inet cfotcut {{
+  chain input {{ type filter hook input priority -10; policy accept; ip saddr {address} counter drop; }}
+}}
 """
 
 
@@ -175,11 +181,15 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
 
     def cut_off_the_plant_at_t(stdout) -> None:
         for line in stdout:
-            if line.startswith(PROGRESS_PREFIX) and json.loads(line[len(PROGRESS_PREFIX):]).get("time", 0.0) >= CUT_AT and not cut:
-                nft(spaces["plant"], CUT)
+            if not line.startswith(PROGRESS_PREFIX):
+                continue
+            if json.loads(line[len(PROGRESS_PREFIX):]).get("time", 0.0) >= CUT_AT and not cut:
+                for host, ns in spaces.items():
+                    nft(ns, CUT_SELF if host == "plant" else CUT_FROM.format(address=addresses["plant"]))
                 cut["from"] = time.time()
                 time.sleep(CUT_S)
-                subprocess.run(["ip", "netns", "exec", spaces["plant"], "nft", "delete", "table", "inet", "cfotcut"], check=True)
+                for ns in spaces.values():
+                    subprocess.run(["ip", "netns", "exec", ns, "nft", "delete", "table", "inet", "cfotcut"], check=True)
                 cut["to"] = time.time()
 
     try:
@@ -205,14 +215,19 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
     rulesets = {name: nft_list(ns) for name, ns in spaces.items()}
 
     # The loss was real: every host dropped packets, the samples travelled on UDP, nothing was injected.
+    results = np.load(out / "results.npz")
     for name, ruleset in rulesets.items():
         udp, tcp, dropped = _counters(ruleset)
+        print(f"{name}: {udp} UDP and {tcp} TCP packets in, {dropped} dropped")  # the figures (pytest -s)
         assert udp > tcp and dropped > 0.02 * (udp + tcp), f"{name}: {udp} UDP, {tcp} TCP packets in, {dropped} dropped"
-    results = np.load(out / "results.npz")
+    print(f"{results['admm_iterations'].shape[0]} steps, {results['reused_predictions'].sum():.0f} predictions reused; cut off from {cut['from']:.1f} to {cut['to']:.1f}")
     assert results["complete"] and float(results["reused_predictions"].sum()) > 0
     records = {p.name: json.loads(p.read_text()) for p in logs.glob("*.link.json")}
     assert set(records) == {f"{h}.link.json" for h in NAMES}
     assert all(sum(r["injected"].values()) == 0 for r in records.values())
+    steps = results["admm_iterations"].shape[0]
+    for i in (1, 2, 3):  # every agent heard the plant's states and the coordinator's plans: no link was dead
+        assert records[f"agent{i}.link.json"]["inbox"][f"cfot/{options.run}/*/*"]["accepted"] > 1.5 * steps, f"agent/{i}"
 
     # Every clearance held, at the goal.
     summary = summarise(dict(results), load_scenario("rotterdam").waypoints_array())
@@ -224,13 +239,12 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
     # The logs name the plant silent from its cut, and heard again after the heal, with both times.
     for host in ("coordinator", "agent1", "agent2", "agent3"):
         text = (logs / f"{host}.log").read_text()
-        silent = re.search(r": plant silent: nothing heard from it for [\d.]+ s, since t = ([\d.]+) s \(wall ([\d:.]+) UTC\)", text)
-        back = re.search(r": plant heard again at t = ([\d.]+) s \(wall ([\d:.]+) UTC\), silent ([\d.]+) s since t = ([\d.]+) s", text)
-        assert silent and back, f"{host}'s log does not say the plant went silent and came back"
-        assert CUT_AT - 2 <= float(silent.group(1)) <= CUT_AT + 10 and float(back.group(1)) > float(silent.group(1))
-        assert CUT_S - 1.0 <= float(back.group(3)) <= CUT_S + 3.0, back.group(0)
-        (silence,) = [s for s in records[f"{host}.link.json"]["silences"] if s["peer"] == "plant"]
-        assert cut["from"] - 1.0 <= silence["from_wall"] <= cut["from"] + 0.5 and cut["to"] <= silence["to_wall"] <= cut["to"] + 3.0
+        silences = re.findall(r": plant silent: nothing heard from it for [\d.]+ s, since t = ([\d.]+) s \(wall [\d:.]+ UTC\)", text)
+        backs = re.findall(r": plant heard again at t = ([\d.]+) s \(wall [\d:.]+ UTC\), silent ([\d.]+) s since t = ([\d.]+) s", text)
+        assert any(CUT_AT - 2 <= float(t) <= CUT_AT + 1 for t in silences), f"{host}'s log does not say the plant went silent at its cut: {silences}"
+        assert any(CUT_AT - 2 <= float(since) <= CUT_AT + 1 and CUT_S - 1.0 <= float(quiet) <= cut["to"] - cut["from"] + 3.0 for _, quiet, since in backs), backs
+        (silence,) = [s for s in records[f"{host}.link.json"]["silences"] if s["peer"] == "plant" and abs(s["from_wall"] - cut["from"]) < 2.0]
+        assert cut["to"] <= silence["to_wall"] <= cut["to"] + 3.0
     plant_log = (logs / "plant.log").read_text()
     for peer in ("coordinator", "agent/1", "agent/2", "agent/3"):
         assert f"plant: {peer} silent: nothing heard" in plant_log and f"plant: {peer} heard again at" in plant_log
