@@ -146,7 +146,8 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     reached = False
     limit = step_limit(w)
     tick = time.monotonic()
-    late: list[float] = []  # realtime: by how much each late tick was passed (s)
+    late: list[float] = []  # realtime: by how much each tick was passed late (s, 0 if on time)
+    slipped = 0.0  # realtime: s of wall time the clock gave up, ticks passed more than a tick late
     expected = sorted(options.expect, key=lambda e: e[1])  # restarted participants to wait for, and when
     holds = sorted(options.hold)
     links = LinkReport(me, options.link_log, log)
@@ -233,22 +234,29 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         _report(options, k, t + dt, w.reference.duration, oc.iterations, oc.step_seconds, reused, recorder)
         reached = arrived(w, t + dt, obj)
         if ticking:
-            behind = time.monotonic() - tick
-            if behind > 0:
-                late.append(behind)
-            else:
+            now = time.monotonic()
+            behind = now - tick
+            late.append(max(behind, 0.0))
+            if behind < 0:
                 time.sleep(-behind)
-            if (k + 1) % LOG_EVERY == 0 or behind > period:
-                _log_late(k, late, period)
+            if behind > period:
+                # A whole tick behind (the host starved it of CPU): the next ticks would be past
+                # before they began, every command of them missed. The clock starts again from
+                # now instead, the simulated time slipping behind the wall's by the time lost.
+                slipped += behind
+                tick = now
+                log.warning("step %d: the tick passed %.0f ms late: the clock starts again from now (%.1f s slipped so far)", k, 1e3 * behind, slipped)
+            if (k + 1) % LOG_EVERY == 0:
+                _log_late(k, late, period, slipped)
     return reached
 
 
-def _log_late(k: int, late: list[float], period: float) -> None:
-    """Realtime: how many ticks the plant has passed late so far (it never waits for a message past its tick)."""
-    worst = max(late, default=0.0)
-    (log.warning if worst > period else log.info)(
-        "step %d: %d of %d ticks passed late so far, the worst by %.1f ms (a tick is %.0f ms)", k + 1, len(late), k, 1e3 * worst, 1e3 * period,
-    )
+def _log_late(k: int, late: list[float], period: float, slipped: float) -> None:
+    """Realtime: how late the plant has passed its ticks so far (it gathers commands until the
+    tick, then integrates: a few ms late is its own work)."""
+    over = sum(1 for b in late if b > 0.25 * period)
+    log.info("step %d: ticks passed late by a median %.1f ms, the worst by %.1f ms, %d of %d by more than a quarter tick (a tick is %.0f ms); %.1f s of wall time slipped",
+             k + 1, 1e3 * float(np.median(late)), 1e3 * max(late), over, len(late), 1e3 * period, slipped)
 
 
 DONE_REPEAT = 0.2  # s between two sayings of the last word to participants still there
