@@ -4,7 +4,8 @@ A participant hears its peers two ways: their messages (every one its inboxes ac
 and their liveliness tokens. A token lasts as long as Zenoh's session does, which on a
 link that drops everything outlives the loss by the lease (10 s by default), so the
 messages tell first: a peer heard from once and then not for more than ``threshold``
-seconds of wall time is logged as silent (WARNING), and logged again when it is heard
+seconds of wall time is logged as silent (and so is one whose token came and that is not
+heard within ``threshold`` of the first message from anyone: a link that carries nothing) (WARNING), and logged again when it is heard
 from (INFO), with the simulated time (what the participant was last told) and the wall
 time of both. A token gone is logged as the peer having left, and it is then no longer
 watched for silence until it is heard from or joins again.
@@ -41,6 +42,7 @@ class _Peer:
     heard_wall: float  # s since the epoch when it was heard
     silent: bool = False
     gone: bool = False  # its liveliness token is gone
+    unheard: bool = False  # joined (its token came) and not heard from yet
 
 
 class SilenceWatch:
@@ -79,6 +81,7 @@ class SilenceWatch:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._ended = False  # the run is over: the peers leave, and are not watched any more
+        self._begun = False  # a message of some peer has come: one joined and unheard is watched from then
 
     def _when(self, t: float, wall: float) -> str:
         return f"t = {t:.1f} s (wall {wall_text(wall)})"
@@ -89,11 +92,16 @@ class SilenceWatch:
             return
         now = self._clock()
         with self._lock:
+            if not self._begun:  # the run has begun: a peer that joined and is not heard is missed from now
+                self._begun = True
+                for other in self._peers.values():
+                    if other.unheard:
+                        other.heard, other.heard_t, other.heard_wall = now, self._sim_time(), self._wall()
             peer = self._peers.get(sender)
             if peer is not None and not peer.silent:
                 peer.heard = now
                 peer.heard_t, peer.heard_wall = self._sim_time(), self._wall()
-                peer.gone = False
+                peer.gone = peer.unheard = False
                 return
             t, wall = self._sim_time(), self._wall()
             self._peers[sender] = _Peer(now, t, wall)
@@ -112,7 +120,9 @@ class SilenceWatch:
         t, wall = self._sim_time(), self._wall()
         with self._lock:
             peer = self._peers.get(sender)
-            if peer is not None:
+            if alive and (peer is None or peer.gone) and not sender.startswith("monitor/"):  # monitors speak to no participant
+                self._peers[sender] = _Peer(self._clock(), t, wall, unheard=True)  # (back:) missed from now if it says nothing
+            elif peer is not None:
                 peer.gone = not alive
         if alive:
             self._log.info("%s: %s joined (its liveliness token came) at %s", self.owner, sender, self._when(t, wall))
@@ -135,14 +145,17 @@ class SilenceWatch:
             return []
         with self._lock:
             for sender, peer in self._peers.items():
+                if peer.unheard and not self._begun:
+                    continue
                 if not peer.silent and not peer.gone and now - peer.heard > self.threshold:
                     peer.silent = True
                     started.append((sender, peer))
                     self.silences.append({"peer": sender, "from_t": peer.heard_t, "from_wall": peer.heard_wall})
         for sender, peer in started:
             self._log.warning(
-                "%s: %s silent: nothing heard from it for %.1f s, since %s (now t = %.1f s)",
+                "%s: %s silent: nothing heard from it for %.1f s, since %s (now t = %.1f s)%s",
                 self.owner, sender, now - peer.heard, self._when(peer.heard_t, peer.heard_wall), self._sim_time(),
+                "; never heard from since it joined" if peer.unheard else "",
             )
         return [sender for sender, _ in started]
 

@@ -70,15 +70,18 @@ def test_a_peer_heard_then_quiet_past_the_threshold_is_logged_silent_once_and_it
     assert w.silences[1]["peer"] == "plant" and "to_t" not in w.silences[1]
 
 
-def test_a_peer_never_heard_or_gone_is_not_silent_and_at_the_runs_end_leaving_is_no_warning(caplog):
+def test_a_peer_gone_is_not_silent_one_joined_and_never_heard_is_once_the_run_has_begun_and_at_the_end_leaving_is_no_warning(caplog):
     clocks, logger = Clocks(), logging.getLogger("test.silence")
     w = watch(clocks, logger)
     with caplog.at_level(logging.INFO, logger="test.silence"):
-        w.presence("agent/1", True)  # joined, never heard: not watched
-        w.heard("agent/3")
-        w.presence("agent/3", False)  # left: said once, as a warning, and not silent after
+        w.presence("agent/1", True)  # joined, not heard: not missed before anyone speaks
+        w.presence("monitor/1", True)  # a monitor speaks to no participant: never missed
         clocks.tick(10.0)
         assert w.check() == []
+        w.heard("agent/3")  # the run has begun
+        w.presence("agent/3", False)  # left: said once, as a warning, and not silent after
+        clocks.tick(3.0, sim=5.0)
+        assert w.check() == ["agent/1"]  # a link that carries nothing
         w.heard("agent/1")
         w.end()
         clocks.tick(10.0)
@@ -87,9 +90,13 @@ def test_a_peer_never_heard_or_gone_is_not_silent_and_at_the_runs_end_leaving_is
     levels = [(r.levelno, r.getMessage().split(" (")[0]) for r in caplog.records]
     assert levels == [
         (logging.INFO, "coordinator: agent/1 joined"),
+        (logging.INFO, "coordinator: monitor/1 joined"),
         (logging.WARNING, "coordinator: agent/3 left"),
-        (logging.INFO, "coordinator: agent/1 left at the run's end, at t = 0.0 s"),
+        (logging.WARNING, "coordinator: agent/1 silent: nothing heard from it for 3.0 s, since t = 0.0 s"),
+        (logging.INFO, "coordinator: agent/1 heard again at t = 5.0 s"),
+        (logging.INFO, "coordinator: agent/1 left at the run's end, at t = 5.0 s"),
     ]
+    assert caplog.records[3].getMessage().endswith("; never heard from since it joined")
     with pytest.raises(ValueError, match="positive"):
         SilenceWatch("plant", 0.0)
 
