@@ -5,6 +5,7 @@ with nothing created."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -266,3 +267,36 @@ def test_a_lost_command_costs_one_round_and_a_loss_at_step_0_does_not_end_the_ru
     results = np.load(out / "results.npz")
     assert bool(results["complete"]) and bool(results["reached_goal"]) and results["admm_iterations"].shape[0] >= 300
     assert took < 60.0, f"the run took {took:.0f} s: a lost command cost more than a round's deadline (2 s)"
+
+
+def test_links_udp_gives_each_pair_one_tcp_and_one_udp_link_samples_best_effort_and_is_refused_with_secure(tmp_path):
+    """cfot run --links udp: every participant listens on a tcp/ and a udp/ endpoint of one port,
+    connects only to those started before it (each pair one link of each), publishes best
+    effort (two links a transport) and parses back the --silence it is given; with --secure it
+    is refused in one line before anything starts."""
+    from cfot.cli import _options, parser
+    from cfot.config import ProcessOptions
+    from cfot.launch import commands, participants
+    from cfot.protocol.session import ConnectionSettings, zenoh_config
+
+    options = ProcessOptions(run="udp", silence=1.5)
+    argvs = commands(options, 3, links="udp")
+    names = participants(3)
+    listen = {}
+    for name in names:
+        args = parser().parse_args(argvs[name][3:])
+        assert args.best_effort and _options(args).silence == 1.5
+        (tcp, udp) = args.listen
+        assert tcp.startswith("tcp/127.0.0.1:") and tcp.endswith("?rel=1") and udp == tcp.replace("tcp/", "udp/").replace("rel=1", "rel=0")
+        listen[name] = args.listen
+        config = zenoh_config(ConnectionSettings.from_args(args))
+        assert json.loads(config.get_json("transport/unicast/max_links")) == 2
+    for n, name in enumerate(names):
+        connect = parser().parse_args(argvs[name][3:]).connect or []
+        assert connect == [e for other in names[:n] for e in listen[other]], name
+    from cfot.protocol.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--best-effort: secure mode's links are tls/ only"):
+        zenoh_config(ConnectionSettings(best_effort=True, secure=str(tmp_path)), "plant")
+    done = subprocess.run([*CLI, "run", "--links", "udp", "--secure", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stderr.strip() == "cfot: run: --links udp is for plain runs: secure mode's links are tls/ only"
