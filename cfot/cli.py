@@ -305,7 +305,7 @@ def _router(args: argparse.Namespace) -> int:
         return _write_router_config(args, listen)
     _secure(args.secure, [ROUTER])
     try:
-        config = router_config(listen, args.secure, args.best_effort)
+        config = router_config(listen, args.secure)
     except ConfigError as err:
         raise UsageError(f"router: {err}") from None
     try:
@@ -378,6 +378,8 @@ def _run(args: argparse.Namespace) -> int:
     _fault_plan(args, options)
     if args.secure and args.links != "tcp":
         raise UsageError("run: --links udp is for plain runs: secure mode's links are tls/ only")
+    if args.router and args.links != "tcp":
+        raise UsageError("run: --links udp is peer to peer only: Zenoh 1.10 keeps one link per client of a router, so the samples would all go on TCP")
     _secure(args.secure, participants(N_ASV, args.router))
     _make_out(out)
     results_file = out / "results.npz"
@@ -542,7 +544,7 @@ def parser() -> argparse.ArgumentParser:
     runp.add_argument("--router", action="store_true", help="start a Zenoh router process too; the others join it as clients")
     runp.add_argument("--links", choices=LINKS, default="tcp",
                       help="tcp (default), or udp: the samples best effort on Zenoh UDP links (lost packets stay lost), "
-                      "declarations and liveliness on a TCP link beside each (plain mode only)")
+                      "declarations and liveliness on a TCP link beside each (plain, peer to peer only)")
     runp.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
     runp.add_argument("--quiet", action="store_true", help="no progress bar (there is none when standard error is not a terminal)")
     add_secure_argument(runp)
@@ -579,8 +581,6 @@ def parser() -> argparse.ArgumentParser:
     router = sub.add_parser("router", help="a Zenoh router in a process of its own", description=DESCRIPTIONS["router"])
     router.add_argument("--listen", action="append", help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447, tls/ with --secure)")
     add_secure_argument(router)
-    router.add_argument("--best-effort", action="store_true", default=False,
-                        help="two links per peer, for participants that carry their samples best effort on a udp/ endpoint (cfot run --links udp)")
     router.add_argument("--write-config", metavar="FILE", default=None, help="write this router's zenoh config into FILE, for zenohd -c FILE, instead of running it")
     _log_flag(router)
     router.set_defaults(func=_router)

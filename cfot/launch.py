@@ -133,10 +133,11 @@ def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: 
     link_flags = ["--best-effort"] if links == "udp" else []
     out: dict[str, list[str]] = {}
     if router:
-        router_endpoints = endpoints_of(f"127.0.0.1:{ports[-1]}", links, bool(secure))
-        out["router"] = base + ["router"] + [f for e in router_endpoints for f in ("--listen", e)] + secure_flags + link_flags
-        connect = [f for e in router_endpoints for f in ("--connect", e)]
-        links_of = {name: ["--mode", "client", *connect, "--no-multicast-scouting"] for name in names}
+        if links != "tcp":  # measured: every sample went on the TCP link
+            raise ValueError("--links udp is peer to peer only: Zenoh 1.10 keeps one link per client of a router, so the samples would all go on TCP")
+        router_endpoint = endpoints_of(f"127.0.0.1:{ports[-1]}", links, bool(secure))[0]
+        out["router"] = base + ["router", "--listen", router_endpoint] + secure_flags
+        links_of = {name: ["--mode", "client", "--connect", router_endpoint, "--no-multicast-scouting"] for name in names}
     else:
         endpoints = {name: endpoints_of(f"127.0.0.1:{port}", links, bool(secure)) for name, port in zip(names, ports)}
         links_of = {}
@@ -390,37 +391,31 @@ def _signal(child: Child, sig: int) -> None:
         pass
 
 
-def _router_settings(listen: list[str], creds: Credentials | None, best_effort: bool = False) -> dict[str, Any]:
+def _router_settings(listen: list[str], creds: Credentials | None) -> dict[str, Any]:
     """The config keys of ``cfot router``, by path: router mode, listening on ``listen``, no
-    multicast; with ``creds``, TLS and the access control; with ``best_effort``, two links per
-    peer (a tcp/ and a udp/ one). Raises ConfigError naming what is refused."""
-    from cfot.protocol.errors import ConfigError
+    multicast; with ``creds``, TLS and the access control. Raises ConfigError naming what is refused."""
     from cfot.protocol.secure import check_tls, secure_settings
-    from cfot.protocol.session import BEST_EFFORT_LINKS, check_endpoint
+    from cfot.protocol.session import check_endpoint
 
     settings: dict[str, Any] = {
         "mode": "router",
         "listen/endpoints": [check_endpoint(e, "--listen") for e in listen],
         "scouting/multicast/enabled": False,
     }
-    if best_effort:
-        if creds is not None:
-            raise ConfigError("--best-effort: secure mode's links are tls/ only, which is reliable; there is no udp/ link to carry samples best effort")
-        settings["transport/unicast/max_links"] = BEST_EFFORT_LINKS
     if creds is not None:
         check_tls(listen, "listen")
         settings |= secure_settings(creds, "router")
     return settings
 
 
-def router_config(listen: list[str], secure: str | None = None, best_effort: bool = False):
+def router_config(listen: list[str], secure: str | None = None):
     """The zenoh config of ``cfot router``; with ``secure``, the router's files in it are checked."""
     import zenoh
 
     from cfot.protocol.secure import ROUTER, credentials
 
     config = zenoh.Config()
-    for key, value in _router_settings(listen, credentials(secure, ROUTER) if secure else None, best_effort).items():
+    for key, value in _router_settings(listen, credentials(secure, ROUTER) if secure else None).items():
         config.insert_json5(key, json.dumps(value))
     return config
 

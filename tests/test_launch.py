@@ -300,3 +300,5 @@ def test_links_udp_gives_each_pair_one_tcp_and_one_udp_link_samples_best_effort_
         zenoh_config(ConnectionSettings(best_effort=True, secure=str(tmp_path)), "plant")
     done = subprocess.run([*CLI, "run", "--links", "udp", "--secure", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and done.stderr.strip() == "cfot: run: --links udp is for plain runs: secure mode's links are tls/ only"
+    done = subprocess.run([*CLI, "run", "--links", "udp", "--router"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stderr.strip().startswith("cfot: run: --links udp is peer to peer only: Zenoh 1.10 keeps one link per client")
