@@ -7,6 +7,7 @@
     cfot router   a Zenoh router in a process of its own
     cfot certs DIR [--agents N] [--monitors M]   a certificate authority and each participant's certificate
     (run, plant, coordinator, agent and router take --secure DIR: TLS, mutual authentication, access control)
+    cfot animate DIR [--format gif|mp4]   the run in DIR as a moving picture
     cfot study linearization [--out DIR]
     cfot study campaign --count N --seed S [--config constant|towline] [--jobs J] [--out DIR] [--max-leg M]
 
@@ -471,6 +472,23 @@ def _campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _animate(args: argparse.Namespace) -> int:
+    """``cfot animate DIR``: the run in DIR as a moving picture, DIR/animation.gif or .mp4."""
+    from cfot.animation import AnimationError, write_animation
+
+    directory = Path(args.dir)
+    if not directory.is_dir():
+        raise UsageError(f"animate: {directory}: not a directory")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise UsageError(f"animate: {directory}: cannot be written")
+    try:
+        out = write_animation(directory, args.format, args.fps, args.every)
+    except AnimationError as err:
+        raise UsageError(f"animate: {err}") from None
+    print(f"{out}")
+    return 0
+
+
 def _study(args: argparse.Namespace) -> int:
     from cfot.study import run_linearization_study
 
@@ -528,6 +546,9 @@ DESCRIPTIONS = {
     "certs": "A certificate authority, and a certificate and key (mode 0600) for each participant of a secure run: plant, "
     "coordinator, agent/1..N, monitor/1..M and router, each certificate's common name the participant's name. "
     "Every process then takes --secure DIR.",
+    "animate": "The run in DIR (its results.npz, summary.json and the scenario summary.json names) as a moving "
+    "picture: the harbour with the hulls, towlines, obstacles and the moving obstacle at each step, the tracks so far, "
+    "the time, and a close-up that follows the object. Writes DIR/animation.gif or DIR/animation.mp4.",
     "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle. campaign: seeded harbours (routes, obstacles, traffic) run in parallel, with a table of outcomes.",
 }
 
@@ -595,6 +616,13 @@ def parser() -> argparse.ArgumentParser:
                        help="another host name or address a participant listens on (NAME=HOST: that participant's only; repeatable)")
     _log_flag(certs)
     certs.set_defaults(func=_certs)
+    animate = sub.add_parser("animate", help="the run in DIR as a moving picture (GIF or MP4)", description=DESCRIPTIONS["animate"])
+    animate.add_argument("dir", metavar="DIR", help="a run's output directory (cfot run or cfot simulate --out)")
+    animate.add_argument("--format", choices=("gif", "mp4"), default="gif", help="DIR/animation.gif (default) or DIR/animation.mp4 (H.264)")
+    animate.add_argument("--fps", type=_seconds, default=10.0, help="frames per second of the picture (default 10: one step a frame)")
+    animate.add_argument("--every", type=_positive_int, default=1, metavar="N", help="draw every N-th step (and the last; default 1: all)")
+    _log_flag(animate)
+    animate.set_defaults(func=_animate)
     study = sub.add_parser("study", help="studies of the method", description=DESCRIPTIONS["study"])
     study.add_argument("name", choices=("linearization", "campaign"), help="linearization: Appendix A's linearisation errors; campaign: seeded harbours")
     study.add_argument("--out", help="output directory (default runs/linearization, runs/campaign-<seed>-<config>)")

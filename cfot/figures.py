@@ -98,7 +98,7 @@ _OPTIONAL_KEYS = ("residual_history_primal", "residual_history_dual", "residual_
                   "primal_tolerance", "dual_tolerance")
 
 
-def _validated(results: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+def validated(results: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Float copies of the required (and present optional) arrays, shapes checked."""
     missing = [key for key in _SHAPES if key not in results]
     if missing:
@@ -126,11 +126,11 @@ def _wrap(angle: np.ndarray) -> np.ndarray:
     return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def _asv_label(i: int) -> str:
+def asv_label(i: int) -> str:
     return f"ASV {i + 1}"
 
 
-def _asv_colour(i: int) -> str:
+def asv_colour(i: int) -> str:
     return ASV_COLOURS[i % len(ASV_COLOURS)]
 
 
@@ -140,7 +140,7 @@ def _line_names(n_lines: int) -> tuple[str, ...]:
     return tuple(f"line {j + 1}" for j in range(n_lines))
 
 
-def _hull_in_map(north: float, east: float, yaw: float, length: float, width: float) -> np.ndarray:
+def hull_in_map(north: float, east: float, yaw: float, length: float, width: float) -> np.ndarray:
     """Pointed-bow hull outline as (east, north) vertices, for a map plot."""
     x_body = np.array([0.5, 0.25, -0.5, -0.5, 0.25]) * length  # forward
     y_body = np.array([0.0, 0.5, 0.5, -0.5, -0.5]) * width  # starboard
@@ -168,28 +168,34 @@ def _limit_lines(ax, low: float | None, high: float | None, label: str, style: s
 
 
 # ---------------------------------------------------------------- the figures
-def _fig07_trajectories(run, limits: Limits, ax) -> None:
-    t, obj, asv = run["t"], run["object_state"], run["asv_state"]
-    ref, statics = run["reference"], run["static_obstacles"]
-    movers, radii = run["moving_obstacles"], run["moving_obstacle_radii"]
+def draw_harbour(ax, run, limits: Limits) -> None:
+    """What stands still on the map: the reference path, the static obstacles with the
+    object's safety ring about each, and the moving obstacles' tracks (Figure 7, the animation)."""
+    ref, statics, movers = run["reference"], run["static_obstacles"], run["moving_obstacles"]
     ax.plot(ref[:, 1], ref[:, 0], color="grey", ls="--", lw=1.2, label="reference path")
-    ax.plot(obj[:, 1], obj[:, 0], color=OBJECT_COLOUR, lw=1.5, label="object", zorder=3)
-    for i in range(asv.shape[0]):
-        ax.plot(asv[i, :, 1], asv[i, :, 0], color=_asv_colour(i), lw=1.0, label=_asv_label(i), zorder=3)
     for north, east, radius in statics:
         ax.add_patch(Circle((east, north), radius, color="dimgrey", alpha=0.6))
         ax.add_patch(Circle((east, north), radius + limits.object_safety, fill=False, ls="--", ec="dimgrey"))
     for q in range(movers.shape[0]):
         ax.plot(movers[q, :, 1], movers[q, :, 0], color=OBSTACLE_COLOUR, ls=":", lw=1.2)
+
+
+def _fig07_trajectories(run, limits: Limits, ax) -> None:
+    t, obj, asv = run["t"], run["object_state"], run["asv_state"]
+    movers, radii = run["moving_obstacles"], run["moving_obstacle_radii"]
+    draw_harbour(ax, run, limits)
+    ax.plot(obj[:, 1], obj[:, 0], color=OBJECT_COLOUR, lw=1.5, label="object", zorder=3)
+    for i in range(asv.shape[0]):
+        ax.plot(asv[i, :, 1], asv[i, :, 0], color=asv_colour(i), lw=1.0, label=asv_label(i), zorder=3)
     snapshots = np.unique(np.linspace(0, t.size - 1, N_SNAPSHOTS).round().astype(int))
     labels = []  # placed once the layout is known, by place_labels
     for k in snapshots:
         north, east, yaw = obj[k, :3]
-        ax.add_patch(Polygon(_hull_in_map(north, east, yaw, limits.object_length, limits.object_width),
+        ax.add_patch(Polygon(hull_in_map(north, east, yaw, limits.object_length, limits.object_width),
                              fc="lightgrey", ec=OBJECT_COLOUR, lw=0.8))
         for i in range(asv.shape[0]):
-            hull = _hull_in_map(*asv[i, k, :3], limits.asv_length, limits.asv_width)
-            ax.add_patch(Polygon(hull, fc=_asv_colour(i), ec="black", lw=0.5, alpha=0.6))
+            hull = hull_in_map(*asv[i, k, :3], limits.asv_length, limits.asv_width)
+            ax.add_patch(Polygon(hull, fc=asv_colour(i), ec="black", lw=0.5, alpha=0.6))
         labels.append(ax.annotate(f"t = {t[k]:.0f} s", (east, north), xytext=(0, 0), textcoords="offset points",
                                   fontsize=8, bbox=LABEL_BOX))
     for q in range(movers.shape[0]):
@@ -240,7 +246,7 @@ def _fig08_clearances(run, limits: Limits, fig) -> None:
         curves = [ax.plot(t, edge, color=OBJECT_COLOUR, label="object")[0]]
         for i, states in enumerate(run["asv_state"]):
             curves += ax.plot(t, np.linalg.norm(states[:, :2] - centre_ne, axis=1) - radius,
-                              color=_asv_colour(i), label=_asv_label(i))
+                              color=asv_colour(i), label=asv_label(i))
         ax.axhline(limits.object_safety, color=OBJECT_COLOUR, ls="--", lw=1.0, label="object safety")
         ax.axhline(limits.asv_safety, color="tab:red", ls="-.", lw=1.0, label="ASV safety")
         show_coinciding(ax, curves)
@@ -267,13 +273,13 @@ def _fig10_formation(run, limits: Limits, fig) -> None:
     rel_in_body = np.stack((c * rel_ne[..., 0] + s * rel_ne[..., 1], -s * rel_ne[..., 0] + c * rel_ne[..., 1]), -1)
     errors, distances = [], []
     for i in range(asv.shape[0]):
-        colour = _asv_colour(i)
+        colour = asv_colour(i)
         errors += ax_error.plot(t, np.linalg.norm(rel_in_body[i] - offset[i], axis=1), color=colour,
-                                label=_asv_label(i))
+                                label=asv_label(i))
         distances += ax_distance.plot(t, np.linalg.norm(rel_ne[i], axis=1), color=colour,
-                                      label=f"{_asv_label(i)} actual")
+                                      label=f"{asv_label(i)} actual")
         distances += ax_distance.plot(t, np.linalg.norm(offset[i], axis=1), color=colour, ls="--",
-                                      label=f"{_asv_label(i)} required")
+                                      label=f"{asv_label(i)} required")
     ax_error.set_ylabel("formation error (m)")
     ax_distance.set_ylabel("ASV-object distance (m)")
     ax_distance.set_xlabel("time (s)")
@@ -287,7 +293,7 @@ def _fig11_heading_difference(run, limits: Limits, ax) -> None:
     curves = []
     for i, states in enumerate(run["asv_state"]):
         difference = np.degrees(_wrap(states[:, 2] - run["object_state"][:, 2]))
-        curves += ax.plot(run["t"], difference, color=_asv_colour(i), label=_asv_label(i))
+        curves += ax.plot(run["t"], difference, color=asv_colour(i), label=asv_label(i))
     show_coinciding(ax, curves)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("ASV yaw - object yaw (deg)")
@@ -402,7 +408,7 @@ def _fig17_velocities(run, limits: Limits, fig) -> None:
         scale = np.degrees(1.0) if c == 2 else 1.0
         curves = ax.plot(t, run["object_state"][:, 3 + c] * scale, color=OBJECT_COLOUR, lw=1.5, label="object")
         for i, states in enumerate(run["asv_state"]):
-            curves += ax.plot(t, states[:, 3 + c] * scale, color=_asv_colour(i), lw=1.0, label=_asv_label(i))
+            curves += ax.plot(t, states[:, 3 + c] * scale, color=asv_colour(i), lw=1.0, label=asv_label(i))
         _limit_lines(ax, limits.asv_velocity_min[c] * scale, limits.asv_velocity_max[c] * scale, "ASV limits")
         _limit_lines(ax, limits.object_velocity_min[c] * scale, limits.object_velocity_max[c] * scale,
                      "object limits", style=":")
@@ -424,7 +430,7 @@ def _fig18_asv_forces(run, limits: Limits, fig) -> None:
             ax.stairs(tau[i, :, c] + tow[i, :, c], t, baseline=None, color="tab:red", label="total thrust")
             ax.stairs(tow[i, :, c], t, baseline=None, color="tab:blue", ls=":", label="tow part")
             _limit_lines(ax, -limits.asv_thrust[c], limits.asv_thrust[c], "limits")
-            ax.set_ylabel(f"{_asv_label(i)} {name} ({unit})", fontsize=8)
+            ax.set_ylabel(f"{asv_label(i)} {name} ({unit})", fontsize=8)
             ax.grid(alpha=0.3)
     handles, labels = axes[0, 0].get_legend_handles_labels()  # the same in every panel
     fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
@@ -495,7 +501,7 @@ def draw_figure(results: Mapping[str, np.ndarray], name: str, limits: Limits = L
     """
     if name not in _FIGURES:
         raise KeyError(f"no figure {name!r}; the figures are {', '.join(FIGURE_NAMES)}")
-    return _draw(_validated(results), name, limits, _suffix(results, title))
+    return _draw(validated(results), name, limits, _suffix(results, title))
 
 
 def write_figures(
@@ -506,7 +512,7 @@ def write_figures(
     Raises KeyError if a required array is missing, ValueError if shapes disagree,
     both naming the array, before anything is written.
     """
-    run = _validated(results)
+    run = validated(results)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     suffix = _suffix(results, title)

@@ -91,6 +91,11 @@ class TowGeometry:
         span = np.hypot(d[:, 0], d[:, 1])
         return d / span[:, None], span
 
+    def ties_in_ned(self, pose: np.ndarray) -> np.ndarray:
+        """Where the ties [M, 2] are (north, east) with the object at ``pose`` [north, east, yaw]."""
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        return self.ties @ np.array([[c, s], [-s, c]]) + np.asarray(pose[:2], float)
+
     def gamma(self, offsets: np.ndarray) -> np.ndarray:
         """Gamma [3, M]: tau* = Gamma F for line tensions F, with the ASVs at ``offsets``."""
         e, _ = self.lines(offsets)

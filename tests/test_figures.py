@@ -10,7 +10,7 @@ import pytest
 from matplotlib.patches import StepPatch
 
 from cfot import figures
-from cfot.figures import Limits, _distance_to_path, _hull_in_map, draw_figure, write_figures
+from cfot.figures import Limits, _distance_to_path, hull_in_map, draw_figure, write_figures
 from cfot.legible import coincidence_tolerance
 
 FIGURE_NAMES = (
@@ -127,8 +127,8 @@ def test_distance_to_a_straight_north_path_is_the_east_offset():
 
 def test_hull_bow_points_along_the_heading_on_a_north_up_map():
     # vertices are (east, north); the bow is the first vertex
-    bow_heading_north = _hull_in_map(0.0, 0.0, 0.0, length=2.0, width=0.5)[0]
-    bow_heading_east = _hull_in_map(0.0, 0.0, np.pi / 2, length=2.0, width=0.5)[0]
+    bow_heading_north = hull_in_map(0.0, 0.0, 0.0, length=2.0, width=0.5)[0]
+    bow_heading_east = hull_in_map(0.0, 0.0, np.pi / 2, length=2.0, width=0.5)[0]
     np.testing.assert_allclose(bow_heading_north, [0.0, 1.0], atol=1e-12)
     np.testing.assert_allclose(bow_heading_east, [1.0, 0.0], atol=1e-12)
 

@@ -108,6 +108,24 @@ def test_lines_are_unit_vectors_from_tie_to_asv():
     np.testing.assert_allclose(GEOMETRY.ties + span[:, None] * e, offsets[GEOMETRY.line_asv], atol=1e-15)
 
 
+@pytest.mark.parametrize("yaw", [0.0, 0.7, math.pi / 2, -2.9])
+def test_ties_in_ned_keep_the_spans_and_the_sides(yaw):
+    """ties_in_ned(): wherever the object lies and whichever way it heads, each line's span
+    between its tie and its ASV (both in NED) is the body frame's, and the starboard ties lie
+    to the right of the heading (north up, east right: starboard of a vessel heading east is south)."""
+    pose = np.array([12.0, -7.0, yaw])
+    offsets = np.array(ASYMMETRIC)
+    c, s = math.cos(yaw), math.sin(yaw)
+    asv_ned = pose[:2] + np.column_stack((offsets[:, 0] * c - offsets[:, 1] * s, offsets[:, 0] * s + offsets[:, 1] * c))
+    ties = GEOMETRY.ties_in_ned(pose)
+    _, span = GEOMETRY.lines(offsets)
+    np.testing.assert_allclose(np.linalg.norm(asv_ned[GEOMETRY.line_asv] - ties, axis=1), span, rtol=1e-12)
+    heading, to_tie = np.array([c, s]), ties - pose[:2]
+    right_of_heading = heading[0] * to_tie[:, 1] - heading[1] * to_tie[:, 0]  # > 0: to starboard (NED is left-handed in the plane)
+    assert np.all(right_of_heading[:2] > 0) and np.all(right_of_heading[2:4] < 0)
+    assert ties[4] == pytest.approx(pose[:2] + 1.255 * heading)
+
+
 @pytest.mark.parametrize("side", [1, -1])
 @pytest.mark.parametrize("spans", [(0.755, 0.755), (0.74, 0.77), (0.77, 0.74), (0.762, 0.748)])
 def test_side_offset_from_spans_inverts_lines(side, spans):
