@@ -8,6 +8,8 @@
     cfot certs DIR [--agents N] [--monitors M]   a certificate authority and each participant's certificate
     (run, plant, coordinator, agent and router take --secure DIR: TLS, mutual authentication, access control)
     cfot animate DIR [--format gif|mp4]   the run in DIR as a moving picture
+    cfot export FILE.mcap --foxglove OUT.mcap   a recording as a file Foxglove reads
+    cfot monitor --foxglove [PORT]   a live run over the Foxglove WebSocket protocol
     cfot study linearization [--out DIR]
     cfot study campaign --count N --seed S [--config constant|towline] [--jobs J] [--out DIR] [--max-leg M]
 
@@ -489,6 +491,81 @@ def _animate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    """``cfot export FILE.mcap --foxglove OUT.mcap``: a recording as a file Foxglove reads."""
+    from cfot.foxglove_export import ExportError, export
+
+    try:
+        counts = export(Path(args.file), Path(args.foxglove))
+    except ExportError as err:
+        raise UsageError(f"export: {err}") from None
+    refused = f"; refused: {', '.join(f'{reason} {n}' for reason, n in sorted(counts.refused.items()))}" if counts.refused else ""
+    print(f"{counts.read} recorded messages, {counts.decoded} decoded, written as {sum(counts.written.values())} "
+          f"Foxglove messages on {len(counts.written)} channels into {args.foxglove}{refused}")
+    return 0
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0..65535 (0: any free one), got {text!r}")
+    return value
+
+
+def _monitor(args: argparse.Namespace) -> int:
+    """``cfot monitor``: in this build, only its Foxglove mode."""
+    if args.foxglove is None:
+        raise UsageError("monitor: give --foxglove [PORT] (a Foxglove WebSocket server of the run)")
+    return _foxglove_monitor(args)
+
+
+def _foxglove_monitor(args: argparse.Namespace) -> int:
+    """``cfot monitor --foxglove [PORT]``: the live run over the Foxglove WebSocket protocol, until it ends."""
+    import signal
+    import threading
+
+    from cfot.foxglove_scene import Harbour
+    from cfot.foxglove_server import describe, serve
+    from cfot.protocol.errors import ConfigError, SessionError
+    from cfot.protocol.keys import check_run_id, sender_name
+    from cfot.protocol.session import ConnectionSettings, zenoh_config
+    from cfot.world import build_world
+
+    config = _config(args)
+    try:
+        check_run_id(args.run)
+    except ValueError as err:
+        raise UsageError(f"monitor: --run {args.run!r}: {err}") from None
+    identity = sender_name("monitor", 1)
+    _secure(args.secure, [identity])
+    try:
+        zconfig = zenoh_config(ConnectionSettings.from_args(args), identity)
+    except ConfigError as err:
+        raise UsageError(f"monitor: {err}") from None
+    harbour = Harbour.of(build_world(config))
+    stop = threading.Event()
+    for number in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(number, lambda *_: stop.set())
+
+    def ready(port: int) -> None:
+        print(f"foxglove: ws://{args.foxglove_host}:{port} serves run {args.run} (open it in Foxglove: Open connection, "
+              f"Foxglove WebSocket)", flush=True)
+
+    try:
+        counts = serve(harbour, zconfig, args.run, args.foxglove, args.foxglove_host, args.duration, stop, ready)
+    except SessionError as err:
+        print(f"cfot: monitor: {err}", file=sys.stderr)
+        return 1
+    except RuntimeError as err:  # the SDK's: the port is taken, the host cannot be bound
+        print(f"cfot: monitor: --foxglove {args.foxglove} on {args.foxglove_host}: {err}", file=sys.stderr)
+        return 1
+    print(describe(counts) + (" (the run ended)" if counts.done else ""), flush=True)
+    return 0
+
+
 def _study(args: argparse.Namespace) -> int:
     from cfot.study import run_linearization_study
 
@@ -549,6 +626,11 @@ DESCRIPTIONS = {
     "animate": "The run in DIR (its results.npz, summary.json and the scenario summary.json names) as a moving "
     "picture: the harbour with the hulls, towlines, obstacles and the moving obstacle at each step, the tracks so far, "
     "the time, and a close-up that follows the object. Writes DIR/animation.gif or DIR/animation.mp4.",
+    "export": "A recording (cfot record, cfot run --record) as an MCAP file Foxglove reads: the scene (hulls, towlines, "
+    "obstacles, the reference path) as foxglove.SceneUpdate, the vessels' frames and poses, the log, and plots of the ADMM "
+    "residuals, iterations and towline tensions as JSON with their JSON Schemas.",
+    "monitor": "Watch a run from outside, read-only (no publisher, no liveliness token). --foxglove [PORT]: serve it live over "
+    "the Foxglove WebSocket protocol (the scene, poses, frames, plots and log of cfot export), until the run ends.",
     "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle. campaign: seeded harbours (routes, obstacles, traffic) run in parallel, with a table of outcomes.",
 }
 
@@ -623,6 +705,21 @@ def parser() -> argparse.ArgumentParser:
     animate.add_argument("--every", type=_positive_int, default=1, metavar="N", help="draw every N-th step (and the last; default 1: all)")
     _log_flag(animate)
     animate.set_defaults(func=_animate)
+    exp = sub.add_parser("export", help="a recording as an MCAP file Foxglove reads", description=DESCRIPTIONS["export"])
+    exp.add_argument("file", metavar="FILE.mcap", help="a recording (cfot record, cfot run --record)")
+    exp.add_argument("--foxglove", metavar="OUT.mcap", required=True, help="the Foxglove file to write (replaced if it exists)")
+    _log_flag(exp)
+    exp.set_defaults(func=_export)
+    mon = sub.add_parser("monitor", help="watch a run live (read-only)", description=DESCRIPTIONS["monitor"])
+    mon.add_argument("--run", default="cfot", help="run id: the Zenoh key namespace cfot/<run>/ (default cfot)")
+    _scenario_flags(mon)
+    mon.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: when the run ends, or at a signal)")
+    mon.add_argument("--foxglove", type=_port, nargs="?", const=8765, default=None, metavar="PORT",
+                     help="serve the run over the Foxglove WebSocket protocol on PORT (default 8765; 0: any free port, printed)")
+    mon.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST", help="the address the Foxglove server listens on (default 127.0.0.1)")
+    add_connection_arguments(mon)
+    _log_flag(mon)
+    mon.set_defaults(func=_monitor)
     study = sub.add_parser("study", help="studies of the method", description=DESCRIPTIONS["study"])
     study.add_argument("name", choices=("linearization", "campaign"), help="linearization: Appendix A's linearisation errors; campaign: seeded harbours")
     study.add_argument("--out", help="output directory (default runs/linearization, runs/campaign-<seed>-<config>)")
