@@ -8,7 +8,9 @@ sailed so far and the time; on the right a close-up that follows the object, in 
 hulls and the lines can be told apart. Maps are north up, east to the right, as in
 ``cfot.figures``, whose drawing this reuses.
 
-Written with imageio: a GIF by Pillow, an MP4 (H.264) by the ffmpeg that imageio-ffmpeg ships.
+Written with imageio: a GIF by Pillow (which holds every frame until it writes the file: one
+byte a pixel, so a long run is better as an MP4 or drawn ``every`` N steps), an MP4 (H.264)
+streamed to the ffmpeg that imageio-ffmpeg ships.
 """
 
 from __future__ import annotations
