@@ -5,7 +5,7 @@
 that a process refuses exactly what ``cfot simulate`` refuses, with the same message,
 before it opens a session. A scenario's optional tables each override one settings
 class (``[run]``, ``[asv]``, ``[object]``, ``[admm]``, ``[allocation]``,
-``[reference]``); a key no class has, or a value of the wrong kind, is refused,
+``[reference]``, ``[passage]``, ``[environment]``); a key no class has, or a value of the wrong kind, is refused,
 naming the file and the key.
 
 Also here: the choice lists a run is made of (configurations, clocks; the plant kinds
@@ -26,6 +26,7 @@ from cfot.coordinator.allocation import AllocationSettings
 from cfot.coordinator.object_mpc import ObjectSettings
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.passage import PassageSettings
+from cfot.plant.environment import EnvironmentSettings
 from cfot.plant.reference import ReferenceSettings
 from cfot.plant.scenario import Scenario, ScenarioError, load_scenario, override
 from cfot.plant.simulator import PLANT_KINDS
@@ -46,7 +47,7 @@ CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
 LINKS: tuple[str, ...] = ("tcp", "udp")
 
 #: The optional tables a scenario file may hold, each the field of ``Config`` it overrides.
-TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "reference", "passage")
+TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "reference", "passage", "environment")
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,8 @@ class RunSettings:
     extra_time: float = 200.0  # s beyond the reference's duration before the run fails
     object_scale: float = 2.0  # the object is CyberShip II Froude-scaled by this length factor
     damping: str = "linear"  # one of DAMPING_KINDS: "linear" (the paper's) or "nonlinear" (Skjetne et al. 2004)
-    coupled_substeps: int = 200  # RK4 sub-steps per sample of the coupled plant
+    coupled_rtol: float = 1e-8  # the coupled plant's integrator (LSODA): relative tolerance on the joint state
+    tension_loop: float = 160.0  # N s/m: the ASVs' onboard tension loop on a taut line's stretch rate (coupled plant; 0: off)
     max_duration: float = 4 * 3600.0  # s of model time a run may last at most: its records are kept in memory, its realtime run in wall time
 
     def __post_init__(self) -> None:
@@ -80,6 +82,7 @@ class Config:
     allocation: AllocationSettings = field(default_factory=AllocationSettings)
     reference: ReferenceSettings = field(default_factory=ReferenceSettings)
     passage: PassageSettings = field(default_factory=PassageSettings)
+    environment: EnvironmentSettings = field(default_factory=EnvironmentSettings)  # the water: only the plant knows it
 
     def __post_init__(self) -> None:
         if self.configuration not in CONFIGURATIONS:

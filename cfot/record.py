@@ -54,6 +54,7 @@ class Recorder:
         self.offsets = [np.array(offsets, float)]
         self.tau, self.tow, self.object_tau = [], [], []
         self.tension, self.span, self.angle = [], [], []
+        self.tension_peak, self.snaps = [], []  # the coupled plant's: each line's largest tension and snap loads, per sample
         self.iterations, self.seconds, self.reused = [], [], []
         self.hardest: tuple[int, tuple[np.ndarray, ...]] | None = None  # (iterations, residual history) of the hardest step
         self.hardest_step = -1
@@ -93,6 +94,9 @@ class Recorder:
             self.span.append(plant.span)
             positions = body_offsets(plant.object_state[None], plant.asv_states[:, None])[:, 0]  # [N, 2]
             self.angle.append(self.world.geometry.angles(positions))
+            if plant.tension_peak is not None:
+                self.tension_peak.append(np.array(plant.tension_peak, float))
+                self.snaps.append(np.array(plant.snaps, int))
         else:
             self.tension.append(np.array(tension, float))
             self.span.append(np.array(span, float))
@@ -105,6 +109,7 @@ class Recorder:
             time, _plain(plant.object_state), _plain(plant.asv_states), _plain(plant.object_force), _plain(plant.tension), _plain(plant.span),
             _plain(tau), _plain(tow), _plain(tension), _plain(span), _plain(angle), _plain(offsets_next), int(iterations), float(seconds),
             _plain(self.reused[-1]), None if residuals is None else [_plain(r) for r in residuals],
+            _plain(plant.tension_peak), _plain(plant.snaps),
         ]})
         if residuals is not None and len(residuals[0]) and (self.hardest is None or int(iterations) > self.hardest[0]):
             self.hardest = (int(iterations), tuple(np.array(r, float) for r in residuals))
@@ -154,6 +159,9 @@ class Recorder:
         notes += ([f"detours for {', '.join(passage.detours)}"] if passage.detours else []) + passage.give_way + passage.unresolved
         out["passage_notes"] = np.array("; ".join(notes))
         out["reused_predictions"] = np.array(self.reused).reshape(K, -1)
+        if self.tension_peak and len(self.tension_peak) == K:
+            out["towline_tension_peak"] = np.array(self.tension_peak).reshape(K, M)
+            out["towline_snaps"] = np.array(self.snaps, int).reshape(K, M)
         out["complete"] = np.array(not stop_reason)
         out["stop_reason"] = np.array(stop_reason)
         if self.hardest is not None:
@@ -182,9 +190,9 @@ def replay_journal(w: World, path: Path) -> Recorder:
             if "start" in record:
                 recorder = Recorder(w, *(np.array(a) for a in record["start"]))
             elif recorder is not None and "step" in record:
-                time, obj, asvs, force, tension_p, span_p, tau, tow, tension, span, angle, offsets, iterations, seconds, reused, residuals = record["step"]
+                time, obj, asvs, force, tension_p, span_p, tau, tow, tension, span, angle, offsets, iterations, seconds, reused, residuals, peak, snaps = record["step"]
                 arr = lambda v: None if v is None else np.array(v, float)  # noqa: E731
-                plant = PlantStep(arr(obj), arr(asvs), arr(force), arr(tension_p), arr(span_p))
+                plant = PlantStep(arr(obj), arr(asvs), arr(force), arr(tension_p), arr(span_p), arr(peak), None if snaps is None else np.array(snaps, int))
                 recorder.step(time, plant, arr(tau), arr(tow), arr(tension), arr(span), arr(angle), arr(offsets), iterations, seconds,
                               arr(reused), None if residuals is None else tuple(arr(r) for r in residuals))
     except (ValueError, msgpack.UnpackException):  # the last record, cut short

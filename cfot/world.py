@@ -9,6 +9,7 @@ cannot drift apart.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +26,8 @@ from cfot.plant.discrete import DiscreteModel
 from cfot.plant.formation import TowGeometry
 from cfot.plant.reference import Reference
 from cfot.plant.scenario import Scenario
-from cfot.plant.simulator import CoupledPlant, IdealPlant, Plant
+from cfot.plant.simulator import CoupledPlant, CoupledSettings, IdealPlant, Plant
+from cfot.plant.tension_loop import TensionLoopSettings
 from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, Hull, froude_scaled
 
 #: The allocation of each configuration (cfot.config.CONFIGURATIONS).
@@ -127,11 +129,25 @@ def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
     return Catenary(length=geometry.lead_distance - 0.004, weight_per_length=side.weight_per_length, axial_stiffness=side.axial_stiffness)
 
 
+def plant_models(w: World) -> tuple[DiscreteModel, DiscreteModel]:
+    """The object's and the ASVs' models as the water moves them: the controllers' own, with
+    the scenario's current (``[environment]``) where there is one, which only the plant knows."""
+    current = w.config.environment.current_ned
+    if current == (0.0, 0.0):
+        return w.object_model, w.asv_model
+    return tuple(
+        DiscreteModel(dataclasses.replace(model.hull, current=current), model.dt, model.substeps) for model in (w.object_model, w.asv_model)
+    )
+
+
 def build_plant(w: World) -> Plant:
     """The plant the configuration names (``Config.plant``, one of PLANT_KINDS)."""
+    object_model, asv_model = plant_models(w)
     if w.config.plant == "ideal":
-        return IdealPlant(w.object_model, w.asv_model, w.geometry)
-    return CoupledPlant(w.object_model, w.asv_model, w.geometry, MODEL_SCALE, lead_line(w.geometry, MODEL_SCALE), w.run.coupled_substeps)
+        return IdealPlant(object_model, asv_model, w.geometry)
+    settings = CoupledSettings(rtol=w.run.coupled_rtol)
+    loop = TensionLoopSettings(damping=w.run.tension_loop)
+    return CoupledPlant(object_model, asv_model, w.geometry, MODEL_SCALE, lead_line(w.geometry, MODEL_SCALE), settings, loop)
 
 
 def build_coordinator(w: World) -> Coordinator:

@@ -291,3 +291,74 @@ TENSION_MAX = 20.0
 #: The paper's towline (Table 2: 76 m, 12 kg/m, EA = 9.2e8 N) at 1:100 model scale:
 #: L = 0.76 m, w = 12 * 9.81 / 1e4 = 0.011772 N/m, EA = 920 N.
 MODEL_SCALE = Catenary.from_full_scale(76.0, 12.0, 9.2e8, 100.0)
+
+
+class ScalarTension:
+    """T(D) and dT/dD of one line, one span at a time, in plain floats: what an integrator's
+    right-hand side calls thousands of times a second, where ``Catenary.tension``'s array
+    machinery costs some 600 us a call. The same forms (series, closed form, logarithm) and
+    the same tolerance (``_SPAN_RTOL``); Newton from the same asymptotic guess, safeguarded
+    by bisection inside a bracket."""
+
+    def __init__(self, line: Catenary) -> None:
+        self.line = line
+        L, w, EA = line.length, line.weight_per_length, line.axial_stiffness
+        self._wl = w * L
+        self._at_length = (self._wl * self._wl * EA / 24.0) ** (1.0 / 3.0)
+        self._f = [float(c) for c in _F_SERIES[::-1]]
+        self._q = [float(c) for c in _Q_SERIES[::-1]]
+
+    def span_and_slope(self, t: float) -> tuple[float, float]:
+        """D(T) and dD/dT at T > 0."""
+        L, w, EA = self.line.length, self.line.weight_per_length, self.line.axial_stiffness
+        x = self._wl / (2.0 * t)
+        if x < _SERIES_BELOW:
+            z = x * x
+            f = 0.0
+            for c in self._f:
+                f = f * z + c
+            q = 0.0
+            for c in self._q:
+                q = q * z + c
+            span, q = L * f, x * x * x * q
+        elif x > _LOG_ABOVE:
+            a = math.log(self._wl) - math.log(t)
+            span, q = (2.0 * t / w) * a, a - 1.0
+        else:
+            a = math.asinh(x)
+            span, q = L * a / x, a - x / math.sqrt(1.0 + x * x)
+        return span + t * (L / EA), (2.0 / w) * q + L / EA
+
+    def _guess(self, span: float) -> float:
+        L, EA = self.line.length, self.line.axial_stiffness
+        r = span / L
+        if r < 0.5:
+            x = math.log(2.0 / r) / r
+            return self._wl / (2.0 * (math.log(2.0 * x) / r))
+        if span < L:
+            return min(self._wl * math.sqrt(L / (24.0 * (L - span))), self._at_length)
+        return max(EA * (span - L) / L, self._at_length)
+
+    def __call__(self, span: float) -> tuple[float, float]:
+        """(T, dT/dD) at ``span`` m; (0, 0) for a span <= 0."""
+        if span <= 0.0:
+            return 0.0, 0.0
+        t = self._guess(span)
+        d, slope = self.span_and_slope(t)
+        lo, hi = (t, math.inf) if d <= span else (0.0, t)
+        for _ in range(_MAX_NEWTON_STEPS):
+            if abs(d - span) <= _SPAN_RTOL * span:
+                return t, 1.0 / slope
+            newton = t + (span - d) / slope
+            if lo < newton < hi:
+                t = newton
+            else:
+                t = 2.0 * lo if math.isinf(hi) else (0.5 * hi if lo == 0.0 else math.sqrt(lo * hi))
+            d, slope = self.span_and_slope(t)
+            if d < span:
+                lo = t
+            else:
+                hi = t
+            if hi <= math.nextafter(lo, math.inf):
+                return t, 1.0 / slope
+        raise RuntimeError(f"tension did not converge within {_MAX_NEWTON_STEPS} steps for the span {span!r} m (residual {d - span!r} m)")

@@ -161,16 +161,33 @@ def linear_damping_matrix(p: VesselParams) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Hull:
-    """A vessel's dynamics: its parameters, the damping model and the derived matrices."""
+    """A vessel's dynamics: its parameters, the damping model, the water's current and the derived matrices.
+
+    With a current V_c (NED, steady and uniform, ``cfot.plant.environment``) the state's
+    velocities stay those over the ground, nu; the hull meets the water with
+    nu_r = nu - nu_c, nu_c = R(yaw)' V_c, and (Fossen 2011, eq. 10.138 and Property 10.1,
+    which hold for a constant irrotational current)
+
+        M nu_r_dot + C(nu_r) nu_r + D(nu_r) nu_r = tau,    nu_dot = nu_r_dot + nu_c_dot,
+
+    where nu_c_dot = [r v_c, -r u_c, 0] is the body frame turning under the fixed current.
+    A hull at rest in the water (nu_r = 0) with no thrust drifts with it exactly. Without a
+    current (the default) the expressions are the current-free ones, operation for operation.
+    """
 
     params: VesselParams
     damping: Damping = "linear"
+    current: tuple[float, float] = (0.0, 0.0)  # m/s, the water's velocity over the ground (north, east)
     M: np.ndarray = field(init=False, repr=False, compare=False)
     M_inv: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.damping not in DAMPING_KINDS:
             raise ValueError(f"damping must be one of {DAMPING_KINDS}, got {self.damping!r}")
+        current = tuple(float(c) for c in self.current)
+        if len(current) != 2 or not all(math.isfinite(c) for c in current):
+            raise ValueError(f"current must be a finite (north, east) velocity in m/s, got {self.current!r}")
+        object.__setattr__(self, "current", current)
         M = mass_matrix(self.params)
         object.__setattr__(self, "M", M)
         object.__setattr__(self, "M_inv", np.linalg.inv(M))
@@ -204,11 +221,20 @@ class Hull:
         """x_dot = f(x, tau) as a tuple of six expressions (any array-like backend)."""
         _, _, yaw, u, v, r = x
         c, s = cos(yaw), sin(yaw)
-        cu, cv, cr = self.coriolis_times_nu(u, v, r)
-        du, dv, dr = self.damping_times_nu(u, v, r, fabs)
+        drifting = self.current[0] != 0.0 or self.current[1] != 0.0
+        if drifting:  # the body-frame current nu_c = R' V_c; the hydrodynamics see nu_r = nu - nu_c
+            uc = c * self.current[0] + s * self.current[1]
+            vc = -s * self.current[0] + c * self.current[1]
+            ur, vr = u - uc, v - vc
+        else:
+            ur, vr = u, v
+        cu, cv, cr = self.coriolis_times_nu(ur, vr, r)
+        du, dv, dr = self.damping_times_nu(ur, vr, r, fabs)
         rhs = (tau[0] - cu - du, tau[1] - cv - dv, tau[2] - cr - dr)
         Mi = self.M_inv
         acc = tuple(Mi[i, 0] * rhs[0] + Mi[i, 1] * rhs[1] + Mi[i, 2] * rhs[2] for i in range(3))
+        if drifting:
+            acc = (acc[0] + r * vc, acc[1] - r * uc, acc[2])
         return (c * u - s * v, s * u + c * v, r, acc[0], acc[1], acc[2])
 
     def f(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:

@@ -265,8 +265,10 @@ def test_coupled_plant_line_forces_are_gamma_times_tension():
     tension, span, object_force, on_asv = plant.line_forces(obj, asvs)
     _, expected_span = GEOMETRY.lines(offsets)
     np.testing.assert_allclose(span, expected_span, rtol=1e-12)
-    np.testing.assert_allclose(tension[:4], MODEL_SCALE.tension(expected_span[:4]), rtol=1e-12)
-    np.testing.assert_allclose(tension[4], lead.tension(expected_span[4]), rtol=1e-12)
+    # The plant solves D(T) = span by its own scalar Newton, to the same 1e-13 in span as
+    # Catenary.tension: on the elastic part, T ~ EA (D - L) / L, that is ~1e-11 in tension.
+    np.testing.assert_allclose(tension[:4], MODEL_SCALE.tension(expected_span[:4]), rtol=1e-10)
+    np.testing.assert_allclose(tension[4], lead.tension(expected_span[4]), rtol=1e-10)
     np.testing.assert_allclose(object_force, GEOMETRY.gamma(offsets) @ tension, rtol=1e-10, atol=1e-12)
     # Newton's third law, in NED: what the ASVs feel adds up to minus the force on the object.
     np.testing.assert_allclose(on_asv.sum(axis=0), -(R @ object_force[:2]), rtol=1e-10, atol=1e-12)
