@@ -94,7 +94,8 @@ _SHAPES: dict[str, tuple[str | int, ...]] = {
     "moving_obstacle_radii": ("Q",),
 }
 # Drawn when present: ADMM residual norms per iteration at the hardest step.
-_OPTIONAL_KEYS = ("residual_history_primal", "residual_history_dual", "residual_history_step",
+_OPTIONAL_KEYS = ("towline_tension_peak", "towline_snaps",  # the coupled plant's: peaks within each sample, snap loads
+                  "residual_history_primal", "residual_history_dual", "residual_history_step",
                   "primal_tolerance", "dual_tolerance")
 
 
@@ -322,6 +323,17 @@ def _fig12_towline_tension(run, limits: Limits, ax) -> None:
         return
     curves = _towline_plot(run, ax, "towline_tension", 1.0, list(range(run["towline_tension"].shape[1])))
     _limit_lines(ax, None, limits.tension_max, "tension limit")
+    peak = run.get("towline_tension_peak")
+    if peak is not None and peak.shape == run["towline_tension"].shape:  # the coupled plant: the peak within each sample, thin
+        names = _line_names(peak.shape[1])
+        snaps = run.get("towline_snaps", np.zeros_like(peak))
+        for j in range(peak.shape[1]):
+            colour = TOWLINE_COLOURS[j % len(TOWLINE_COLOURS)]
+            ax.stairs(peak[:, j], run["t"], baseline=None, color=colour, lw=0.5, alpha=0.6)
+            at = np.flatnonzero(snaps[:, j] > 0)
+            if at.size:
+                ax.plot(run["t"][at + 1], peak[at, j], "v", color=colour, ms=5, label=f"{names[j]}: {int(snaps[:, j].sum())} snap loads")
+        ax.set_title("thick: at each sample's end; thin: the peak within it; markers: snap loads (slack, then taut)", fontsize=8)
     show_coinciding(ax, curves)
     ax.set_ylabel("tension (N)")
     curve_legend(ax, fontsize=8)

@@ -115,6 +115,9 @@ def summarise(results: Mapping[str, np.ndarray], waypoints: np.ndarray, meta: Ma
         },
         "damping": str(results["damping"]),
     }
+    if "towline_snaps" in results:  # the coupled plant's lines
+        summary["towline_tension_peak_n"] = float(np.max(results["towline_tension_peak"]))
+        summary["snap_loads"] = np.sum(results["towline_snaps"], axis=0).astype(int).tolist()
     summary["complete"] = bool(results.get("complete", True))
     summary["stop_reason"] = str(results.get("stop_reason", ""))
     if "reused_predictions" in results:

@@ -127,3 +127,25 @@ def test_a_line_that_goes_slack_and_taut_again_is_a_snap_load():
     assert list(counter.observe(np.array([[2.0, 2.0], [0.5, 0.005], [0.5, 3.0]]))) == [0, 1]
     assert list(counter.observe(np.array([[0.001, 4.0], [0.9, 4.0], [1.2, 0.0]]))) == [1, 0]
     assert list(counter.count) == [1, 1]
+
+
+def test_the_tension_figure_shows_each_lines_peaks_and_snap_loads():
+    """fig12 draws the coupled plant's peaks within each sample and marks the snap loads, naming their count per line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cfot.figures import draw_figure
+    from tests.test_figures import synthetic_run
+
+    run = synthetic_run()
+    K, M = run["towline_tension"].shape
+    run["towline_tension_peak"] = run["towline_tension"] + 1.0
+    snaps = np.zeros((K, M), int)
+    snaps[[4, 9], 3] = 1
+    run["towline_snaps"] = snaps
+    fig = draw_figure(run, "fig12_towline_tension.png")
+    labels = [t.get_text() for ax in fig.axes for legend in [ax.get_legend()] if legend for t in legend.get_texts()]
+    plt.close(fig)
+    assert any("2 snap loads" in label for label in labels), labels
