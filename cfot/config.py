@@ -60,7 +60,7 @@ class RunSettings:
     object_scale: float = 2.0  # the object is CyberShip II Froude-scaled by this length factor
     damping: str = "linear"  # one of DAMPING_KINDS: "linear" (the paper's) or "nonlinear" (Skjetne et al. 2004)
     coupled_rtol: float = 1e-8  # the coupled plant's integrator (LSODA): relative tolerance on the joint state
-    tension_loop: float = 160.0  # N s/m: the ASVs' onboard tension loop on a taut line's stretch rate (coupled plant; 0: off)
+    tension_loop: float = 320.0  # N s/m: the ASVs' onboard tension loop on a taut line's stretch rate (coupled plant; 0: off)
     max_duration: float = 4 * 3600.0  # s of model time a run may last at most: its records are kept in memory, its realtime run in wall time
 
     def __post_init__(self) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 
 from cfot.agents.controller import AsvController
 from cfot.config import Config, RunSettings
-from cfot.coordinator.allocation import ConstantAllocation, TowlineAllocation
+from cfot.coordinator.allocation import AllocationSettings, ConstantAllocation, TowlineAllocation, lead_offset_on_line
 from cfot.coordinator.negotiation import Coordinator
 from cfot.coordinator.object_mpc import ObjectController
 from cfot.optim.avoidance import Encounter, plan_encounters
@@ -96,7 +96,19 @@ def _rest_offsets(config: Config, g: TowGeometry) -> np.ndarray:
     span = config.allocation.nominal_span
     if config.configuration == "constant":
         return g.constant_offsets()
-    return np.array([g.side_offset_from_spans(span, span, 1), g.side_offset_from_spans(span, span, -1), g.lead_offset()])
+    settings = allocation_settings(config)
+    lead = lead_offset_on_line(g, MODEL_SCALE, settings.lead_tension_min) if settings.lead_on_catenary else g.lead_offset()
+    return np.array([g.side_offset_from_spans(span, span, 1), g.side_offset_from_spans(span, span, -1), lead])
+
+
+def allocation_settings(config: Config) -> AllocationSettings:
+    """The allocation's settings as the run uses them: on the coupled plant, towline
+    configuration, ASV 3 is placed on its line's catenary (``lead_on_catenary``) whatever
+    the table says; on the ideal plant, which has no lines, as the table says (by default
+    at its fixed offset, the paper's)."""
+    if config.plant == "coupled" and config.configuration == "towline":
+        return dataclasses.replace(config.allocation, lead_on_catenary=True)
+    return config.allocation
 
 
 def initial_states(w: World, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -125,8 +137,8 @@ def step_limit(w: World) -> int:
 
 
 def lead_line(geometry: TowGeometry, side: Catenary) -> Catenary:
-    """ASV 3's line: the side lines' make, long enough to span its 1.255 m without sagging much."""
-    return Catenary(length=geometry.lead_distance - 0.004, weight_per_length=side.weight_per_length, axial_stiffness=side.axial_stiffness)
+    """ASV 3's line (``TowGeometry.lead_line``)."""
+    return geometry.lead_line(side)
 
 
 def plant_models(w: World) -> tuple[DiscreteModel, DiscreteModel]:
@@ -153,7 +165,7 @@ def build_plant(w: World) -> Plant:
 def build_coordinator(w: World) -> Coordinator:
     """The coordinator: the object's MPC, the configuration's allocation and the negotiation."""
     config = w.config
-    allocation = ALLOCATIONS[config.configuration](w.geometry, MODEL_SCALE, config.allocation, config.object.horizon)
+    allocation = ALLOCATIONS[config.configuration](w.geometry, MODEL_SCALE, allocation_settings(config), config.object.horizon)
     lo, hi = allocation.envelope()
     controller = ObjectController(w.object_model, lo, hi, config.object, config.admm, OBJECT_LIMITS)
     return Coordinator(controller, allocation, w.reference, w.encounters, w.moving_obstacles, config.admm, w.geometry.n_asv)

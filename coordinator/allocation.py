@@ -52,6 +52,8 @@ class AllocationSettings:
     sqp_iterations: int = 10
     trust_region: float = 3.0  # N, largest tension change of one SQP iteration
     equality_weight: float = 1e6  # penalty on |Gamma F - tau*|^2 (keeps every QP feasible)
+    lead_on_catenary: bool = False  # towline: ASV 3 placed at its line's span for its tension, not at its fixed offset (the coupled plant's runs: cfot.world.allocation_settings)
+    lead_tension_min: float = 0.02  # N: with lead_on_catenary, the tension whose span ASV 3 keeps when its line is given less (a slack line has no span of its own)
 
 
 @dataclass
@@ -225,7 +227,8 @@ class TowlineAllocation:
         self.upper = np.array([t_hi] * 4 + [s.tension_max])
         t_nom = float(catenary.tension(s.nominal_span))
         self.f_hat = np.array([t_nom] * 4 + [0.0])
-        self._terms = compiled(_towline_terms(geometry, catenary).map(horizon))
+        lead = (geometry.lead_line(catenary), s.lead_tension_min) if s.lead_on_catenary else None
+        self._terms = compiled(_towline_terms(geometry, catenary, lead).map(horizon))
         self._F = np.tile(self.f_hat, (horizon, 1))
         self._warm = None
         self.M = M
@@ -334,8 +337,17 @@ def _block_diag(blocks: np.ndarray) -> np.ndarray:
     return out
 
 
-def _towline_terms(geometry: TowGeometry, catenary: Catenary) -> ca.Function:
-    """CasADi: tensions F[5] -> Gamma F, angles, tow forces, spans, offsets, with Jacobians."""
+def lead_offset_on_line(geometry: TowGeometry, catenary: Catenary, tension: float) -> np.ndarray:
+    """ASV 3's place in the object frame when its line (``TowGeometry.lead_line``) holds ``tension`` N."""
+    return np.array([geometry.bow[0] + float(geometry.lead_line(catenary).span(tension)), 0.0])
+
+
+def _towline_terms(geometry: TowGeometry, catenary: Catenary, lead: tuple[Catenary, float] | None = None) -> ca.Function:
+    """CasADi: tensions F[5] -> Gamma F, angles, tow forces, spans, offsets, with Jacobians.
+
+    ``lead``: (ASV 3's line, the least tension whose span it keeps): ASV 3 is placed ahead of
+    the bow at its line's span for max(F[4], that tension); None: at its fixed offset.
+    """
     F = ca.SX.sym("F", 5)
     w, L, EA = catenary.weight_per_length, catenary.length, catenary.axial_stiffness
 
@@ -364,11 +376,18 @@ def _towline_terms(geometry: TowGeometry, catenary: Catenary) -> ca.Function:
             angles.append(ca.atan2(ca.fabs(e[1]), ca.fabs(e[0])))
         spans += [df, da]
         tows.append(tow)
-    lead = geometry.lead_offset()
-    offsets.append(ca.DM(lead))
+    if lead is None:
+        fixed = geometry.lead_offset()
+        offsets.append(ca.DM(fixed))
+        spans.append(ca.DM(fixed[0] - geometry.bow[0]))
+    else:
+        line, floor = lead
+        t_lead = ca.fmax(F[4], floor)
+        d_lead = (2 * t_lead / line.weight_per_length) * ca.asinh(line.weight_per_length * line.length / (2 * t_lead)) + t_lead * line.length / line.axial_stiffness
+        offsets.append(ca.vertcat(geometry.bow[0] + d_lead, 0.0))
+        spans.append(d_lead)
     total += ca.vertcat(F[4], 0, 0)
     tows.append(ca.vertcat(F[4], 0))
-    spans.append(ca.DM(lead[0] - geometry.bow[0]))
     force = total
     angle = ca.vertcat(*angles)
     tow = ca.vertcat(*tows)

@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cfot.plant.catenary import Catenary
+
 
 @dataclass(frozen=True)
 class TowGeometry:
@@ -84,6 +86,10 @@ class TowGeometry:
 
     def lead_offset(self) -> np.ndarray:
         return np.array([self.object_length / 2 + self.lead_distance, 0.0])
+
+    def lead_line(self, side: Catenary) -> Catenary:
+        """ASV 3's line: the side lines' make, long enough to span its 1.255 m without sagging much (4 mm short of it)."""
+        return Catenary(length=self.lead_distance - 0.004, weight_per_length=side.weight_per_length, axial_stiffness=side.axial_stiffness)
 
     def lines(self, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Unit vectors tie -> ASV [M, 2] and horizontal spans [M] for ASV offsets [3, 2]."""

@@ -260,3 +260,22 @@ def test_towline_allocation_checks_the_horizon():
     allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, SETTINGS, H)
     with pytest.raises(ValueError, match="steps"):
         allocation.allocate(np.zeros((H + 1, 3)))
+
+
+def test_with_the_lead_on_its_catenary_asv3_sits_at_its_lines_span_for_its_tension(towline_envelope):
+    """lead_on_catenary (the coupled plant's runs): ASV 3 is placed ahead of the bow at its
+    line's span for its tension (the least tension's span below ``lead_tension_min``), so
+    that where the coupled plant's line pulls with the allocated tension is where ASV 3 is told to be."""
+    import dataclasses
+
+    settings = dataclasses.replace(SETTINGS, lead_on_catenary=True)
+    allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, settings, H)
+    result = allocation.allocate(box_cases(*towline_envelope, seed=52))
+    lead = GEOMETRY.lead_line(MODEL_SCALE)
+    assert result.tension[:, 4].min() < settings.lead_tension_min < result.tension[:, 4].max()
+    expected = GEOMETRY.bow[0] + lead.span(np.maximum(result.tension[:, 4], settings.lead_tension_min))
+    np.testing.assert_allclose(result.offsets[:, 2, 0], expected, rtol=1e-12)
+    np.testing.assert_allclose(result.span[:, 4], expected - GEOMETRY.bow[0], rtol=1e-12)
+    np.testing.assert_allclose(result.offsets[:, 2, 1], 0.0, atol=0)
+    for h in range(H):
+        np.testing.assert_allclose(GEOMETRY.gamma(result.offsets[h]) @ result.tension[h], result.force[h], atol=1e-9)

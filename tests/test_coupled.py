@@ -24,7 +24,7 @@ UNDAMPED = dataclasses.replace(CYBERSHIP_II, **{name: 0.0 for name in DAMPING_FI
 GEOMETRY = TowGeometry()
 
 
-def plant(params=CYBERSHIP_II, rtol: float = 1e-8, damping: float = 160.0) -> CoupledPlant:
+def plant(params=CYBERSHIP_II, rtol: float = 1e-8, damping: float = 320.0) -> CoupledPlant:
     return CoupledPlant(
         DiscreteModel(Hull(froude_scaled(params, 2.0, "object")), 1.0),
         DiscreteModel(Hull(params), 1.0),
@@ -113,9 +113,9 @@ def test_without_damping_the_hulls_and_their_lines_conserve_energy_to_the_integr
 
 def test_the_onboard_loop_damps_the_asv_on_its_line():
     """A side ASV let go 1 cm beyond its line's rest span rings at ~0.85 s with its hull's
-    damping alone; with the loop (160 N s/m) its tension settles within a few seconds."""
+    damping alone; with the loop (320 N s/m) its tension settles within a few seconds."""
     ringing = []
-    for damping in (0.0, 160.0):
+    for damping in (0.0, 320.0):
         out = tow(plant(damping=damping), 10, kick=0.0)
         tensions = np.array([s.tension_peak[0] - s.tension[0] for _, _, s in out[5:]])  # a line's swing within a sample
         ringing.append(tensions.max())
