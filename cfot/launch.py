@@ -155,7 +155,7 @@ def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: 
         if name == "plant":
             role = ["plant", "--plant", options.plant] + (["--out", options.out] if options.out else [])
         elif name == "coordinator":
-            role = ["coordinator"]
+            role = ["coordinator", "--plant", options.plant]  # its allocation places ASV 3 by the plant's lines
         else:
             role = ["agent", "--id", name.split("/")[1]]
         out[name] = base + role + _common(options) + links_of[name] + secure_flags + link_flags
