@@ -30,6 +30,7 @@ from cfot.plant.environment import EnvironmentSettings
 from cfot.plant.reference import ReferenceSettings
 from cfot.plant.scenario import Scenario, ScenarioError, load_scenario, override
 from cfot.plant.simulator import PLANT_KINDS
+from cfot.plant.tension_loop import TensionLoopSettings
 from cfot.plant.vessel import DAMPING_KINDS
 from cfot.protocol.faults import Fault, FaultPlan, FaultRule, load_rules
 from cfot.protocol.silence import DEFAULT_THRESHOLD as DEFAULT_SILENCE
@@ -66,6 +67,9 @@ class RunSettings:
     def __post_init__(self) -> None:
         if self.damping not in DAMPING_KINDS:
             raise ValueError(f"run.damping must be one of {DAMPING_KINDS}, got {self.damping!r}")
+        if not (math.isfinite(self.coupled_rtol) and 0.0 < self.coupled_rtol < 1e-3):
+            raise ValueError(f"run.coupled_rtol must be a relative tolerance within (0, 1e-3), got {self.coupled_rtol!r}")
+        TensionLoopSettings(damping=self.tension_loop)  # ValueError naming damping
 
 
 @dataclass(frozen=True)
