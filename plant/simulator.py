@@ -21,8 +21,8 @@ is smooth, BDF where it turns stiff, the step chosen to a relative tolerance of 
 with each line's tension solved from its span at every evaluation (``ScalarTension``).
 The tensions are read 50 times a sample for their peaks and the snap loads
 (``cfot.plant.snap_loads``). The mean force on the object over the sample is integrated
-with the state. Tightening the tolerance a hundredfold moves the trajectory by less than
-1e-9 m (``tests/test_coupled.py``).
+with the state. Tightening the tolerance a hundredfold moved the trajectory of eight
+seconds of towing with a jerk by 4e-9 m (``tests/test_coupled.py`` bounds it at 1e-4 m).
 
 Both plants move the hulls in the scenario's current, if it has one (``[environment]``):
 their models are the controllers' with the current added (``cfot.world.plant_models``).
