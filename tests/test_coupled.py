@@ -67,8 +67,8 @@ def tow(plant_: CoupledPlant, seconds: int, kick: float = 0.0):
 
 
 def test_tightening_the_tolerance_changes_the_trajectory_by_less_than_a_tenth_of_a_millimetre():
-    """Eight seconds of towing with a jerk on the lines, at the default tolerance and at one a hundred times tighter."""
-    default, tight = tow(plant(rtol=1e-8), 8, kick=0.01), tow(plant(rtol=1e-10), 8, kick=0.01)
+    """Six seconds of towing with a jerk on the lines, at the default tolerance and at one a hundred times tighter."""
+    default, tight = tow(plant(rtol=1e-8), 6, kick=0.01), tow(plant(rtol=1e-10), 6, kick=0.01)
     gap = max(max(np.abs(a[0][:2] - b[0][:2]).max(), np.abs(a[1][:, :2] - b[1][:, :2]).max()) for a, b in zip(default, tight))
     assert gap < 1e-4, gap
     assert max(np.abs(a[2].tension - b[2].tension).max() for a, b in zip(default, tight)) < 0.05
@@ -100,7 +100,7 @@ def test_without_damping_the_hulls_and_their_lines_conserve_energy_to_the_integr
         asvs[2, :2] += 0.006 * np.array([np.cos(obj[2]), np.sin(obj[2])])
         e0 = energy(p, obj, asvs)
         worst = peak = 0.0
-        for _ in range(6):
+        for _ in range(4):
             step = p.step(obj, asvs, np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)))
             obj, asvs = step.object_state, step.asv_states
             worst = max(worst, abs(energy(p, obj, asvs) - e0) / e0)

@@ -16,16 +16,16 @@ SHORT_TOW = """\
 name = "short_tow"
 dt = 1.0
 speed = 0.5
-waypoints = [[0.0, 0.0], [6.0, 1.0]]
+waypoints = [[0.0, 0.0], [5.0, 0.5]]
 [environment]
 current_speed = 0.05
-current_direction = 270.0
+current_direction = 0.0
 """
 
 
 @pytest.mark.slow
 def test_a_distributed_coupled_run_in_a_current_repeats_the_one_process_run(tmp_path):
-    """Towline configuration, coupled plant, a 0.05 m/s current flowing west: every process
+    """Towline configuration, coupled plant, a 0.05 m/s current flowing north: every process
     of its own gives the one-process trajectories to within 1e-6 m, the same negotiation and
     the same tension peaks and snap loads."""
     scenario = tmp_path / "short_tow.toml"
@@ -39,10 +39,10 @@ def test_a_distributed_coupled_run_in_a_current_repeats_the_one_process_run(tmp_
         text=True,
         timeout=600,
     )
-    assert done.returncode in (0, 1), done.stderr[-2000:]
+    assert done.returncode == 0, done.stderr[-2000:]
     d = np.load(out / "results.npz")
     r = in_process
-    assert bool(d["reached_goal"]) == bool(r["reached_goal"])
+    assert bool(d["reached_goal"]) and bool(r["reached_goal"])
     assert d["object_state"].shape == r["object_state"].shape
     assert np.abs(d["object_state"][:, :2] - r["object_state"][:, :2]).max() <= 1e-6
     assert np.abs(d["asv_state"][:, :, :2] - r["asv_state"][:, :, :2]).max() <= 1e-6
