@@ -14,7 +14,9 @@ At its end every process of a distributed run logs one line of totals and, with
   codes: ``stale`` counts the duplicates refused, ``overflow`` the samples a full queue
   lost) and ``by_key`` (the same counts for each key they came on), and ``silences``:
   each peer that went silent (``protocol.silence``), from when (``from_t`` simulated s,
-  ``from_wall`` s since the epoch) and until when it was heard again (``to_t``, ``to_wall``).
+  ``from_wall`` s since the epoch) and until when it was heard again (``to_t``, ``to_wall``);
+  and ``published``: for each key it put on, ``count``, ``first_seq`` and ``last_seq``
+  (what an observer's count is checked against).
 
 While it runs, every ``LINK_EVERY`` steps, each process logs a line of the same counts
 by reason and key and writes its ``<name>.link.json`` as it stands (:class:`LinkReport`),
@@ -53,7 +55,7 @@ def record_of(me: Participant) -> dict:
         for selector, stats in me.inbox_stats().items()
     }
     silences = [dict(s) for s in me.silence.silences] if me.silence is not None else []
-    return {"participant": me.sender, "seed": me.faults.plan.seed, "injected": me.faults.totals(), "inbox": inboxes, "silences": silences}
+    return {"participant": me.sender, "seed": me.faults.plan.seed, "injected": me.faults.totals(), "inbox": inboxes, "silences": silences, "published": me.published()}
 
 
 def counts_line(record: dict) -> str:

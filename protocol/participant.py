@@ -493,6 +493,7 @@ class Participant:
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._keys: dict[Kind, str] = {}  # the key of each kind this participant has published
+        self._published: dict[str, list[int]] = {}  # key -> [messages put, first seq, last seq]
         self._subscriptions: list[Subscription] = []
         self._presences: list[Presence] = []
         self._alarm = _Alarm(session)  # its thread starts with the first wait
@@ -519,6 +520,12 @@ class Participant:
                 name = f"{subscription.selector}#{n}"
             out[name] = subscription.inbox.stats()
         return out
+
+    def published(self) -> dict[str, dict[str, int]]:
+        """What this participant has put, by key: ``count``, ``first_seq`` and ``last_seq``
+        (for an observer's count of what reached it, ``cfot.link_record``)."""
+        with self._lock:
+            return {key: {"count": n, "first_seq": first, "last_seq": last} for key, (n, first, last) in self._published.items()}
 
     def key(self, topic: str) -> str:
         """The key on which this participant publishes ``topic``."""
@@ -570,6 +577,12 @@ class Participant:
                 publisher.put(data)
             except zenoh.ZError as error:
                 raise SessionError(f"could not put on {key!r}: {error}") from error
+            counts = self._published.get(key)
+            if counts is None:
+                self._published[key] = [1, seq, seq]
+            else:
+                counts[0] += 1
+                counts[2] = seq
         # put() hands the message to zenoh's transmit thread, which the kernel tends to wake
         # on this CPU: a caller that computes on at once delays the send by up to a
         # scheduler tick (~1 ms measured). Yielding lets the transmit thread run first; a
