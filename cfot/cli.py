@@ -5,6 +5,9 @@
     cfot simulate [--scenario NAME|FILE] [--config ...] [--plant ...] [--out DIR]: the same in one process
     cfot plant | coordinator | agent --id I   one participant of a distributed run (with the Zenoh flags)
     cfot router   a Zenoh router in a process of its own
+    cfot monitor  [--run ID] [--json --duration S]   watch a run live, read-only
+    cfot record FILE.mcap [--run ID]   record a run started elsewhere; cfot run --record FILE.mcap records its own
+    cfot replay FILE.mcap --out DIR   results.npz, summary.json and figures from a recording; cfot inspect FILE.mcap
     cfot certs DIR [--agents N] [--monitors M]   a certificate authority and each participant's certificate
     (run, plant, coordinator, agent and router take --secure DIR: TLS, mutual authentication, access control)
     cfot animate DIR [--format gif|mp4]   the run in DIR as a moving picture
@@ -383,14 +386,22 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("run: --links udp is for plain runs: secure mode's links are tls/ only")
     if args.router and args.links != "tcp":
         raise UsageError("run: --links udp is peer to peer only: Zenoh 1.10 keeps one link per client of a router, so the samples would all go on TCP")
-    _secure(args.secure, participants(N_ASV, args.router))
+    _secure(args.secure, participants(N_ASV, args.router) + (["monitor/1"] if args.record and args.router else []))
+    listen = _door_endpoints(args)
+    record = _record_target(args.record, config, _recording_settings(args)) if args.record else None
     _make_out(out)
     results_file = out / "results.npz"
     results_file.unlink(missing_ok=True)
     bar, update = _progress_bar(f"{scenario.name} ({args.config}, {args.plant}, distributed)", args.quiet)
+    from cfot.protocol.errors import SessionError
+
     try:
         with bar:
-            outcome = launch(options, n_asv=N_ASV, router=args.router, log_dir=out / "logs", on_progress=update, secure=args.secure, faults=faults, links=args.links)
+            outcome = launch(options, n_asv=N_ASV, router=args.router, log_dir=out / "logs", on_progress=update, secure=args.secure, faults=faults,
+                             links=args.links, listen=listen, record=record)
+    except SessionError as err:  # the door or the recorder could not open (a port in use)
+        print(f"cfot: run: {err}", file=sys.stderr)
+        return 1
     except LaunchError as err:
         print(f"cfot run: {err}; every process it started is stopped", file=sys.stderr)
         _report_partial(results_file, config, out, args)
@@ -404,6 +415,153 @@ def _run(args: argparse.Namespace) -> int:
         return 3
     results = _with_force_limits(results_file, config, build)
     return _report(results, config, out, args, _run_meta(args, out))
+
+
+def _door_endpoints(args: argparse.Namespace) -> tuple[str, ...]:
+    """``cfot run --listen``'s endpoints, checked (UsageError naming a refused one)."""
+    from cfot.protocol.errors import ConfigError
+    from cfot.protocol.secure import check_tls
+    from cfot.protocol.session import check_endpoint
+
+    listen = tuple(args.listen or ())
+    try:
+        for endpoint in listen:
+            check_endpoint(endpoint, "--listen")
+        if args.secure and (listen or args.record) and not args.router:
+            raise ConfigError("--listen and --record with --secure need --router: a peer trusts no router certificate, and the door is a router")
+        if args.secure and listen:
+            check_tls(list(listen), "listen")
+    except ConfigError as err:
+        raise UsageError(f"run: {err}") from None
+    return listen
+
+
+def _recording_file(text: str, flag: str) -> Path:
+    """An MCAP file to write, checked before anything starts: not a directory, in a writable directory."""
+    path = Path(text)
+    if path.suffix != ".mcap":
+        raise UsageError(f"{flag} {path}: a recording's name ends in .mcap")
+    if path.is_dir():
+        raise UsageError(f"{flag} {path}: is a directory")
+    if not path.parent.is_dir():
+        raise UsageError(f"{flag} {path}: {path.parent} is not a directory")
+    if not os.access(path.parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise UsageError(f"{flag} {path}: cannot be written")
+    return path
+
+
+def _recording_settings(args: argparse.Namespace) -> dict:
+    """The run's choices a recording keeps beside the scenario (``cfot.settings``)."""
+    names = ("run", "scenario", "config", "plant", "clock", "time_scale", "deadline", "drop", "delay", "duplicate", "reorder", "seed", "faults")
+    out = {name: getattr(args, name) for name in names if hasattr(args, name)}
+    out["configuration"] = out.pop("config")
+    out.setdefault("plant", "ideal")
+    return out
+
+
+def _record_target(text: str, config: Config, options: dict):
+    from cfot.door import RecordTarget
+    from cfot.recording import settings_of
+
+    path = _recording_file(text, "--record")
+    scenario_text = Path(config.scenario.source).read_text()
+    return RecordTarget(path, scenario_text, settings_of(config, options))
+
+
+def _observer_config(args: argparse.Namespace):
+    from cfot.observe import MONITOR_ID, observer_config
+    from cfot.protocol.errors import ConfigError
+    from cfot.protocol.session import ConnectionSettings
+
+    _secure(args.secure, [MONITOR_ID])
+    try:
+        return observer_config(ConnectionSettings.from_args(args))
+    except ConfigError as err:
+        raise UsageError(f"{args.command}: {err}") from None
+
+
+def _monitor(args: argparse.Namespace) -> int:
+    if args.foxglove is not None:
+        return _foxglove_monitor(args)
+    from cfot.observe import monitor_main
+    from cfot.protocol.errors import SessionError
+    from cfot.summary import planned_path
+    from cfot.world import build_world
+
+    config = _config(args)
+    zconfig = _observer_config(args)
+    path = planned_path({"reference": build_world(config).reference.position})
+    try:
+        return monitor_main(zconfig, args.run, path, args.duration, args.json, args.refresh)
+    except SessionError as err:
+        print(f"cfot: monitor: {err}", file=sys.stderr)
+        return 1
+
+
+def _record(args: argparse.Namespace) -> int:
+    from cfot.observe import record_main
+    from cfot.protocol.errors import SessionError
+    from cfot.recording import settings_of
+
+    config = _config(args)
+    path = _recording_file(args.file, "FILE")
+    zconfig = _observer_config(args)
+    settings = settings_of(config, _recording_settings(args))
+    try:
+        return record_main(zconfig, args.run, path, Path(config.scenario.source).read_text(), settings, args.duration)
+    except SessionError as err:
+        print(f"cfot: record: {err}", file=sys.stderr)
+        return 1
+
+
+def _open_recording(text: str):
+    from cfot.recording import RecordingError, open_recording
+
+    if not Path(text).is_file():
+        raise UsageError(f"{text}: no such file")
+    try:
+        return open_recording(text)
+    except RecordingError as err:
+        raise UsageError(str(err)) from None
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from cfot.recording import RecordingError
+    from cfot.replay import replay
+
+    recording = _open_recording(args.file)
+    out = _out_dir(args.out, f"runs/replay-{Path(args.file).stem}")
+    try:
+        result = replay(recording)
+    except RecordingError as err:
+        raise UsageError(str(err)) from None
+    _make_out(out)
+    np.savez_compressed(out / "results.npz", **result.results)
+    if result.missing_commands:
+        print(f"cfot replay: {result.missing_commands} steps lack a recorded command: the last one stands in (the plant's autopilot is not replayed)", file=sys.stderr)
+    meta = {"clock": recording.settings.get("clock"), "distributed": True, "replayed_from": str(args.file),
+            "missing_commands": result.missing_commands, "state_mismatches": result.state_mismatches}
+    return _report(result.results, result.config, out, args, meta)
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from cfot.replay import inspect
+
+    recording = _open_recording(args.file)
+    found = inspect(recording)
+    snapshot = found.traffic.snapshot()
+    snapshot["invalid"] = found.invalid
+    if args.json:
+        print(json.dumps(snapshot, indent=1))
+        return 0
+    from rich.console import Console
+
+    from cfot.monitor_view import render
+
+    Console(width=None if sys.stdout.isatty() else 150).print(render(snapshot))
+    invalid = sum(found.invalid.values())
+    print(f"{len(recording.entries)} entries; {invalid} messages that do not fit their channel" + (f": {found.invalid}" if invalid else ""))
+    return 0
 
 
 def _run_meta(args: argparse.Namespace, out: Path) -> dict:
@@ -515,13 +673,6 @@ def _port(text: str) -> int:
     return value
 
 
-def _monitor(args: argparse.Namespace) -> int:
-    """``cfot monitor``: in this build, only its Foxglove mode."""
-    if args.foxglove is None:
-        raise UsageError("monitor: give --foxglove [PORT] (a Foxglove WebSocket server of the run)")
-    return _foxglove_monitor(args)
-
-
 def _foxglove_monitor(args: argparse.Namespace) -> int:
     """``cfot monitor --foxglove [PORT]``: the live run over the Foxglove WebSocket protocol, until it ends."""
     import signal
@@ -629,8 +780,15 @@ DESCRIPTIONS = {
     "export": "A recording (cfot record, cfot run --record) as an MCAP file Foxglove reads: the scene (hulls, towlines, "
     "obstacles, the reference path) as foxglove.SceneUpdate, the vessels' frames and poses, the log, and plots of the ADMM "
     "residuals, iterations and towline tensions as JSON with their JSON Schemas.",
-    "monitor": "Watch a run from outside, read-only (no publisher, no liveliness token). --foxglove [PORT]: serve it live over "
-    "the Foxglove WebSocket protocol (the scene, poses, frames, plots and log of cfot export), until the run ends.",
+    "monitor": "Watch a run from outside, read-only (no publisher, no liveliness token): its participants, the traffic of every key "
+    "(rates, latencies, messages lost, refusals by reason) and the negotiation of every step, live, or as JSON with --json. Joins as a "
+    "client of --connect ENDPOINT (what cfot run --listen prints), retrying it for 30 s; ends when the run ends, after --duration or at a signal. --foxglove [PORT]: serve it live over the Foxglove WebSocket "
+    "protocol instead (the scene, poses, frames, plots and log of cfot export).",
+    "record": "Record a run started elsewhere into an MCAP file: every message on its keys (the wire bytes, the receive time), its "
+    "liveliness changes and refused samples, and --scenario/--config/--plant as the run's metadata (they are not on the wire).",
+    "replay": "Rebuild a run's results.npz, summary.json and figures from its recording alone (the scenario and settings in its metadata).",
+    "inspect": "Read a recording: per key the messages, rates, latencies, messages lost and refusals, the negotiation per step, "
+    "and the messages that do not decode or fit their channel's schema.",
     "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle. campaign: seeded harbours (routes, obstacles, traffic) run in parallel, with a table of outcomes.",
 }
 
@@ -655,8 +813,40 @@ def parser() -> argparse.ArgumentParser:
                       help="SIGKILL NAME (coordinator, agent/I, plant) at simulated time T s; restart it R simulated s later")
     runp.add_argument("--freeze", action="append", default=[], metavar="NAME@T:D",
                       help="SIGSTOP NAME (coordinator, agent/I) at simulated time T s, SIGCONT D simulated s later")
+    runp.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                      help="make the run joinable at ENDPOINT (repeatable), e.g. tcp/127.0.0.1:7447: cfot monitor --connect ENDPOINT attaches")
+    runp.add_argument("--record", metavar="FILE.mcap", default=None, help="record every message of the run into FILE.mcap (cfot replay, cfot inspect)")
     _log_flag(runp)
     runp.set_defaults(func=_run)
+    for name in ("monitor", "record"):
+        text = {"monitor": "watch a run live (read-only)", "record": "record a run into an MCAP file"}[name]
+        obs = sub.add_parser(name, help=text, description=DESCRIPTIONS[name])
+        if name == "record":
+            obs.add_argument("file", metavar="FILE.mcap", help="the recording to write")
+        obs.add_argument("--run", default="cfot", help="run id: the Zenoh key namespace cfot/<run>/ (default cfot)")
+        _scenario_flags(obs)
+        obs.add_argument("--clock", choices=CLOCKS, default="lockstep", help=argparse.SUPPRESS if name == "monitor" else "the run's clock, for the recording's settings")
+        obs.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: when the run ends, or at a signal)")
+        if name == "monitor":
+            obs.add_argument("--json", action="store_true", help="no live view: print every figure as JSON at the end")
+            obs.add_argument("--refresh", type=_seconds, default=4.0, help="live view refreshes per second (default 4)")
+            obs.add_argument("--foxglove", type=_port, nargs="?", const=8765, default=None, metavar="PORT",
+                             help="serve the run over the Foxglove WebSocket protocol on PORT instead (default 8765; 0: any free port, printed)")
+            obs.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST", help="the address the Foxglove server listens on (default 127.0.0.1)")
+        add_connection_arguments(obs)
+        _log_flag(obs)
+        obs.set_defaults(func=_monitor if name == "monitor" else _record)
+    rep = sub.add_parser("replay", help="rebuild results.npz, summary.json and the figures from a recording", description=DESCRIPTIONS["replay"])
+    rep.add_argument("file", metavar="FILE.mcap", help="a recording (cfot record, cfot run --record)")
+    rep.add_argument("--out", help="output directory (default runs/replay-<file>)")
+    rep.add_argument("--no-figures", action="store_true", help="write results.npz and summary.json only")
+    _log_flag(rep)
+    rep.set_defaults(func=_replay)
+    ins = sub.add_parser("inspect", help="per key the counts, gaps, refusals and latencies of a recording", description=DESCRIPTIONS["inspect"])
+    ins.add_argument("file", metavar="FILE.mcap", help="a recording (cfot record, cfot run --record)")
+    ins.add_argument("--json", action="store_true", help="the figures as JSON")
+    _log_flag(ins)
+    ins.set_defaults(func=_inspect)
     sim = sub.add_parser("simulate", help="the transport system in one process", description=DESCRIPTIONS["simulate"])
     _scenario_flags(sim)
     sim.add_argument("--out", help="output directory (default runs/<scenario>-<config>-<plant>)")
@@ -710,16 +900,6 @@ def parser() -> argparse.ArgumentParser:
     exp.add_argument("--foxglove", metavar="OUT.mcap", required=True, help="the Foxglove file to write (replaced if it exists)")
     _log_flag(exp)
     exp.set_defaults(func=_export)
-    mon = sub.add_parser("monitor", help="watch a run live (read-only)", description=DESCRIPTIONS["monitor"])
-    mon.add_argument("--run", default="cfot", help="run id: the Zenoh key namespace cfot/<run>/ (default cfot)")
-    _scenario_flags(mon)
-    mon.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S seconds (default: when the run ends, or at a signal)")
-    mon.add_argument("--foxglove", type=_port, nargs="?", const=8765, default=None, metavar="PORT",
-                     help="serve the run over the Foxglove WebSocket protocol on PORT (default 8765; 0: any free port, printed)")
-    mon.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST", help="the address the Foxglove server listens on (default 127.0.0.1)")
-    add_connection_arguments(mon)
-    _log_flag(mon)
-    mon.set_defaults(func=_monitor)
     study = sub.add_parser("study", help="studies of the method", description=DESCRIPTIONS["study"])
     study.add_argument("name", choices=("linearization", "campaign"), help="linearization: Appendix A's linearisation errors; campaign: seeded harbours")
     study.add_argument("--out", help="output directory (default runs/linearization, runs/campaign-<seed>-<config>)")

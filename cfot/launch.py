@@ -36,6 +36,7 @@ from cfot.record import PROGRESS_PREFIX, Progress
 from cfot.stopping import LAUNCHER_ENV, SIGNALS, StopRequests
 
 if TYPE_CHECKING:
+    from cfot.door import RecordTarget
     from cfot.protocol.secure import Credentials
 
 
@@ -124,8 +125,13 @@ def endpoints_of(host_port: str, links: str = "tcp", secure: bool = False) -> li
     return [f"tcp/{host_port}"]
 
 
-def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: str | None = None, links: str = "tcp") -> dict[str, list[str]]:
-    """The command line of every participant (and of the router), by name."""
+def commands(
+    options: ProcessOptions, n_asv: int, router: bool = False, secure: str | None = None, links: str = "tcp", door: str | None = None, listen: tuple[str, ...] = ()
+) -> dict[str, list[str]]:
+    """The command line of every participant (and of the router), by name.
+
+    ``door``: peer to peer, an endpoint every participant connects to as well (the run's
+    door, ``cfot.door``); ``listen``: with a router, more endpoints it listens on."""
     names = participants(n_asv)
     ports = free_ports(len(names) + 1, udp=links == "udp")
     base = [sys.executable, "-m", "cfot.cli"]
@@ -136,7 +142,7 @@ def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: 
         if links != "tcp":  # measured: every sample went on the TCP link
             raise ValueError("--links udp is peer to peer only: Zenoh 1.10 keeps one link per client of a router, so the samples would all go on TCP")
         router_endpoint = endpoints_of(f"127.0.0.1:{ports[-1]}", links, bool(secure))[0]
-        out["router"] = base + ["router", "--listen", router_endpoint] + secure_flags
+        out["router"] = base + ["router", "--listen", router_endpoint] + [flag for e in listen for flag in ("--listen", e)] + secure_flags
         links_of = {name: ["--mode", "client", "--connect", router_endpoint, "--no-multicast-scouting"] for name in names}
     else:
         endpoints = {name: endpoints_of(f"127.0.0.1:{port}", links, bool(secure)) for name, port in zip(names, ports)}
@@ -150,7 +156,7 @@ def commands(options: ProcessOptions, n_asv: int, router: bool = False, secure: 
             for other in names[:n] if links == "udp" else names:
                 if other != name:
                     flags += [f for e in endpoints[other] for f in ("--connect", e)]
-            links_of[name] = flags
+            links_of[name] = flags + (["--connect", door] if door else [])
     for name in names:
         if name == "plant":
             role = ["plant", "--plant", options.plant] + (["--out", options.out] if options.out else [])
@@ -186,6 +192,8 @@ def launch(
     secure: str | None = None,
     faults: tuple[ProcessFault, ...] = (),
     links: str = "tcp",
+    listen: tuple[str, ...] = (),
+    record: RecordTarget | None = None,
 ) -> Outcome:
     """Start everyone, wait for the plant; return how it ended.
 
@@ -198,18 +206,26 @@ def launch(
     reports (in a reader thread). ``secure``: a directory of certificates, for TLS links
     and access control (checked by the caller). ``faults`` are carried out when the plant's
     simulated time reaches them (``cfot.process_faults``). ``links``: "tcp", or "udp" for the
-    samples best effort on Zenoh UDP links (``endpoints_of``).
+    samples best effort on Zenoh UDP links (``endpoints_of``). ``listen``: endpoints where the
+    run can be joined (``cfot.door``); ``record``: an MCAP file to record it into, opened
+    before any participant starts.
     """
+    from cfot.door import Door
+
     children: list[Child] = []
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
-    argvs = commands(options, n_asv, router, secure, links)
-    argvs["plant"] = argvs["plant"] + ["--progress"] + expect_flags(faults)
     clock = _SimulatedTime(on_progress)
     on_progress = clock.update
-    with StopRequests() as stop:
+    with StopRequests() as stop, Door(options.run, listen, router, secure, record) as door:
+        argvs = commands(options, n_asv, router, secure, links, door.endpoint, listen)  # the door's port is taken by now
+        argvs["plant"] = argvs["plant"] + ["--progress"] + expect_flags(faults)
+        if router:  # first: the clients, and a recorder, connect to it
+            argvs = {"router": argvs["router"]} | {name: argv for name, argv in argvs.items() if name != "router"}
         try:
             for name, argv in argvs.items():
                 children.append(_start(name, argv, env, log_dir))
+                if name == "router":
+                    door.open(argvs["router"][argvs["router"].index("--listen") + 1])
             plant = next(c for c in children if c.name == "plant")
             plant_done = threading.Event()
             reader = threading.Thread(target=_read_progress, args=(plant.process.stdout, on_progress, plant_done), name="cfot-progress", daemon=True)

@@ -1,0 +1,109 @@
+"""``cfot monitor`` and ``cfot record``: watch a run from outside, or write it to an MCAP file.
+
+Both join the run read-only through a :class:`cfot.tap.Tap` (no publisher, no liveliness
+token), by default as a zenoh client of the endpoint given (``--connect``: what ``cfot
+run --listen`` prints), retrying it for up to ``CONNECT_RETRY_MS`` so that either may
+be started before the run. Each ends on SIGINT, SIGTERM or SIGHUP, after ``--duration``
+seconds, or once the run has ended (the plant's last word heard and every participant
+gone).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+import zenoh
+
+from cfot.protocol import zconfig
+from cfot.protocol.session import ConnectionSettings, open_session, zenoh_config
+from cfot.stopping import StopRequests
+from cfot.tap import Tap
+from cfot.traffic import Traffic
+
+CONNECT_RETRY_MS = 30_000  # ms a client retries the endpoint it connects to before its session fails to open
+POLL = 0.1  # s between two looks at the run's end
+DRAIN = 0.5  # s given, once the run has ended, to what is still on its way
+MONITOR_ID = "monitor/1"  # the certificate a monitor or a recorder presents in secure mode
+
+
+def observer_config(connection: ConnectionSettings, identity: str = MONITOR_ID) -> zenoh.Config:
+    """The zenoh config of an observer: a client unless told otherwise, retrying its endpoint (ConfigError if refused)."""
+    if connection.mode is None and connection.config_file is None:
+        connection = ConnectionSettings(
+            mode="client", listen=connection.listen, connect=connection.connect, config_file=None,
+            multicast_scouting=connection.multicast_scouting, secure=connection.secure,
+        )
+    config = zenoh_config(connection, identity)
+    if connection.config_file is None and connection.connect:
+        zconfig.write(config, "connect/timeout_ms", CONNECT_RETRY_MS, "connect/timeout_ms")
+        zconfig.write(config, "connect/exit_on_failure", True, "connect/exit_on_failure")
+        zconfig.write(config, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}, "connect/retry")
+    return config
+
+
+def _watch(stop: StopRequests, traffic: Traffic, duration: float | None, tick=None) -> str:
+    """Wait until a signal, the duration or the run's end; why it ended."""
+    started = time.monotonic()
+    ended_at = None
+    while stop.reason is None:
+        if tick is not None:
+            tick()
+        if duration is not None and time.monotonic() - started >= duration:
+            return f"{duration:g} s"
+        if traffic.ended:
+            ended_at = ended_at or time.monotonic()
+            if time.monotonic() - ended_at >= DRAIN:
+                return "the run ended"
+        time.sleep(POLL)
+    return stop.reason
+
+
+def monitor_main(config: zenoh.Config, run: str, path, duration: float | None, as_json: bool, refresh: float = 4.0) -> int:
+    """Watch ``run``: a live view on the terminal, or (``as_json``) the figures as JSON on standard output at the end."""
+    traffic = Traffic(run, path)
+    with StopRequests() as stop, open_session(config) as session:
+        tap = Tap(session, run, [traffic])
+        try:
+            if as_json:
+                why = _watch(stop, traffic, duration)
+            else:
+                from rich.live import Live
+
+                from cfot.monitor_view import render
+
+                with Live(render(traffic.snapshot()), refresh_per_second=refresh, screen=False, transient=False) as live:
+                    why = _watch(stop, traffic, duration, tick=lambda: live.update(render(traffic.snapshot())))
+        finally:
+            tap.close()
+    snapshot = traffic.snapshot()
+    if as_json:
+        snapshot["ended_by"] = why
+        print(json.dumps(snapshot, indent=1))
+    else:
+        print(f"cfot monitor: {why}", file=sys.stderr)
+    return 0
+
+
+def record_main(config: zenoh.Config, run: str, out: Path, scenario_text: str, settings: Mapping[str, str], duration: float | None) -> int:
+    """Record ``run`` into ``out`` (MCAP) until a signal, the duration or the run's end."""
+    from cfot.recording import McapSink
+
+    traffic = Traffic(run)
+    with open(out, "wb") as stream:
+        sink = McapSink(stream, run, scenario_text, settings)
+        try:
+            with StopRequests() as stop, open_session(config) as session:
+                tap = Tap(session, run, [traffic, sink])
+                print(f"cfot record: recording run {run!r} into {out}", file=sys.stderr, flush=True)
+                try:
+                    why = _watch(stop, traffic, duration)
+                finally:
+                    tap.close()
+        finally:
+            sink.close()
+    print(f"cfot record: {why}: {sink.written} messages on {len(traffic.keys)} keys, {sink.refused} refused, written to {out}", file=sys.stderr)
+    return 0
