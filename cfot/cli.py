@@ -386,8 +386,8 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("run: --links udp is for plain runs: secure mode's links are tls/ only")
     if args.router and args.links != "tcp":
         raise UsageError("run: --links udp is peer to peer only: Zenoh 1.10 keeps one link per client of a router, so the samples would all go on TCP")
-    _secure(args.secure, participants(N_ASV, args.router) + (["monitor/1"] if args.record and args.router else []))
     listen = _door_endpoints(args)
+    _secure(args.secure, participants(N_ASV, args.router) + (["monitor/1"] if args.record and args.router else []))
     record = _record_target(args.record, config, _recording_settings(args)) if args.record else None
     _make_out(out)
     results_file = out / "results.npz"

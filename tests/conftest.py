@@ -16,9 +16,10 @@ def nothing_starts(monkeypatch):
     import cfot.agents.process
     import cfot.coordinator.process
     import cfot.launch
+    import cfot.observe
     import cfot.plant_process
 
-    for module in (cfot.agents.process, cfot.coordinator.process, cfot.plant_process):
+    for module in (cfot.agents.process, cfot.coordinator.process, cfot.plant_process, cfot.observe):
         monkeypatch.setattr(module, "open_session", started)
     monkeypatch.setattr(cfot.launch, "launch", started)
     monkeypatch.setattr(cfot.launch, "router_main", started)
