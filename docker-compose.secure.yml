@@ -40,6 +40,8 @@ services:
     image: eclipse/zenoh:1.10.2  # the version of the eclipse-zenoh Python package
     init: true
     command: ["-c", "/zenoh/router.json5"]
+    # The run can be joined from this host only: cfot monitor --connect tls/127.0.0.1:7447 --run rotterdam --secure certs
+    ports: ["127.0.0.1:7447:7447"]
     volumes:
       - type: bind
         source: ./deploy/zenoh/secure/router.json5

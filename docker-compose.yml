@@ -32,6 +32,8 @@ services:
     image: eclipse/zenoh:1.10.2  # the version of the eclipse-zenoh Python package
     init: true
     command: ["-c", "/zenoh/router.json5"]
+    # The run can be joined from this host only: cfot monitor --connect tcp/127.0.0.1:7447 --run rotterdam
+    ports: ["127.0.0.1:7447:7447"]
     volumes:
       - type: bind
         source: ./deploy/zenoh/router.json5

@@ -763,7 +763,8 @@ def _process_flags(p: argparse.ArgumentParser) -> None:
 DESCRIPTIONS = {
     "run": "The main job: the plant, the coordinator and each ASV as separate processes talking over Zenoh "
     "(peer to peer on loopback, or around a router with --router). Writes results.npz, summary.json, the "
-    "figures and each process's log into --out. SIGINT, SIGTERM and SIGHUP stop every process, keeping what was recorded.",
+    "figures and each process's log into --out. SIGINT, SIGTERM and SIGHUP stop every process, keeping what was recorded. "
+    "--listen ENDPOINT makes the run joinable there (cfot monitor, cfot record) and --record FILE.mcap records it.",
     "simulate": "The same transport in one process: the controllers hand their words over directly. Writes what "
     "cfot run writes, without the logs.",
     "plant": "The plant of a distributed run as a process of its own: it owns the clock, integrates the vessels "

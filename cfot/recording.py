@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
@@ -33,7 +33,7 @@ from mcap.writer import Writer
 
 from cfot.protocol.errors import Reject
 from cfot.protocol.json_schema import LIVELINESS_SCHEMA, REFUSED_SCHEMA, kind_schema, schema_bytes, schema_name
-from cfot.protocol.messages import Message, kind_info
+from cfot.protocol.messages import Message
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -166,13 +166,4 @@ def open_recording(path: str | Path) -> Recording:
     return Recording(path, metadata[SCENARIO]["toml"], settings, entries)
 
 
-def protocol_entries(recording: Recording) -> Iterator[Entry]:
-    """The entries of the protocol's channels (not @liveliness, @refused)."""
-    for entry in recording.entries:
-        if entry.encoding == MESSAGE_ENCODING:
-            yield entry
 
-
-def kind_schema_name(message: Message) -> str:
-    """The schema name a message's channel must have."""
-    return schema_name(kind_info(message.kind).kind)

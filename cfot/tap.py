@@ -2,18 +2,20 @@
 
 What the monitor and the recorder both listen with. It publishes nothing and declares
 no liveliness token (a monitor in secure mode may do neither): one subscriber on
-``cfot/<run>/**`` and one on the run's liveliness tokens. Zenoh's callbacks only queue
-what came, with its receive time (wall clock, ns); one thread of the tap checks each
-sample as a participant's inbox would (``protocol.inbox``: decoding, validation, a
-``seq`` not above its stream's last is ``stale``) and hands it to the sinks with the
-message or the reason it was refused. The queue is unbounded: a tap never drops what
-it was given, nor stalls the session (a slow sink only makes it fall behind).
+``cfot/<run>/**`` and one on the run's liveliness tokens. No Python runs on a zenoh
+thread for a sample: the samples wait in a zenoh ring channel that the tap's own thread
+reads (as a participant's queue subscriptions do, ``protocol.participant``), takes the
+receive time (wall clock, ns), checks each as a participant's inbox would
+(``protocol.inbox``: decoding, validation, a ``seq`` not above its stream's last is
+``stale``) and hands it to the sinks with the message or the reason it was refused. The
+channel never stalls the session: beyond ``RING`` samples not yet read it would drop the
+oldest (a whole Rotterdam run is some 3,400). Liveliness changes, a few a run, are
+handed over from zenoh's callback.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Sequence
@@ -25,7 +27,9 @@ from cfot.protocol.errors import Reject, SessionError
 from cfot.protocol.inbox import Inbox
 from cfot.protocol.keys import alive_selector, run_selector
 from cfot.protocol.messages import Message
+from cfot.protocol.participant import WAKE, wake_key
 
+RING = 1 << 16  # samples the channel holds for the tap's thread
 _log = logging.getLogger(__name__)
 _quiet = logging.getLogger("cfot.tap.refusals")  # a refusal is counted and shown, not logged
 _quiet.propagate = False
@@ -60,70 +64,71 @@ class _Gate(Inbox):
         return None, reason, detail
 
 
-_STOP = object()
-
-
 class Tap:
     """Subscribe ``session`` to ``run``'s keys and liveliness; feed ``sinks`` until :meth:`close`.
 
-    Use as a context manager. ``sinks`` are called from the tap's thread, in the order
-    the samples came.
+    Use as a context manager. ``sinks`` are called one at a time (under one lock), each
+    sample's in the order the samples came.
     """
 
     def __init__(self, session: zenoh.Session, run: str, sinks: Sequence[Sink]) -> None:
         self.run = run
+        self._session = session
+        self._selector = run_selector(run)
         self._sinks = list(sinks)
         self._gate = _Gate()
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
         self.taken = 0  # samples handed to the sinks
-        self._thread = threading.Thread(target=self._work, name="cfot-tap", daemon=True)
-        self._thread.start()
         try:
+            self._samples = session.declare_subscriber(self._selector, zenoh.handlers.RingChannel(RING))
             self._tokens = session.liveliness().declare_subscriber(alive_selector(run), self._on_token, history=True)
-            self._samples = session.declare_subscriber(run_selector(run), self._on_sample)
         except zenoh.ZError as error:
-            self._queue.put(_STOP)
             raise SessionError(f"could not watch run {run!r}: {error}") from error
+        self._thread = threading.Thread(target=self._read, name="cfot-tap", daemon=True)
+        self._thread.start()
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        self._queue.put((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
-
-    def _work(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is _STOP:
-                return
-            key, what, receive_ns = item
-            if not isinstance(what, bool):
-                message, reason, detail = self._gate.check(key, what)
+    def _feed(self, call) -> None:
+        with self._lock:
             for sink in self._sinks:
                 try:
-                    if isinstance(what, bool):
-                        sink.liveliness(key, what, receive_ns)
-                    else:
-                        sink.message(key, what, receive_ns, message, reason, detail)
+                    call(sink)
                 except Exception:  # a sink's bug must not end the tap
-                    _log.exception("a sink of the tap failed on a sample on %.200s", key)
+                    _log.exception("a sink of the tap of run %s failed", self.run)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key, alive, now = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()
+        self._feed(lambda sink: sink.liveliness(key, alive, now))
+
+    def _read(self) -> None:
+        while True:
+            try:
+                sample = self._samples.recv()
+            except zenoh.ZError:  # undeclared: nothing more comes
+                return
+            now = time.time_ns()
+            attachment = sample.attachment
+            if attachment is not None and attachment.to_bytes() == WAKE:
+                return
+            if sample.kind != zenoh.SampleKind.PUT:
+                continue
+            key, data = str(sample.key_expr), sample.payload.to_bytes()
+            message, reason, detail = self._gate.check(key, data)
+            self._feed(lambda sink: sink.message(key, data, now, message, reason, detail))
             self.taken += 1
 
-    def pending(self) -> int:
-        """Samples and changes queued, not yet handed to the sinks."""
-        return self._queue.qsize()
-
-    def close(self, drain_timeout: float = 10.0) -> None:
-        """Undeclare both subscribers, hand over what is queued (at most ``drain_timeout`` s), stop the thread."""
-        for subscriber in (getattr(self, "_samples", None), getattr(self, "_tokens", None)):
-            if subscriber is not None:
-                try:
-                    subscriber.undeclare()
-                except Exception:  # a closed session: nothing more comes
-                    pass
-        self._queue.put(_STOP)
-        self._thread.join(drain_timeout)
+    def close(self) -> None:
+        """Hand over what came before now, then undeclare both subscribers (the sinks are then the caller's)."""
+        if self._thread.is_alive():
+            try:  # after every sample already in the channel: the thread takes those first
+                self._session.put(wake_key(self._selector), b"", attachment=WAKE, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            except zenoh.ZError:  # a closed session: its channel ends the thread
+                pass
+            self._thread.join()
+        for subscriber in (self._samples, self._tokens):
+            try:
+                subscriber.undeclare()
+            except Exception:  # a closed session: nothing more comes
+                pass
 
     def __enter__(self) -> Tap:
         return self

@@ -431,3 +431,22 @@ def test_the_secure_router_and_its_clients_carry_a_put_and_refuse_a_forged_one(s
                 time.sleep(0.01)
             time.sleep(0.2)  # s, for a forged put that would follow
     assert received == ["cfot/test/agent/1/command"], f"the plant got {received}: agent/1's own command only"
+
+
+@pytest.mark.parametrize("secure", [False, True], ids=["plain", "secure"])
+def test_the_run_can_be_joined_from_the_host_s_loopback_only_by_the_monitor_s_own_flags(compose, secure_compose, secure, monkeypatch):
+    """The router's port is published on the host's loopback, and what the compose file's
+    comment tells a watcher to run parses and names that port (issue 13)."""
+    from cfot.cli import parser
+
+    services = (secure_compose if secure else compose)["services"]
+    assert services["router"]["ports"] == ["127.0.0.1:7447:7447"]
+    router_config = _router_config_source(secure_compose if secure else compose)
+    listen = _json(zenoh.Config.from_file(str(router_config)), "listen/endpoints")
+    assert [e.rsplit(":", 1)[1] for e in listen] == ["7447"]
+    text = (SECURE_COMPOSE_FILE if secure else COMPOSE_FILE).read_text()
+    said = re.search(r"# The run can be joined from this host only: cfot (monitor .*)", text).group(1)
+    args = parser().parse_args(shlex.split(said))
+    assert args.command == "monitor" and args.run == RUN
+    assert args.connect == [f"{'tls' if secure else 'tcp'}/127.0.0.1:7447"]
+    assert (args.secure is not None) is secure

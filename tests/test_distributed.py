@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -24,6 +25,7 @@ from cfot.config import ProcessOptions, config_from_scenario
 from cfot.launch import LaunchError, commands, launch
 from cfot.plant.scenario import load_scenario
 from cfot.protocol import keys
+from cfot.protocol.codec import decode
 from cfot.protocol.keys import plant_state_key
 from cfot.protocol.loopback import client_config, loopback_config, open_when_listening
 from cfot.protocol.messages import PlantState
@@ -179,10 +181,16 @@ def test_a_realtime_run_ten_times_faster_than_the_clock_holds_every_clearance(tm
 
 
 def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process):
-    """cfot run --router: a Zenoh router process, everyone else a client of it; same trajectories."""
-    out = tmp_path / "router"
+    """cfot run --router: a Zenoh router process, everyone else a client of it; same trajectories.
+    Joinable at --listen (the router listens there too) and recorded by a client of the router
+    that loses no message of any sender (issue 13)."""
+    from cfot.launch import free_ports
+    from cfot.recording import MESSAGE_ENCODING, open_recording
+
+    out, mcap = tmp_path / "router", tmp_path / "router.mcap"
+    door = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--router", "--out", str(out), "--no-figures", "--run", "rtr"],
+        [sys.executable, "-m", "cfot.cli", "run", "--router", "--out", str(out), "--no-figures", "--run", "rtr", "--listen", door, "--record", str(mcap)],
         capture_output=True,
         text=True,
         timeout=600,
@@ -190,6 +198,17 @@ def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process)
     assert done.returncode == 0, done.stderr[-2000:]
     d = np.load(out / "results.npz")
     assert np.abs(d["object_state"][:, :2] - in_process["object_state"][:, :2]).max() <= 1e-6
+    assert f"can be joined at {door}: cfot monitor --connect {door} --run rtr" in done.stderr
+    recorded: dict[str, set[int]] = {}
+    for entry in open_recording(mcap).entries:
+        if entry.encoding == MESSAGE_ENCODING:
+            recorded.setdefault(entry.topic, set()).add(decode(entry.data, entry.topic).header.seq)
+    published = {}
+    for path in (out / "logs").glob("*.link.json"):
+        published |= json.loads(path.read_text())["published"]
+    assert set(recorded) == set(published)
+    for key, sent in published.items():
+        assert (len(recorded[key]), min(recorded[key]), max(recorded[key])) == (sent["count"], sent["first_seq"], sent["last_seq"]), key
     leftovers = subprocess.run(["pgrep", "-f", "--", "--run rtr|cfot.cli router"], capture_output=True, text=True).stdout.split()
     assert processes_alive([int(p) for p in leftovers]) == []
 
