@@ -4,9 +4,9 @@
 With ``--listen ENDPOINT`` (repeatable) or ``--record FILE``, peer to peer, the launcher
 opens a zenoh session in router mode before any participant starts, listening on a
 loopback port of its own and on each ENDPOINT, and every participant connects to it
-beside its peers: the door. Zenoh routes to the door only what someone behind it
-subscribes to, and the peers stay linked to each other directly, so a run nobody
-watches pays nothing for it but a link. A monitor or a recorder joins as a client of
+beside its peers: the door. The peers stay linked to each other directly (what they
+say to each other does not pass through the door); the door is sent what someone
+behind it subscribes to. A monitor or a recorder joins as a client of
 the door (``cfot monitor --connect ENDPOINT --run ID``). With ``--router`` the run's
 router is the door: it listens on the ENDPOINTs too. ``--record FILE`` taps the run
 from the launcher (a subscriber on the door's session, or a client of the router)
