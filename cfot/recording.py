@@ -42,6 +42,7 @@ SCENARIO = "cfot.scenario"
 SETTINGS = "cfot.settings"
 LIVELINESS = "@liveliness"
 REFUSED = "@refused"
+FLUSH_NS = 1_000_000_000  # ns of log time between two chunks finished and written out
 
 
 class RecordingError(Exception):
@@ -72,6 +73,7 @@ class McapSink:
         self._writer.add_metadata(SCENARIO, {"toml": scenario_text})
         self._writer.add_metadata(SETTINGS, dict(settings))
         self._schemas: dict[int, int] = {}
+        self._flushed = 0  # log time of the last chunk finished
         self._channels: dict[str, list[int]] = {}  # topic -> [channel id, messages written]
         self.written = 0
         self.refused = 0
@@ -88,6 +90,9 @@ class McapSink:
     def _add(self, channel: list[int], log_time: int, data: bytes, publish_time: int) -> None:
         channel[1] += 1
         self._writer.add_message(channel[0], log_time=log_time, data=data, publish_time=publish_time, sequence=channel[1] & 0xFFFFFFFF)
+        if log_time - self._flushed >= FLUSH_NS:  # a recorder killed loses at most the last second
+            self._writer.flush()
+            self._flushed = log_time
 
     def message(self, key: str, data: bytes, receive_ns: int, message: Message | None, refusal: Reject | None, detail: str = "") -> None:
         if message is None:
@@ -133,6 +138,7 @@ class Recording:
     scenario_text: str
     settings: dict[str, Any]  # each JSON text read
     entries: tuple[Entry, ...]
+    complete: bool = True  # False: cut short (read up to its last whole chunk)
 
     @property
     def run(self) -> str:
@@ -140,8 +146,12 @@ class Recording:
 
 
 def open_recording(path: str | Path) -> Recording:
-    """Read a recording (RecordingError naming the file if it is not one: not MCAP, no metadata, cut short)."""
+    """Read a recording (RecordingError naming the file if it is not one: not MCAP, no metadata).
+
+    A file cut short (its recorder killed) is read as far as its last whole chunk
+    (``complete`` false)."""
     path = Path(path)
+    complete = True
     try:
         with open(path, "rb") as stream:
             reader = make_reader(stream)
@@ -153,7 +163,8 @@ def open_recording(path: str | Path) -> Recording:
     except OSError as err:
         raise RecordingError(f"{path}: cannot be read ({err.strerror or err})") from None
     except Exception as err:  # the mcap library's errors: not MCAP, a bad record, cut short
-        raise RecordingError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") from None
+        metadata, entries = _read_what_is_whole(path, err)
+        complete = False
     if SCENARIO not in metadata or "toml" not in metadata[SCENARIO] or SETTINGS not in metadata:
         raise RecordingError(f"{path}: no {SCENARIO} and {SETTINGS} metadata: not a recording of a cfot run")
     try:
@@ -163,7 +174,40 @@ def open_recording(path: str | Path) -> Recording:
     for name in ("run", "configuration", "plant"):
         if not isinstance(settings.get(name), str):
             raise RecordingError(f"{path}: {SETTINGS}: no {name!r}")
-    return Recording(path, metadata[SCENARIO]["toml"], settings, entries)
+    return Recording(path, metadata[SCENARIO]["toml"], settings, entries, complete)
+
+
+def _read_what_is_whole(path: Path, error: Exception) -> tuple[dict, tuple[Entry, ...]]:
+    """The metadata and the messages of a file without its summary, read in order up to
+    where it is cut short; RecordingError if it does not even start as MCAP."""
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    entries: list[Entry] = []
+    started = False
+    try:
+        with open(path, "rb") as stream:
+            for record in StreamReader(stream).records:
+                started = True
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Metadata):
+                    metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    channel = channels[record.channel_id]
+                    schema = schemas.get(channel.schema_id)
+                    entries.append(Entry(channel.topic, schema.name if schema else "", channel.message_encoding, record.log_time, record.publish_time, bytes(record.data)))
+    except Exception:  # where it is cut short
+        pass
+    if not started:
+        raise RecordingError(f"{path}: not a readable MCAP file ({type(error).__name__}: {error})") from None
+    entries.sort(key=lambda e: e.log_time)
+    return metadata, tuple(entries)
 
 
 

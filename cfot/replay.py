@@ -6,10 +6,12 @@ the plant's loop over the recorded messages: the ``PlantState`` of each step, th
 ``AsvCommand`` of each ASV and the ``ObjectCommand`` of the step. It integrates the step
 with the plant's model (for the force the object received and, coupled, the lines) and
 keeps the states the plant then published, into the same :class:`cfot.record.Recorder` the
-plant writes results.npz with. A recording of a run in which no command was lost (every
-lockstep run without faults) so gives the plant's own arrays; where an ASV's command is
-missing from a step its last one stands in (the plant's autopilot is not replayed), and
-the replay says at how many steps (``missing_commands``).
+plant writes results.npz with. A recording of a run in which the plant had every command
+the recorder heard (every lockstep run without message faults) so gives the plant's own
+arrays. With faults the plant may have missed one (they are injected where each
+participant receives); where an ASV's command is missing from a step its last one stands
+in (the plant's autopilot is not replayed). The replay says at how many steps
+(``missing_commands``, ``state_mismatches``).
 
 ``inspect`` feeds a :class:`cfot.traffic.Traffic` with the recording, as the live monitor
 is fed, and checks each message against its channel: that it decodes and passes the

@@ -92,6 +92,8 @@ def observed(tmp_path_factory) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     monitor = subprocess.Popen([*CLI, "monitor", "--connect", endpoint, "--run", RUN, "--json", "--duration", str(RUN_S)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    recorder = subprocess.Popen([*CLI, "record", str(base / "standalone.mcap"), "--connect", endpoint, "--run", RUN, "--duration", str(RUN_S)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     proc = cfot_run(out, RUN, "--listen", endpoint, "--record", str(mcap))
     sent = malformed()
     try:
@@ -108,18 +110,20 @@ def observed(tmp_path_factory) -> dict:
             watcher.undeclare()
         stdout, stderr = proc.communicate(timeout=RUN_S)
         monitor_out, monitor_err = monitor.communicate(timeout=30)
+        _, recorder_err = recorder.communicate(timeout=30)
     finally:
-        for p in (proc, monitor):
+        for p in (proc, monitor, recorder):
             if p.poll() is None:
                 p.kill()
                 p.wait()
     assert proc.returncode == 0, stderr[-3000:]
     assert monitor.returncode == 0, monitor_err[-3000:]
+    assert recorder.returncode == 0 and "the run ended" in recorder_err, recorder_err[-3000:]
     published = {}
     for path in (out / "logs").glob("*.link.json"):
         published |= json.loads(path.read_text())["published"]
     return {
-        "out": out, "mcap": mcap, "endpoint": endpoint, "stderr": stderr, "monitor": json.loads(monitor_out),
+        "out": out, "mcap": mcap, "standalone": base / "standalone.mcap", "endpoint": endpoint, "stderr": stderr, "monitor": json.loads(monitor_out),
         "published": published, "results": dict(np.load(out / "results.npz")), "sent": Counter(reason for reason, _, _ in sent), "samples": sent,
     }
 
@@ -248,3 +252,33 @@ def test_inspect_counts_what_the_monitor_counted(observed, capsys):
     assert main(["inspect", str(observed["mcap"])]) == 0
     text = capsys.readouterr().out
     assert "coordinator/plan" in text and "latency" in text and "0 messages that do not fit" in text
+
+
+def test_a_recorder_started_before_the_run_records_what_the_launchers_recorded(observed):
+    """cfot record FILE --connect ENDPOINT, a process of its own attached through the door."""
+    from cfot.recording import open_recording
+
+    mine, launchers = open_recording(observed["standalone"]), open_recording(observed["mcap"])
+    assert mine.complete and mine.settings["run"] == RUN and mine.scenario_text == launchers.scenario_text
+    for recording in (mine, launchers):
+        counts = Counter(e.topic for e in recording.entries if e.encoding == "msgpack")
+        assert counts == {key: p["count"] for key, p in observed["published"].items()}
+    assert sorted(e.data for e in mine.entries if e.encoding == "msgpack") == sorted(e.data for e in launchers.entries if e.encoding == "msgpack")
+
+
+def test_a_recording_cut_short_replays_the_steps_it_holds(observed, tmp_path):
+    """A recorder killed mid-run leaves a file without its summary: what its whole chunks
+    hold (one is finished every second) is read, and replays into the run's first steps."""
+    from cfot.recording import open_recording
+
+    data = observed["mcap"].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    recording = open_recording(cut)
+    assert not recording.complete and len(recording.entries) > 0
+    assert main(["replay", str(cut), "--out", str(tmp_path / "replay"), "--no-figures"]) == 1  # judged: it did not arrive
+    replayed, run = dict(np.load(tmp_path / "replay" / "results.npz")), observed["results"]
+    k = len(replayed["admm_iterations"])
+    assert 0 < k < len(run["admm_iterations"]) and not bool(replayed["complete"])
+    assert np.array_equal(replayed["object_state"], run["object_state"][: k + 1])
+    assert np.array_equal(replayed["asv_tau"], run["asv_tau"][:, :k])
