@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -46,12 +47,16 @@ def one_run(options: ProcessOptions, n_asv: int, router: bool, observed: bool, c
         record = RecordTarget(path, Path(config.scenario.source).read_text(), settings)
         monitor = subprocess.Popen([sys.executable, "-m", "cfot.cli", "monitor", "--connect", endpoint, "--run", options.run, "--json", "--duration", "600"],
                                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    before_self, before_children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
         outcome = launch(options, n_asv, router=router, log_dir=Path(options.out) / "logs", listen=listen, record=record)
+        after_run = resource.getrusage(resource.RUSAGE_CHILDREN)
+        after_self = resource.getrusage(resource.RUSAGE_SELF)
         if monitor is not None:
             seen = json.loads(monitor.communicate(timeout=60)[0])
             if not seen["ended"]:
                 raise SystemExit("the monitor did not see the run end")
+        after_monitor = resource.getrusage(resource.RUSAGE_CHILDREN)
     finally:
         if monitor is not None and monitor.poll() is None:
             monitor.kill()
@@ -63,7 +68,10 @@ def one_run(options: ProcessOptions, n_asv: int, router: bool, observed: bool, c
         from cfot.recording import MESSAGE_ENCODING, open_recording
 
         recorded = sum(1 for e in open_recording(record.path).entries if e.encoding == MESSAGE_ENCODING)
-    return dict(np.load(Path(options.out) / "results.npz")), sent, recorded
+    cpu = lambda a, b: (a.ru_utime + a.ru_stime) - (b.ru_utime + b.ru_stime)  # noqa: E731
+    # CPU s: the participants (and router), the launcher (with the door and the recorder), the monitor
+    seconds = (cpu(after_run, before_children), cpu(after_self, before_self), cpu(after_monitor, after_run))
+    return dict(np.load(Path(options.out) / "results.npz")), sent, recorded, seconds
 
 
 def main() -> None:
@@ -79,6 +87,7 @@ def main() -> None:
     n_asv = tow_geometry(config).n_asv
     steps: dict[str, list[np.ndarray]] = {"plain": [], "observed": []}
     deviation = 0.0
+    cpu: dict[str, list[np.ndarray]] = {"plain": [], "observed": []}  # CPU s per step: participants, launcher, monitor
     sent_total = recorded_total = 0
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
@@ -86,7 +95,8 @@ def main() -> None:
             for mode in ("plain", "observed"):
                 out = Path(tmp) / f"{mode}{r}"
                 options = ProcessOptions(run=RUN, scenario=args.scenario, configuration=args.config, out=str(out), link_log=str(out / "logs"))
-                results[mode], sent, recorded = one_run(options, n_asv, args.router, mode == "observed", config, Path(tmp))
+                results[mode], sent, recorded, seconds = one_run(options, n_asv, args.router, mode == "observed", config, Path(tmp))
+                cpu[mode].append(np.array(seconds) / len(results[mode]["step_seconds"]))
                 steps[mode].append(results[mode]["step_seconds"])
                 if mode == "observed":
                     sent_total, recorded_total = sent_total + sent, recorded_total + recorded
@@ -102,6 +112,9 @@ def main() -> None:
     print(f"  observed  median {1e3 * np.median(observed):7.2f} ms   p99 {1e3 * np.percentile(observed, 99):7.2f} ms   (a monitor and a recorder attached)")
     ratios = [np.median(o) / np.median(q) for o, q in zip(steps["observed"], steps["plain"])]
     print(f"  ratio of medians {np.median(observed) / np.median(plain):.2f} (target <= {TARGET}); the rounds' ratios {', '.join(f'{x:.2f}' for x in ratios)}, median {np.median(ratios):.2f}")
+    for mode in ("plain", "observed"):
+        run_cpu, launcher_cpu, monitor_cpu = 1e3 * np.median(cpu[mode], axis=0)
+        print(f"  CPU per step, {mode:8s}: participants {run_cpu:.2f} ms, launcher (door, recorder) {launcher_cpu:.2f} ms, monitor {monitor_cpu:.2f} ms")
     print(f"  messages recorded {recorded_total} of {sent_total} sent; largest difference of a state between the runs: {deviation:.3g}")
 
 
