@@ -75,8 +75,15 @@ def monitor_main(config: zenoh.Config, run: str, path, duration: float | None, a
 
                 from cfot.monitor_view import render
 
+                shown = [time.monotonic()]
+
+                def tick() -> None:  # a new picture at the refresh rate, not at every look at the run's end
+                    if time.monotonic() - shown[0] >= 1.0 / refresh:
+                        shown[0] = time.monotonic()
+                        live.update(render(traffic.snapshot()))
+
                 with Live(render(traffic.snapshot()), refresh_per_second=refresh, screen=False, transient=False) as live:
-                    why = _watch(stop, traffic, duration, tick=lambda: live.update(render(traffic.snapshot())))
+                    why = _watch(stop, traffic, duration, tick=tick)
         finally:
             tap.close()
     snapshot = traffic.snapshot()

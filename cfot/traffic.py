@@ -33,7 +33,7 @@ from cfot.protocol.errors import KeyFormatError
 from cfot.protocol.keys import parse_key
 from cfot.protocol.messages import Message, ObjectCommand, PlantState, kind_info
 
-LATENCY_SAMPLES = 200_000  # per key, the latencies kept (the newest)
+LATENCY_SAMPLES = 20_000  # per key, the latencies kept (the newest): the median and p99 are of the last 20,000 messages
 RECENT_S = 2.0  # s, the window of the "recent" rates
 PER_ITERATION = {"plan": 0, "prediction": 1}  # topics of one message per ADMM iteration, and their first iteration
 PER_STEP = ("state", "command", "control")  # topics of one message per step
