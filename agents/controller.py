@@ -95,7 +95,7 @@ class AsvController:
         self._structure: HorizonStructure | None = None  # built by prepare(), completed by open()
         self.last_filter: FilteredInput | None = None  # what the velocity filter did to the last command
         self.solver_faults = 0  # solves (or linearisations) that failed, each replaced by the shifted previous plan
-        self._fault: str | None = None  # the last one not yet taken (take_fault)
+        self.faults: list[str] = []  # what failed, since the process last took them (take_faults)
         self._fallback: Plan | None = None  # the plan a failed solve of this step is replaced by
 
     @property
@@ -220,14 +220,14 @@ class AsvController:
         self._prediction = self._solve(self._target(word))
         return AsvReply(self._prediction, self._dual.copy(), res)
 
-    def take_fault(self) -> str | None:
-        """What the last solver fault was, if one came since the last call (for the process's log)."""
-        fault, self._fault = self._fault, None
-        return fault
+    def take_faults(self) -> list[str]:
+        """The solver faults since the last call, oldest first (for the process's log and record)."""
+        faults, self.faults = self.faults, []
+        return faults
 
     def _fail(self, reason: str) -> None:
         self.solver_faults += 1
-        self._fault = reason
+        self.faults.append(reason)
 
     def _solve(self, target: np.ndarray) -> Plan:
         """The QP's plan for ``target``; if the solver fails or its plan is not finite, the fallback plan (counted)."""

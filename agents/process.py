@@ -26,6 +26,7 @@ from cfot.protocol.keys import agent_command_selector, sender_name, upstream_sel
 from cfot.protocol.messages import AsvCommand, CoordinatorPlan, PlantState
 from cfot.protocol.participant import Subscription
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.solver_record import SolverFaults
 from cfot.stopping import StopRequests
 from cfot.wire import prediction_payload, words_of
 from cfot.world import build_agent, build_world
@@ -87,10 +88,15 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     # The others' commands of the last step reach the plant and this agent at about the same
     # time; one that has not come within this grace is taken as lost (its sender is quiet).
     grace = 0.25 * options.round_timeout(dt)
-    with StopRequests() as stop, open_session(zenoh_config(connection, sender_name("agent", index))) as session, Participant(session, options.run, "agent", index, faults=options.fault_plan(), silence=options.silence_after(dt), best_effort=connection.best_effort) as me:
+    with (
+        StopRequests() as stop,
+        open_session(zenoh_config(connection, sender_name("agent", index))) as session,
+        Participant(session, options.run, "agent", index, faults=options.fault_plan(), silence=options.silence_after(dt), best_effort=connection.best_effort) as me,
+        SolverFaults(me.sender, options.link_log) as record,
+    ):
         stop.on_stop(me.interrupt)
         try:
-            return _follow(w, asv, options, me, index, (timeout, negotiation), grace)
+            return _follow(w, asv, options, me, index, (timeout, negotiation), grace, lambda k, iteration: _count_faults(asv, record, index, k, iteration))
         except Interrupted as err:
             log.warning("agent/%d: stopping: %s", index, err)
             return stop.exit_code or 1
@@ -112,7 +118,7 @@ class _Step:
         self.commanded = False
 
 
-def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeouts: tuple[float, float], grace: float) -> int:
+def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeouts: tuple[float, float], grace: float, faults) -> int:
     """Every step's side of the negotiation until the plant's last word (0), or until it goes quiet (1).
 
     The plant's states and the coordinator's plans come in one queue, in the order they
@@ -126,6 +132,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
     next one, since a plan lost to it costs the coordinator a round's deadline before the
     next comes. If the final plan is lost, the plant's next state ends the step: its
     command is late then, and the vessel's autopilot has followed its last plan.
+    ``faults(k, iteration)`` logs and records the controller's solver faults since its last call.
     """
     n, dt = w.geometry.n_asv, w.scenario.dt
     upstream = _Backlog(me.subscribe(upstream_selector(options.run)))
@@ -153,6 +160,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
             what = "no word from the coordinator at step %d" if not step.opened else "the coordinator went quiet in step %d"
             log.warning("agent/%d: " + what + ": keeping to the last plan", index, step.k)
             word = _keep_to_plan(me, asv, word, step, index, commanded)
+            faults(step.k, step.answered)
             commanded, step.commanded = step.k, True
             continue
         k = message.header.step
@@ -189,6 +197,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
             if step is not None and not step.commanded:  # its end was lost: the plant has gone on
                 log.warning("agent/%d: step %d ended before its final plan came: keeping to the last plan", index, step.k)
                 word = _keep_to_plan(me, asv, word, step, index, commanded)
+                faults(step.k, step.answered)
                 commanded = step.k
             if isinstance(payload, PlantState):
                 step = _Step(k, payload.time, payload.asv_states[index - 1], positions, True)
@@ -200,6 +209,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
             if k == 0:
                 log.info("agent/%d: first step", index)
             _prepare(w, asv, applied, step, peers, grace, index)
+            faults(k, 0)
             if isinstance(payload, PlantState):
                 continue
         # A plan of the step in hand.
@@ -217,9 +227,10 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
                 asv.conclude(word)
         else:
             reply = asv.respond(word)
-        _count_faults(asv, index, k)
+        faults(k, iteration)
         if payload.stop:
             _command(me, asv, word, k, index, iteration)
+            faults(k, iteration)  # the velocity filter's
             commanded, step.commanded = k, True
             # The others' commands come now, while the plant integrates: read them before its state.
             applied.wait_for(peers, k, grace)
@@ -282,13 +293,12 @@ def _prepare(w, asv, applied: "_Plans", step: _Step, peers: list[int], grace: fl
             log.warning("agent/%d: no command from agent/%d for step %d: keeping clear of where it is", index, j, k - 1)
         others.append(positions_ahead(p) if p is not None else np.repeat(step.positions[j - 1 : j], H, 0))
     asv.prepare(step.x, others, forecast(w.encounters, w.moving_obstacles, step.time, w.scenario.dt, H))
-    _count_faults(asv, index, k)
 
 
-def _count_faults(asv, index: int, k: int) -> None:
-    """Log each solver fault of the controller (it fell back to its shifted previous plan)."""
-    fault = asv.take_fault()
-    if fault is not None:
+def _count_faults(asv, record: SolverFaults, index: int, k: int, iteration: int) -> None:
+    """Log and record each solver fault of the controller (it fell back to its shifted previous plan)."""
+    for fault in asv.take_faults():
+        record.add(k, iteration, fault)
         log.warning("agent/%d: step %d: %s: fell back to the shifted previous plan (%d so far)", index, k, fault, asv.solver_faults)
 
 

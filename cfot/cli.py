@@ -572,9 +572,13 @@ def _run_meta(args: argparse.Namespace, out: Path) -> dict:
 
 
 def _with_force_limits(results_file: Path, config: Config, build) -> dict:
-    """The plant's results with the object's force limits (the coordinator's, which the plant does not know)."""
+    """The plant's results with the object's force limits (the coordinator's, which the plant does not know)
+    and the solver faults the controllers' processes recorded in ``logs/`` (``cfot.solver_record``)."""
+    from cfot.solver_record import as_arrays, read_records
+
     results = dict(np.load(results_file))
     results["object_force_lower"], results["object_force_upper"] = build(config).force_limits
+    results |= as_arrays(read_records(results_file.parent / "logs"))
     np.savez_compressed(results_file, **results)
     return results
 

@@ -22,6 +22,7 @@ from cfot.plant.formation import TowGeometry
 from cfot.plant.reference import Reference
 from cfot.plant.simulator import Plant
 from cfot.record import Progress, Recorder, residual_history
+from cfot.solver_record import SolverFault, as_arrays
 from cfot.world import World, arrived, build_agent, build_coordinator, build_plant, build_world, rest_offsets, step_limit
 from cfot.world import initial_states as start_states
 
@@ -85,19 +86,34 @@ def open_step(sim: Simulation, t: float, obj: np.ndarray, asvs: np.ndarray, othe
     return [asv.begin(asvs[i], words[i], expected[:i] + expected[i + 1 :], fc) for i, asv in enumerate(sim.asvs)]
 
 
-def negotiate(sim: Simulation, replies: list[AsvReply]) -> list[CoordinatorWord]:
+def negotiate(sim: Simulation, replies: list[AsvReply], faults: Callable[[int], None] | None = None) -> list[CoordinatorWord]:
     """Algorithm 1 from the ASVs' first replies until the coordinator's words are final; those words.
 
     The ASVs have done step 3 for them (``conclude``) and are ready for ``command``.
+    ``faults(s)``, if given, is called after each iteration s (to take the solver faults).
     """
     coord, asvs = sim.coordinator, sim.asvs
+    s = 1
     while True:
         words, final = coord.iterate(replies)
         if final:
             for asv, word in zip(asvs, words, strict=True):
                 asv.conclude(word)
+            if faults is not None:
+                faults(s)
             return words
         replies = [asv.respond(word) for asv, word in zip(asvs, words, strict=True)]
+        if faults is not None:
+            faults(s)
+        s += 1
+
+
+def take_faults(sim: Simulation, step: int, iteration: int) -> list[SolverFault]:
+    """The solver faults of every controller since the last call, as the record of ``step`` (``cfot.solver_record``)."""
+    found = [SolverFault("coordinator", step, iteration, reason) for reason in sim.coordinator.take_faults()]
+    for i, asv in enumerate(sim.asvs):
+        found += [SolverFault(f"agent/{i + 1}", step, iteration, reason) for reason in asv.take_faults()]
+    return found
 
 
 def run(sim: Simulation, progress: Callable[[Progress], None] | None = None) -> dict[str, np.ndarray]:
@@ -113,15 +129,19 @@ def run(sim: Simulation, progress: Callable[[Progress], None] | None = None) -> 
     limit_steps = step_limit(sim.world)
 
     recorder = Recorder(sim.world, obj, asvs, offsets0)
+    faults: list[SolverFault] = []
     others_prev = [None] * N
     reached = False
     coord = sim.coordinator
     for k in range(limit_steps):
         t = k * dt
         start = wallclock.perf_counter()
-        words = negotiate(sim, open_step(sim, t, obj, asvs, others_prev))
+        replies = open_step(sim, t, obj, asvs, others_prev)
+        faults += take_faults(sim, k, 0)
+        words = negotiate(sim, replies, lambda s, k=k: faults.extend(take_faults(sim, k, s)))
         record = coord.finish()
         commands = [asv.command(words[i]) for i, asv in enumerate(sim.asvs)]
+        faults += take_faults(sim, k, record.iterations)  # the velocity filters' 
         seconds = wallclock.perf_counter() - start
         tau = np.array([c[0] for c in commands])
         tow = np.array([c[1] for c in commands])
@@ -139,7 +159,7 @@ def run(sim: Simulation, progress: Callable[[Progress], None] | None = None) -> 
             reached = True
             break
 
-    results = recorder.results(reached, cfg.run.damping)
+    results = recorder.results(reached, cfg.run.damping) | as_arrays(faults)
     results["object_force_lower"], results["object_force_upper"] = sim.force_limits
     return results
 

@@ -9,6 +9,7 @@ import numpy as np
 from cfot.plant.formation import TowGeometry, hull_polygon, polygon_distance
 from cfot.plant.reference import cross_track_error
 from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, wrap_angle
+from cfot.solver_record import of_results, summary_of
 
 
 def body_offsets(object_state: np.ndarray, asv_state: np.ndarray) -> np.ndarray:
@@ -122,6 +123,7 @@ def summarise(results: Mapping[str, np.ndarray], waypoints: np.ndarray, meta: Ma
     summary["stop_reason"] = str(results.get("stop_reason", ""))
     if "reused_predictions" in results:
         summary["reused_predictions"] = int(np.sum(results["reused_predictions"]))
+    summary["solver_faults"] = summary_of(of_results(results))
     if meta:
         summary.update(meta)
     return summary

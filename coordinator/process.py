@@ -26,6 +26,7 @@ from cfot.protocol.keys import plant_state_key, prediction_selector
 from cfot.protocol.messages import ObjectCommand
 from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
 from cfot.record import residual_history
+from cfot.solver_record import SolverFaults
 from cfot.stopping import StopRequests
 from cfot.wire import plan_payload, reply_of
 from cfot.world import build_coordinator, build_world
@@ -41,10 +42,15 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     timeout = options.round_timeout(scenario.dt)
     # Realtime: the negotiation must end well inside the plant's tick.
     budget = 0.5 * scenario.dt / options.time_scale if options.clock == "realtime" else None
-    with StopRequests() as stop, open_session(zenoh_config(connection, "coordinator")) as session, Participant(session, options.run, "coordinator", faults=options.fault_plan(), silence=options.silence_after(scenario.dt), best_effort=connection.best_effort) as me:
+    with (
+        StopRequests() as stop,
+        open_session(zenoh_config(connection, "coordinator")) as session,
+        Participant(session, options.run, "coordinator", faults=options.fault_plan(), silence=options.silence_after(scenario.dt), best_effort=connection.best_effort) as me,
+        SolverFaults(me.sender, options.link_log) as record,
+    ):
         stop.on_stop(me.interrupt)
         try:
-            return _negotiate(coordinator, w, options, me, timeout, budget)
+            return _negotiate(coordinator, w, options, me, timeout, budget, record)
         except Interrupted as err:
             log.warning("stopping: %s", err)
             return stop.exit_code or 1
@@ -52,8 +58,9 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
             write_link_record(me, options.link_log, log)
 
 
-def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout: float, budget: float | None) -> int:
-    """Every step's negotiation until the plant's last word (0), or until it goes quiet (1)."""
+def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout: float, budget: float | None, record: SolverFaults) -> int:
+    """Every step's negotiation until the plant's last word (0), or until it goes quiet (1); each solver fault
+    logged and recorded (``record``)."""
     n = w.geometry.n_asv
     left: set[int] = set()  # the agents seen leaving (their liveliness tokens gone) and not back: not waited for
 
@@ -86,6 +93,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
         started = time.perf_counter()
         words = coordinator.begin(state.time, state.object_state, state.asv_states)
         me.publish(plan_payload(words, False), step=k, iteration=0, computing_next=True)
+        _faults(coordinator, record, k, 0)
         coordinator.prepare()  # the object QP, while the agents solve against the opening words
         reused = np.zeros(n)
         s = 1
@@ -106,8 +114,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
                     log.warning("step %d iteration %d: no prediction from agent/%d, reusing its last", k, s, i + 1)
                 replies.append(reply)
             words, final = coordinator.iterate(replies)
-            for fault in coordinator.take_faults():
-                log.warning("step %d iteration %d: %s: fell back to the last plan (%d so far)", k, s, fault, coordinator.solver_faults)
+            _faults(coordinator, record, k, s)
             if final:  # z^s: the agents do step 3 only and apply their plan
                 me.publish(plan_payload(words, True), step=k, iteration=s)
                 break
@@ -136,6 +143,13 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
             step=k,
             iteration=record.iterations,
         )
+
+
+def _faults(coordinator, record: SolverFaults, k: int, s: int) -> None:
+    """Log and record the coordinator's solver faults since the last call (each fell back to the last plan)."""
+    for fault in coordinator.take_faults():
+        record.add(k, s, fault)
+        log.warning("step %d iteration %d: %s: fell back to the last plan (%d so far)", k, s, fault, coordinator.solver_faults)
 
 
 def _gather(subscription, step: int, iteration: int, present: set[int], timeout: float) -> dict:
