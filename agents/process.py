@@ -44,6 +44,10 @@ class _Plans:
         self._commands = commands
         self._by_key: dict[tuple[int, int], np.ndarray] = {}
 
+    def latency(self) -> float:
+        """How late the others' commands come (s)."""
+        return self._commands.latency.estimate()
+
     def _store(self, message) -> None:
         step = message.header.step
         self._by_key[(message.payload.asv, step)] = message.payload.states[:, :2]
@@ -149,7 +153,9 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
     while True:
         waiting = step is not None and not step.commanded
         try:
-            wait = (timeouts[1] if step.opened else timeouts[0]) if waiting else options.startup + options.deadline
+            # Lockstep: each wait counts from when its message is due, the link's latency on (cfot.protocol.latency).
+            lag = 2.0 * max(upstream.latency.estimate(), applied.latency()) if options.clock == "lockstep" else 0.0
+            wait = (timeouts[1] + (w.config.admm.max_iterations + 2) * lag if step.opened else timeouts[0] + lag) if waiting else options.startup + options.deadline
             if waiting and "coordinator" in left:
                 wait = 0.0  # no plan will come: keep to the last one at once
             message = upstream.receive(wait)
@@ -233,7 +239,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
             faults(k, iteration)  # the velocity filter's
             commanded, step.commanded = k, True
             # The others' commands come now, while the plant integrates: read them before its state.
-            applied.wait_for(peers, k, grace)
+            applied.wait_for(peers, k, grace + (applied.latency() if options.clock == "lockstep" else 0.0))
             continue
         step.answered = iteration
         me.publish(prediction_payload(index, reply), step=k, iteration=iteration + 1)
@@ -260,6 +266,11 @@ class _Backlog:
             newest = max((m.header.step for m in queued if isinstance(m.payload, PlantState)), default=-1)
             self._unread = [m for m in queued if m.header.step >= newest or (isinstance(m.payload, PlantState) and m.payload.done)]
         return self._unread.pop(0)
+
+    @property
+    def latency(self):
+        """How late the upstream messages come (``LinkLatency``)."""
+        return self._subscription.latency
 
     def push_front(self, message) -> None:
         """Read ``message`` next."""

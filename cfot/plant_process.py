@@ -188,11 +188,21 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         # one-off start-up costs, is waited for as in lockstep and starts the clock.
         ticking = options.clock == "realtime" and k > 0
         tick += period
-        deadline = tick if ticking else time.monotonic() + options.deadline * (admm.max_iterations + 2)
-        got, object_command = _gather(commands, k, n, deadline, not ticking, options.deadline, presence.alive)
+        # Lockstep: each wait counts from when its message is due, the links' latency on (cfot.protocol.latency).
+        lag = 0.0 if ticking else commands.latency.estimate()
+        deadline = tick if ticking else time.monotonic() + (options.deadline + 2.0 * lag) * (admm.max_iterations + 2)
+        straggler = options.deadline if ticking else lambda: options.deadline + commands.latency.estimate()  # learnt as they come
+        got, object_command, late = _gather(commands, k, n, deadline, not ticking, straggler, presence.alive)
         if not ticking:
             tick = time.monotonic()
         for i in range(n):
+            if i not in got and i in late and late[i][0] > k - 1 - silent[i]:
+                # A command of an earlier step came after its step was integrated: newer than the plan the
+                # autopilot follows, so it follows this one, as far along as the steps since.
+                j, command = late[i]
+                autopilots[i].give(command.states, command.inputs, elapsed=k - j - 1)
+                log.info("step %d: agent/%d's command of step %d came late: its autopilot follows its plan", k, i + 1, j)
+                silent[i] = k - j - 1
             if i in got:
                 last_tau[i], last_tow[i] = got[i].tau, got[i].tow
                 autopilots[i].give(got[i].states, got[i].inputs)
@@ -327,21 +337,23 @@ def _within_limits(command: AsvCommand) -> bool:
     return bool(np.all(np.abs(command.tow) <= limit) and np.all(np.abs(command.tau + command.tow) <= limit))
 
 
-def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, straggler: float = math.inf, alive=None):
-    """The step's AsvCommand payloads by ASV (0-based) and its ObjectCommand, as they come until ``deadline``.
+def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, straggler=math.inf, alive=None):
+    """The step's AsvCommand payloads by ASV (0-based), its ObjectCommand, and the AsvCommands of earlier
+    steps that came late (by ASV: the newest, with its step), as they come until ``deadline``.
 
     Lockstep returns as soon as everything has come; realtime waits for the tick. The
     commands that end a negotiation follow the same final plan, within milliseconds of
     each other: once the first of them has come (the ObjectCommand, or an AsvCommand of
     iteration >= 1, sent on a final plan), or every agent's, the others are waited for
-    ``straggler`` seconds more at most (one round's deadline), so a lost command costs one
-    round, not the whole negotiation's bound. An AsvCommand of iteration 0 was sent
+    ``straggler`` seconds more at most (one round's deadline; a function: what it says as they come),
+    so a lost command costs one round, not the whole negotiation's bound. An AsvCommand of iteration 0 was sent
     without an agreement (its agent lost the coordinator's word) while the negotiation
     may go on: it does not start that wait. ``alive()``, if given, names the participants
     there: one that has left (its process gone) is not waited for. An AsvCommand over the
     vessel's limits is refused as it comes (``over_limits``): its ASV's command is still waited for.
     """
     got: dict[int, object] = {}
+    late: dict[int, tuple[int, object]] = {}
     object_command = None
     first: float | None = None  # when the first command that ends the negotiation came
     while True:
@@ -351,15 +363,20 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, st
             there = alive()
             complete = all(i in got for i in range(n) if f"agent/{i + 1}" in there) and (object_command is not None or "coordinator" not in there)
         if first is not None:
-            deadline = min(deadline, first + straggler)
+            deadline = min(deadline, first + (straggler() if callable(straggler) else straggler))
         remaining = deadline - time.monotonic()
         if (complete and wait_for_all) or remaining <= 0:
-            return got, object_command
+            return got, object_command, late
         try:
-            message = commands.receive(remaining, where=lambda m: m.header.step == step)
+            message = commands.receive(remaining, where=lambda m: m.header.step <= step)
         except ReceiveTimeout:
-            return got, object_command
+            return got, object_command, late
         if isinstance(message.payload, AsvCommand):
+            if message.header.step < step:  # of a step gone by: a plan for the autopilot, if the newest
+                i = message.payload.asv - 1
+                if _within_limits(message.payload) and (i not in late or late[i][0] < message.header.step):
+                    late[i] = (message.header.step, message.payload)
+                continue
             if not _within_limits(message.payload):
                 thrust = np.round(message.payload.tau + message.payload.tow, 3).tolist()
                 commands.inbox.count_drop(Reject.OVER_LIMITS, message_key(message), f"step {step}: thrust {thrust}, tow {np.round(message.payload.tow, 3).tolist()} "
@@ -367,6 +384,8 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, st
                 continue
             got[message.payload.asv - 1] = message.payload
             ends = message.header.iteration > 0 or len(got) == n
+        elif message.header.step < step:
+            continue  # the lines' force of a step gone by: the last allocation's stands for now
         else:
             object_command = message.payload
             ends = True

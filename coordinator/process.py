@@ -102,7 +102,10 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
                 # Realtime: the tick will not wait. The latest plan, answered already, is final.
                 me.publish(plan_payload(words, True), step=k, iteration=s - 1)
                 break
-            got = _gather(predictions, k, s, set(range(n)) - left, timeout)
+            # Lockstep: the deadline counts from when the predictions are due, a round trip of the link's latency on.
+            # (Estimated from every link into the coordinator: the plant's state of step 0 tells it before any prediction.)
+            lag = 2.0 * max(states.latency.estimate(), predictions.latency.estimate()) if options.clock == "lockstep" else 0.0
+            got = _gather(predictions, k, s, set(range(n)) - left, timeout + lag)
             replies = []
             for i in range(n):
                 if i in got:

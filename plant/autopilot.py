@@ -56,8 +56,11 @@ class Autopilot:
         """Whether it has a plan to follow."""
         return self._states is not None
 
-    def give(self, states: np.ndarray, inputs: np.ndarray) -> None:
-        """A new plan, applied from now (its input 0 is being applied this step)."""
+    def give(self, states: np.ndarray, inputs: np.ndarray, elapsed: int = 0) -> None:
+        """A new plan, applied from now (its input 0 is being applied this step); or, a plan that came
+        late, ``elapsed`` steps ago (the next :meth:`input` is its input ``elapsed + 1``)."""
+        if elapsed < 0:
+            raise ValueError(f"a plan is given now or steps ago, not {elapsed} steps ahead")
         states, inputs = np.asarray(states, float), np.asarray(inputs, float)
         if states.ndim != 2 or states.shape[1] != 6 or inputs.shape != (states.shape[0] - 1, 3):
             raise ValueError(f"a plan is states [H+1, 6] and inputs [H, 3], got {states.shape} and {inputs.shape}")
@@ -65,7 +68,7 @@ class Autopilot:
             return  # nothing sensible to follow: keep the last plan
         self._states, self._inputs = states, inputs
         self._gains = self._hold_gain = None
-        self.elapsed = 0
+        self.elapsed = elapsed
 
     def input(self, x: np.ndarray) -> np.ndarray:
         """The own-motion input for the next step from state ``x``, the plan's agent being silent.

@@ -30,6 +30,7 @@ from cfot.protocol.codec import encode, message_key
 from cfot.protocol.errors import Interrupted, ReceiveTimeout, Reject, SessionError
 from cfot.protocol.faults import FaultInjector, FaultLink, FaultPlan
 from cfot.protocol.inbox import DropStats, Inbox
+from cfot.protocol.latency import LinkLatency
 from cfot.protocol.keys import ROOT, alive_key, alive_selector, check_run_id, parse_key, sender_name, topic_key
 from cfot.protocol.messages import Heartbeat, Kind, Message, Payload, Role, kind_info
 from cfot.protocol.silence import SilenceWatch
@@ -86,6 +87,8 @@ class Subscription:
         self._skip = skip_prefix  # samples on keys that start so are dropped unread (not counted)
         self._faults = faults  # the injected faults every sample taken passes through (None: none)
         self._heard = heard  # told the sender of every message accepted (the silence watch)
+        self.latency = LinkLatency()
+        """How late this subscription's messages come (``protocol.latency``): a lockstep wait adds it to its deadline."""
         self._closed = False
         handler = self._on_sample if callback is not None else zenoh.handlers.RingChannel(CHANNEL_FACTOR * capacity)
         try:
@@ -123,6 +126,7 @@ class Subscription:
                 continue
             if self._heard is not None:
                 self._heard(message.header.sender)
+            self.latency.add(message.header.sent_at, time.time())
             try:
                 self._callback(message)
             except Exception:
@@ -217,10 +221,12 @@ class Subscription:
             while self._pending:
                 key, data = self._pending.popleft()
                 message = self.inbox.accept(key, data)
-                if message is not None and self._heard is not None:
-                    self._heard(message.header.sender)
-                if message is not None and (where is None or where(message)):
-                    return message
+                if message is not None:
+                    if self._heard is not None:
+                        self._heard(message.header.sender)
+                    self.latency.add(message.header.sent_at, time.time())  # one too late for ``where`` too
+                    if where is None or where(message):
+                        return message
                 if time.monotonic() >= deadline:  # a stream of samples that do not match
                     raise self._timeout(timeout, where)
             if time.monotonic() >= deadline:
@@ -252,9 +258,11 @@ class Subscription:
         self._pull()
         samples, self._pending = self._pending, deque()
         messages = [m for m in (self.inbox.accept(key, data) for key, data in samples) if m is not None]
-        if self._heard is not None:
-            for message in messages:
+        now = time.time()
+        for message in messages:
+            if self._heard is not None:
                 self._heard(message.header.sender)
+            self.latency.add(message.header.sent_at, now)
         return messages
 
     def close(self) -> None:

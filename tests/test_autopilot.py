@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cfot.plant.autopilot import Autopilot
 from cfot.plant.discrete import DiscreteModel
@@ -67,3 +68,20 @@ def test_without_a_plan_it_gives_nothing_and_a_plan_that_is_not_finite_is_not_ta
     bad[3, 0] = np.nan
     pilot.give(bad, inputs)
     assert np.isfinite(pilot.input(np.zeros(6))).all()
+
+
+def test_a_plan_that_came_late_is_followed_from_where_the_vessel_is_along_it():
+    """A command of step j read at step j+3: the autopilot's next input is the plan's input 3 (with feedback
+    about the plan's state 3), as if the plan had been given on time and followed since."""
+    x0 = np.array([0.0, 0.0, 0.0, 0.2, 0.0, 0.0])
+    inputs = np.column_stack([np.linspace(0.2, 1.0, 10), np.zeros(10), np.full(10, 0.02)])
+    plan = plan_from(x0, inputs)
+    on_time, late = Autopilot(MODEL), Autopilot(MODEL)
+    on_time.give(plan, inputs)
+    for _ in range(2):
+        on_time.input(plan[1])
+    late.give(plan, inputs, elapsed=2)
+    assert np.allclose(late.input(plan[3]), on_time.input(plan[3]))
+    assert np.allclose(late.input(plan[4]), inputs[4], atol=1e-6)  # on the plan: its input, no correction
+    with pytest.raises(ValueError, match="ahead"):
+        late.give(plan, inputs, elapsed=-1)

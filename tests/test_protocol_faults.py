@@ -250,3 +250,40 @@ def test_a_bad_fault_flag_is_refused_in_one_line_naming_it(capsys, flag, value):
     assert main(["run", flag, value]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("cfot: run: ") and flag in lines[0], lines
+
+
+def test_a_subscription_learns_its_links_latency_from_what_it_reads_even_too_late():
+    """delay 0.25 s on every sample: the subscription's latency estimate comes to 0.25 s (the median of what it
+    read), from samples a reader with a shorter wait gave up on too, so that a wait can add it to its deadline."""
+    with loopback_sessions(2) as (near, far), \
+            Participant(near, RUN, "coordinator", faults=plan(FaultRule(Fault(delay=0.25)))) as coordinator, \
+            Participant(far, RUN, "agent", 1) as one:
+        heard = coordinator.subscribe(keys.prediction_selector(RUN))
+        one.wait_matching(AsvPrediction, TIMEOUT)
+        assert heard.latency.estimate() == 0.0  # nothing read yet
+        one.publish(prediction(1), step=0, iteration=1)
+        with pytest.raises(ReceiveTimeout):
+            heard.receive(0.05)  # a deadline shorter than the link: it is given up on
+        time.sleep(0.3)
+        for step in (1, 2):
+            one.publish(prediction(1), step=step, iteration=1)
+        got = everything(heard, 3)
+        # The late sample of step 0 is read (and measured) before the others.
+        assert [m.header.step for m in got] == [0, 1, 2]
+        assert 0.25 <= heard.latency.estimate() < 0.25 + 0.3 + 0.2
+
+
+def test_the_latency_estimate_is_a_median_of_bounded_samples():
+    from cfot.protocol.latency import MAX_SAMPLE, LinkLatency
+
+    latency = LinkLatency(window=5)
+    for lag in (0.1, 0.1, 0.1, 5000.0, -3.0):  # a forged sent_at far in the past, a skewed clock ahead
+        latency.add(100.0 - lag, 100.0)
+    assert latency.estimate() == pytest.approx(0.1) and len(latency) == 5
+    for _ in range(5):
+        latency.add(0.0, 1e9)
+    assert latency.estimate() == MAX_SAMPLE  # the window moved on; each sample bounded
+    latency.add(math.nan, 1.0)
+    assert len(latency) == 5
+    with pytest.raises(ValueError, match="at least one"):
+        LinkLatency(window=0)
