@@ -9,7 +9,10 @@ Every way of running judges alike (``cfot simulate``, ``cfot run``, the campaign
 
 Limits are the code's: the safety distances, the velocity and thrust limits of
 Table 2 in ``cfot.plant.vessel`` (``ASV_LIMITS``, ``OBJECT_LIMITS``), the formation
-tolerance eps_con of ``AsvSettings``, the ADMM cap of ``AdmmSettings``.
+tolerance eps_con of ``AsvSettings``, the ADMM cap of ``AdmmSettings``. The formation bound
+(2 eps_con, constant configuration) is the agents' to hold: a step in which an ASV's own
+autopilot drove it, its agent's command missing (``autopilot`` in results.npz), is not
+judged against it; every clearance, the hull gap and the limits are judged on every step.
 """
 
 from __future__ import annotations
@@ -92,6 +95,8 @@ def judge(results: Mapping[str, np.ndarray], goal: np.ndarray, limits: Limits = 
     if np.any(nu_obj < np.asarray(OBJECT_LIMITS.velocity_min) - TOL) or np.any(nu_obj > np.asarray(OBJECT_LIMITS.velocity_max) + TOL):
         found.append("object_velocity")
     formation = np.hypot(*(body_offsets(obj, asv) - results["formation_offset"]).transpose(2, 0, 1))[:, 1:]
+    if "autopilot" in results:  # an ASV its autopilot drove (its agent silent) is not held to the agents' bound
+        formation = formation[~np.asarray(results["autopilot"], bool).T]
     if limits.configuration == "constant" and formation.size and float(formation.max()) > 2 * limits.eps_con:
         found.append("formation")
     held = str(np.asarray(results["held_reason"])) if "held_reason" in results else ""

@@ -75,11 +75,11 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
         out.mkdir(parents=True, exist_ok=True)
         journal = open(out / JOURNAL, "wb")  # every step, flushed: a crash loses at most the step in progress
     recorder = Recorder(w, obj, asvs, offsets, journal)
-    reached, reason, code = False, "", 0
+    reached, reason, code, held = False, "", 0, ""
     with StopRequests() as stop, open_session(zenoh_config(connection, "plant")) as session, Participant(session, options.run, "plant", faults=options.fault_plan(), silence=options.silence_after(w.scenario.dt), best_effort=connection.best_effort) as me:
         stop.on_stop(me.interrupt)
         try:
-            reached = _run(w, options, me, recorder, obj, asvs)
+            reached, held = _run(w, options, me, recorder, obj, asvs)
             code = 0 if reached else 3
         except Interrupted as err:
             reason, code = str(err), stop.exit_code or 1
@@ -92,7 +92,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
         finally:
             write_link_record(me, options.link_log, log)
     if out is not None:
-        np.savez_compressed(out / "results.npz", **recorder.results(reached, w.run.damping, reason))
+        np.savez_compressed(out / "results.npz", **recorder.results(reached, w.run.damping, reason, gone=held))
         journal.close()
         (out / JOURNAL).unlink()  # results.npz holds all of it now
         log.info("results of %d steps%s written to %s", recorder.steps, "" if not reason else " (incomplete)", out / "results.npz")
@@ -119,8 +119,9 @@ def _last_word(me: Participant, w, recorder: Recorder, options: ProcessOptions) 
         log.warning("could not tell the others the run is over: %s", err)
 
 
-def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: np.ndarray, asvs: np.ndarray) -> bool:
-    """The run's steps until its end; whether the object reached the goal."""
+def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: np.ndarray, asvs: np.ndarray) -> tuple[bool, str]:
+    """The run's steps until its end; whether the object reached the goal, and why the transport was
+    stopped short of it ("" if it was not: see ``_gone``)."""
     scenario, plant, admm = w.scenario, build_plant(w), w.config.admm
     n = w.geometry.n_asv
     dt = scenario.dt
@@ -166,7 +167,10 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
                 presence.wait_for([name], options.startup)
             except ReceiveTimeout as err:
                 log.warning("step %d: %s; going on without it", k, err)
-        done = reached or k == limit
+        held = _gone(silent, object_silent if last_object is not None else 0, w.config.asv.horizon, presence.alive(), options.clock, t, dt)
+        done = reached or k == limit or bool(held)
+        if held:
+            log.warning("step %d: %s", k, held)
         if done:
             _announce_done(options)
             if me.silence is not None:
@@ -181,8 +185,8 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         me.publish(last_word, step=k)
         if done:
             _until_everyone_left(presence, everyone, lambda: me.publish(last_word, step=k))
-            log.info("done at step %d: %s", k, "the object reached the goal" if reached else "the time limit, the goal not reached")
-            return reached
+            log.info("done at step %d: %s", k, "the object reached the goal" if reached else held or "the time limit, the goal not reached")
+            return reached, held
         # Lockstep: the coordinator may wait out a deadline in every round of the negotiation.
         # Realtime: a tick every period; the first step, which carries every process's
         # one-off start-up costs, is waited for as in lockstep and starts the clock.
@@ -239,6 +243,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
             t + dt, step, last_tau.copy(), last_tow.copy(), oc.towline_tension, oc.towline_span, oc.towline_angle,
             oc.formation_offsets, oc.iterations, oc.step_seconds, oc.reused_predictions if fresh else np.zeros(n),
             residuals=(oc.primal_residuals, oc.dual_residuals, oc.primal_tolerances, oc.dual_tolerances) if fresh else None,
+            autopilot=np.array([i not in got for i in range(n)]),
         )
         reused = int(oc.reused_predictions.sum()) if fresh else 0
         _report(options, k, t + dt, w.reference.duration, oc.iterations, oc.step_seconds, reused, recorder)
@@ -258,7 +263,26 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
                 log.warning("step %d: the tick passed %.0f ms late: the clock starts again from now (%.1f s slipped so far)", k, 1e3 * behind, slipped)
             if (k + 1) % LOG_EVERY == 0:
                 _log_late(k, late, period, slipped)
-    return reached
+    return reached, ""
+
+
+def _gone(silent: np.ndarray, object_silent: int, horizon: int, alive: frozenset[str], clock: str, t: float, dt: float) -> str:
+    """Why the transport must stop now ("" if it need not): a participant gone too long.
+
+    Gone too long: no command from it for a whole plan's horizon (``horizon`` steps), and its
+    liveliness token gone (its process or its host is gone: a participant that is only slow or
+    frozen keeps its token, and in lockstep the run waits for it); in realtime the silence
+    alone, as the water does not wait. By then the last plan it agreed has run out: its
+    vessel's autopilot holds station at the plan's end while the others would tow on (an
+    agent), or the lines have no allocation left to give (the coordinator). The plant then
+    ends the run, ``held``, as where the passage holds: every vessel is told to stop.
+    """
+    quiet = {f"agent/{i + 1}": int(q) for i, q in enumerate(silent)} | {"coordinator": int(object_silent)}
+    gone = [name for name, q in quiet.items() if q >= horizon and (clock == "realtime" or name not in alive)]
+    if not gone:
+        return ""
+    since = ", ".join(f"{name} since t = {t - quiet[name] * dt:g} s" for name in gone)
+    return f"{' and '.join(gone)} gone for a plan's horizon ({since}, its last plan run out): the transport stopped"
 
 
 def _log_late(k: int, late: list[float], period: float, slipped: float) -> None:

@@ -56,6 +56,7 @@ class Recorder:
         self.tension, self.span, self.angle = [], [], []
         self.tension_peak, self.snaps = [], []  # the coupled plant's: each line's largest tension and snap loads, per sample
         self.iterations, self.seconds, self.reused = [], [], []
+        self.autopilot: list[np.ndarray] = []  # per step, per ASV: whether its autopilot drove it (no command from its agent)
         self.hardest: tuple[int, tuple[np.ndarray, ...]] | None = None  # (iterations, residual history) of the hardest step
         self.hardest_step = -1
 
@@ -73,6 +74,7 @@ class Recorder:
         seconds: float,
         reused: np.ndarray | None = None,
         residuals: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+        autopilot: np.ndarray | None = None,
     ) -> None:
         """One step: the plant's outcome at ``time`` and what was commanded and negotiated for it.
 
@@ -81,7 +83,8 @@ class Recorder:
         [N]: the iterations in which each ASV's last prediction stood in for a missing
         one (zeros if not given); ``residuals``: the step's history per iteration (the
         largest primal and dual residual of the ASVs, the smallest tolerances), kept
-        for the step with the most iterations (the first of them).
+        for the step with the most iterations (the first of them); ``autopilot`` [N]: which ASVs
+        their own autopilots drove over the step, their agents' commands missing (none if not given).
         """
         self.t.append(time)
         self.obj.append(plant.object_state.copy())
@@ -105,11 +108,12 @@ class Recorder:
         self.iterations.append(int(iterations))
         self.seconds.append(float(seconds))
         self.reused.append(np.zeros(len(plant.asv_states)) if reused is None else np.array(reused, float))
+        self.autopilot.append(np.zeros(len(plant.asv_states), bool) if autopilot is None else np.array(autopilot, bool))
         self._write({"step": [
             time, _plain(plant.object_state), _plain(plant.asv_states), _plain(plant.object_force), _plain(plant.tension), _plain(plant.span),
             _plain(tau), _plain(tow), _plain(tension), _plain(span), _plain(angle), _plain(offsets_next), int(iterations), float(seconds),
             _plain(self.reused[-1]), None if residuals is None else [_plain(r) for r in residuals],
-            _plain(plant.tension_peak), _plain(plant.snaps),
+            _plain(plant.tension_peak), _plain(plant.snaps), self.autopilot[-1].tolist(),
         ]})
         if residuals is not None and len(residuals[0]) and (self.hardest is None or int(iterations) > self.hardest[0]):
             self.hardest = (int(iterations), tuple(np.array(r, float) for r in residuals))
@@ -125,8 +129,9 @@ class Recorder:
         """The steps recorded."""
         return len(self.iterations)
 
-    def results(self, reached: bool, damping: str, stop_reason: str = "") -> dict[str, np.ndarray]:
-        """The arrays of results.npz; ``stop_reason`` (not empty): the run was stopped before its end."""
+    def results(self, reached: bool, damping: str, stop_reason: str = "", gone: str = "") -> dict[str, np.ndarray]:
+        """The arrays of results.npz; ``stop_reason`` (not empty): the run was stopped before its end;
+        ``gone`` (not empty): why the transport was stopped short of the goal (a participant gone too long)."""
         sc = self.world.scenario
         held = self.world.passage.held_reason
         K = len(self.iterations)
@@ -154,6 +159,8 @@ class Recorder:
         }
         if held and reached:  # at rest where the passage holds, short of the goal
             out["held_reason"] = np.array(held)
+        elif gone:  # stopped where a participant was gone too long
+            out["held_reason"] = np.array(gone)
         passage = self.world.passage
         notes = [f"the route taken round {owners}" for owners in passage.rerouted]
         notes += ([f"detours for {', '.join(passage.detours)}"] if passage.detours else []) + passage.give_way + passage.unresolved
@@ -162,6 +169,7 @@ class Recorder:
         if self.tension_peak and len(self.tension_peak) == K:
             out["towline_tension_peak"] = np.array(self.tension_peak).reshape(K, M)
             out["towline_snaps"] = np.array(self.snaps, int).reshape(K, M)
+        out["autopilot"] = np.array(self.autopilot, bool).reshape(K, -1)
         out["complete"] = np.array(not stop_reason)
         out["stop_reason"] = np.array(stop_reason)
         if self.hardest is not None:
@@ -190,11 +198,11 @@ def replay_journal(w: World, path: Path) -> Recorder:
             if "start" in record:
                 recorder = Recorder(w, *(np.array(a) for a in record["start"]))
             elif recorder is not None and "step" in record:
-                time, obj, asvs, force, tension_p, span_p, tau, tow, tension, span, angle, offsets, iterations, seconds, reused, residuals, peak, snaps = record["step"]
+                time, obj, asvs, force, tension_p, span_p, tau, tow, tension, span, angle, offsets, iterations, seconds, reused, residuals, peak, snaps, *rest = record["step"]
                 arr = lambda v: None if v is None else np.array(v, float)  # noqa: E731
                 plant = PlantStep(arr(obj), arr(asvs), arr(force), arr(tension_p), arr(span_p), arr(peak), None if snaps is None else np.array(snaps, int))
                 recorder.step(time, plant, arr(tau), arr(tow), arr(tension), arr(span), arr(angle), arr(offsets), iterations, seconds,
-                              arr(reused), None if residuals is None else tuple(arr(r) for r in residuals))
+                              arr(reused), None if residuals is None else tuple(arr(r) for r in residuals), np.array(rest[0], bool) if rest else None)
     except (ValueError, msgpack.UnpackException):  # the last record, cut short
         pass
     if recorder is None:

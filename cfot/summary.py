@@ -124,6 +124,11 @@ def summarise(results: Mapping[str, np.ndarray], waypoints: np.ndarray, meta: Ma
     if "reused_predictions" in results:
         summary["reused_predictions"] = int(np.sum(results["reused_predictions"]))
     summary["solver_faults"] = summary_of(of_results(results))
+    if "autopilot" in results:  # the steps each ASV's autopilot drove, and the formation error on the others
+        autopilot = np.asarray(results["autopilot"], bool).T  # [N, K]
+        by_agents = formation_error[:, 1:][~autopilot]
+        summary["autopilot_steps"] = autopilot.sum(axis=1).tolist()
+        summary["formation_error_commanded_m"] = {"max": float(by_agents.max()) if by_agents.size else 0.0}
     if meta:
         summary.update(meta)
     return summary

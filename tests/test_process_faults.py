@@ -83,3 +83,31 @@ def test_the_plant_killed_at_100_s_leaves_its_steps_on_disk_and_cfot_run_says_so
     steps = results["admm_iterations"].shape[0]
     assert not results["complete"] and 100 <= steps < 320
     assert np.all(np.isfinite(results["object_state"])) and results["object_state"].shape[0] == steps + 1
+
+
+SHORT = 'name = "short"\ndt = 1.0\nspeed = 0.4\nwaypoints = [[0.0, 0.0], [5.0, 0.0]]\n'  # 39 s to the goal
+
+
+@pytest.mark.parametrize("name", ["agent/2", "coordinator"])
+def test_a_participant_killed_and_not_restarted_stops_the_transport_when_its_last_plan_runs_out(tmp_path, name):
+    """Killed at 10 s and never back: its vessel's autopilot (an agent) or the agents (the coordinator) keep to
+    the last agreed plans, and when those run out, a plan's horizon (10 s) on, the plant stops the transport:
+    the run ends ``held``, naming who was gone and since when, every clearance held, every step recorded."""
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(SHORT)
+    done, out = cfot_run(tmp_path, f"gone-{name.replace('/', '')}", "--scenario", str(scenario), "--kill", f"{name}@10", timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"{name} killed" in done.stderr and "held (" in done.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "held" and summary["violations"] == ["not_arrived"]
+    assert summary["held_reason"].startswith(f"{name} gone for a plan's horizon ({name} since t = 10 s")
+    assert summary["complete"] and summary["steps"] == 20  # stopped at 20 s, short of the goal (39 s)
+    assert summary["hull_gap_min_m"] > 0 and summary["asv_separation_min_m"] >= summary["safety_distance_m"]["asv"]
+    results = np.load(out / "results.npz")
+    assert np.allclose(np.diff(results["t"]), 1.0) and str(results["held_reason"]) == summary["held_reason"]
+    autopilot = results["autopilot"]  # [K, N]: the steps each vessel's autopilot drove (a command late on a busy host too)
+    if name == "agent/2":
+        assert autopilot[10:, 1].all() and autopilot[:10].sum() + autopilot[10:, [0, 2]].sum() <= 3
+    else:
+        assert autopilot.sum() <= 3  # the agents kept commanding, on their last agreed plans
+    assert "the transport stopped" in (out / "logs" / "plant.log").read_text()
