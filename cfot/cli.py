@@ -15,6 +15,7 @@
     cfot monitor --foxglove [PORT]   a live run over the Foxglove WebSocket protocol
     cfot study linearization [--out DIR]
     cfot study campaign --count N --seed S [--config constant|towline] [--jobs J] [--out DIR] [--max-leg M]
+    cfot study faults [--seeds S ...] [--jobs J] [--out DIR] [--scenario ...] [--deadline S] [--burst-at T] [--cases NAME ...]
 
 Every bad argument, unusable path or refused scenario gives one line ``cfot: ...``
 naming it, and exit code 2, before anything is created or started.
@@ -721,11 +722,38 @@ def _foxglove_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fault_study(args: argparse.Namespace) -> int:
+    """``cfot study faults``: lossy, slow and bursty links, each case a whole ``cfot run`` (cfot.fault_study)."""
+    from cfot.fault_study import TABLE_NAME, run_fault_study
+
+    if args.config != "constant":
+        raise UsageError("study faults: the constant configuration only (--config constant)")
+    config = _config(args)  # a bad scenario refused before anything runs
+    if not (math.isfinite(args.burst_at) and args.burst_at >= 0):
+        raise UsageError(f"study faults: --burst-at must be a time of the run in s (>= 0), got {args.burst_at!r}")
+    out = _out_dir(args.out, f"runs/faults-{config.scenario.name}")
+    _make_out(out)
+
+    def progress(done: int, total: int, row: dict) -> None:
+        print(f"[{done}/{total}] {row['case']} seed {row['seed']}: {row['outcome']} in {row['wall_s']:.0f} s {row.get('violations') or ''}",
+              file=sys.stderr, flush=True)
+
+    try:
+        run_fault_study(out, args.scenario, tuple(args.seeds), args.jobs or 1, args.deadline, args.burst_at, tuple(args.cases or ()), progress=progress)
+    except ValueError as err:
+        raise UsageError(f"study faults: {err}") from None
+    print((out / TABLE_NAME).read_text(), end="")
+    print(f"Results in {out}/")
+    return 0
+
+
 def _study(args: argparse.Namespace) -> int:
     from cfot.study import run_linearization_study
 
     if args.name == "campaign":
         return _campaign(args)
+    if args.name == "faults":
+        return _fault_study(args)
 
     out = _out_dir(args.out, "runs/linearization")
     _make_out(out)
@@ -794,7 +822,7 @@ DESCRIPTIONS = {
     "replay": "Rebuild a run's results.npz, summary.json and figures from its recording alone (the scenario and settings in its metadata).",
     "inspect": "Read a recording: per key the messages, rates, latencies, messages lost and refusals, the negotiation per step, "
     "and the messages that do not decode or fit their channel's schema.",
-    "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle. campaign: seeded harbours (routes, obstacles, traffic) run in parallel, with a table of outcomes.",
+    "study": "Studies of the method. linearization: Appendix A's linearisation errors, per angle. campaign: seeded harbours (routes, obstacles, traffic) run in parallel, with a table of outcomes. faults: cfot run through lossy, slow and bursty links (drop 0-30 %, delay 0.1 and 0.3 Ts, an agent silent 3 steps), with a table and a figure.",
 }
 
 
@@ -906,13 +934,19 @@ def parser() -> argparse.ArgumentParser:
     _log_flag(exp)
     exp.set_defaults(func=_export)
     study = sub.add_parser("study", help="studies of the method", description=DESCRIPTIONS["study"])
-    study.add_argument("name", choices=("linearization", "campaign"), help="linearization: Appendix A's linearisation errors; campaign: seeded harbours")
+    study.add_argument("name", choices=("linearization", "campaign", "faults"),
+                       help="linearization: Appendix A's linearisation errors; campaign: seeded harbours; faults: lossy, slow, bursty links")
     study.add_argument("--out", help="output directory (default runs/linearization, runs/campaign-<seed>-<config>)")
     study.add_argument("--count", type=_positive_int, default=200, help="campaign: scenarios to run (after the feasibility filter)")
     study.add_argument("--seed", type=int, default=0, help="campaign: its seed; scenario i has the seed S*100000+i")
     study.add_argument("--config", choices=CONFIGURATIONS, default="constant", help="campaign: the configuration")
     study.add_argument("--jobs", type=_positive_int, default=None, help="campaign: worker processes (default: os.cpu_count())")
     study.add_argument("--max-leg", type=_seconds, default=80.0, help="campaign: longest leg drawn (m), to bound runs")
+    study.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="faults: the seeds of the cases that draw at random")
+    study.add_argument("--scenario", default="rotterdam", help="faults: a builtin scenario or a TOML file")
+    study.add_argument("--deadline", type=_seconds, default=0.05, help="faults: s a lockstep wait lasts beyond a message's latency")
+    study.add_argument("--burst-at", type=float, default=120.0, help="faults: s at which agent/2 falls silent for 3 steps")
+    study.add_argument("--cases", nargs="+", metavar="NAME", help="faults: only the cases whose names start so (drop, delay, burst, 'drop 20%%')")
     study.set_defaults(func=_study)
     return p
 
