@@ -79,3 +79,25 @@ def test_the_command_writes_the_verdict_and_exits_non_zero_on_failed(rotterdam, 
     assert code == 1 and summary["outcome"] == "failed" and "object_static_clearance" in summary["violations"]
     out = capsys.readouterr().out.splitlines()[-1]
     assert out.startswith("FAILED (") and "object_static_clearance" in out
+
+
+def test_the_formation_bound_is_the_agents_and_not_judged_where_a_vessels_autopilot_drove_it(rotterdam):
+    """ASV 2 pushed 5 cm off its formation point at step 120: failed (formation); the same with the plant's
+    record that ASV 2's autopilot drove it over step 119 (its agent's command missing): not a violation.
+    A clearance broken there still is one."""
+    config, results = rotterdam
+    goal = config.scenario.waypoints_array()[-1]
+
+    def _off(asv):
+        asv[1, 120, 1] += 0.05
+
+    assert "formation" in judge(_spoiled(results, asv_state=_off), goal, Limits.of(config)).violations
+    autopilot = np.zeros_like(results["reused_predictions"], dtype=bool)
+    autopilot[119, 1] = True
+    driven = _spoiled(results, asv_state=_off) | {"autopilot": autopilot}
+    assert judge(driven, goal, Limits.of(config)).outcome == "reached"
+
+    def _onto_another(asv):
+        asv[1, 120, :2] = asv[0, 120, :2] + [0.1, 0.0]
+
+    assert "asv_separation" in judge(_spoiled(results, asv_state=_onto_another) | {"autopilot": autopilot}, goal, Limits.of(config)).violations
