@@ -21,6 +21,7 @@ from cfot.config import Config, ProcessOptions
 from cfot.link_record import LinkReport, write_link_record
 from cfot.optim.avoidance import forecast
 from cfot.optim.exchange import positions_ahead, shifted_word
+from cfot.optim.mpc import advanced
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import agent_command_selector, sender_name, upstream_selector
 from cfot.protocol.messages import AsvCommand, CoordinatorPlan, PlantState
@@ -147,6 +148,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
     log.info("agent/%d: joined run %s", index, options.run)
     peers = [j for j in range(1, n + 1) if j != index]
     word, commanded = None, -1  # the word of the last command, and its step
+    expected = None  # the last plan's step and its expected poses of every ASV
     step: _Step | None = None
     positions = None  # [N, 2] the ASVs where the last state saw them
     links = LinkReport(me, options.link_log, log)
@@ -214,7 +216,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
                 me.set_time(step.time)
             if k == 0:
                 log.info("agent/%d: first step", index)
-            _prepare(w, asv, applied, step, peers, grace, index)
+            _prepare(w, asv, applied, step, peers, grace, index, expected)
             faults(k, 0)
             if isinstance(payload, PlantState):
                 continue
@@ -222,6 +224,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
         if step.commanded or message.header.iteration < step.answered:
             continue  # the step is over for this agent, or the plan is one answered already
         word = words_of(payload)[index - 1]
+        expected = (k, np.array(payload.expected))  # where the coordinator expects every ASV: for a lost command of another
         iteration = message.header.iteration
         if not step.opened:
             reply = asv.open(word)
@@ -235,7 +238,7 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
             reply = asv.respond(word)
         faults(k, iteration)
         if payload.stop:
-            _command(me, asv, word, k, index, iteration)
+            _command(me, asv, word, k, index, iteration, send=step.measured)
             faults(k, iteration)  # the velocity filter's
             commanded, step.commanded = k, True
             # The others' commands come now, while the plant integrates: read them before its state.
@@ -293,16 +296,30 @@ class _Backlog:
         return None
 
 
-def _prepare(w, asv, applied: "_Plans", step: _Step, peers: list[int], grace: float, index: int) -> None:
-    """Everything that needs no word, while the coordinator computes its opening plan."""
+def _prepare(w, asv, applied: "_Plans", step: _Step, peers: list[int], grace: float, index: int, expected: tuple[int, np.ndarray] | None = None) -> None:
+    """Everything that needs no word, while the coordinator computes its opening plan.
+
+    The others are kept clear of along their applied plans of the last step (their commands);
+    one whose command was lost, along where the coordinator's last plan expected it
+    (``expected``: that plan's step and its expected poses of every ASV [N, H, 3]), advanced
+    to now: a moving vessel taken as standing where it was seen would be a wall across this
+    one's path within the horizon (it brakes and swerves for it, then not, step after step,
+    measured: two hulls touched under --drop 0.2). Only without any plan, where it is.
+    """
     H, k = asv.horizon, step.k
     plans_before = applied.wait_for(peers, k - 1, grace) if k > 0 else {}
     others = []
     for j in peers:
         p = plans_before.get(j)
-        if p is None and k > 0:
-            log.warning("agent/%d: no command from agent/%d for step %d: keeping clear of where it is", index, j, k - 1)
-        others.append(positions_ahead(p) if p is not None else np.repeat(step.positions[j - 1 : j], H, 0))
+        if p is not None:
+            others.append(positions_ahead(p))
+        elif expected is not None and k - expected[0] < H:
+            log.warning("agent/%d: no command from agent/%d for step %d: keeping clear of where the coordinator expects it", index, j, k - 1)
+            others.append(advanced(expected[1][j - 1, :, :2], k - expected[0]))
+        else:
+            if k > 0:
+                log.warning("agent/%d: no command from agent/%d for step %d: keeping clear of where it is", index, j, k - 1)
+            others.append(np.repeat(step.positions[j - 1 : j], H, 0))
     asv.prepare(step.x, others, forecast(w.encounters, w.moving_obstacles, step.time, w.scenario.dt, H))
 
 
@@ -313,21 +330,34 @@ def _count_faults(asv, record: SolverFaults, index: int, k: int, iteration: int)
         log.warning("agent/%d: step %d: %s: fell back to the shifted previous plan (%d so far)", index, k, fault, asv.solver_faults)
 
 
-def _command(me: Participant, asv, word, step: int, index: int, iteration: int = 0, elapsed: int = 0) -> None:
-    """Send the command of the agreed plan for ``word`` (``elapsed`` steps on: see ``AsvController.command``)."""
+def _command(me: Participant, asv, word, step: int, index: int, iteration: int = 0, elapsed: int = 0, send: bool = True) -> None:
+    """Send the command of the agreed plan for ``word`` (``elapsed`` steps on: see ``AsvController.command``).
+
+    Not ``send``: the plan is taken as applied but not sent, and the vessel's own autopilot, which
+    knows where the vessel is, keeps its place in the formation (``cfot.plant.autopilot``). So when
+    the command would be open loop: computed from this ASV's own prediction of its state (the
+    plant's state lost; if its last command was lost too the vessel is elsewhere, and measured, a
+    command for where it is not was full astern for a vessel in fact behind), or an old plan's
+    input replayed without a word of this step (the coordinator silent for steps on end: the replay
+    drifted and swung +-6 N step by step, measured).
+    """
     tau, tow = asv.command(word, elapsed)
+    if not send:
+        log.warning("agent/%d: step %d: no command sent: the vessel's autopilot keeps its place in the formation", index, step)
+        return
     plan = asv.prediction
     me.publish(AsvCommand(asv=index, tau=tau, tow=tow, states=plan.states, inputs=plan.inputs), step=step, iteration=iteration)
 
 
 def _keep_to_plan(me: Participant, asv, word, step: _Step, index: int, commanded: int):
-    """No agreement in ``step``: apply the input the last agreed plan has for now; the word kept to.
+    """No agreement in ``step``: keep to the last agreed plan; the word kept to.
 
-    If this step was opened, its latest word and prediction are the plan; if not, the
-    plan and word of the last command, advanced by the steps since.
+    If this step was opened, its latest word and prediction (solved from the measured state)
+    are the plan, and its command is sent; if not, the plan and word of the last command,
+    advanced by the steps since, are kept to by the vessel's autopilot (nothing is sent).
     """
     if step.opened:
-        _command(me, asv, word, step.k, index)
+        _command(me, asv, word, step.k, index, send=step.measured)
         return word
     if word is None:  # never heard from the coordinator: stay put
         H = asv.horizon
@@ -337,5 +367,5 @@ def _keep_to_plan(me: Participant, asv, word, step: _Step, index: int, commanded
         return None
     elapsed = step.k - commanded
     word = shifted_word(word, elapsed)
-    _command(me, asv, word, step.k, index, elapsed=elapsed)
+    _command(me, asv, word, step.k, index, elapsed=elapsed, send=False)  # no word of this step: open loop
     return word

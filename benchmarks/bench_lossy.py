@@ -6,7 +6,7 @@ Each seed is a whole `cfot run` (Rotterdam, constant configuration, lockstep, th
 message faults on every link) in a directory of its own; the script prints one line per
 seed and the figures that say whether the run was ridden out: it completed, the object's
 final distance to the goal (target: within 0.5 m), every clearance's margin over its
-safety distance (target: all >= 0), the hull gap, the worst formation error, the ADMM
+safety distance (target: all >= 0), the hull gap (target: > 0), the worst formation error, the ADMM
 iterations (median, p90), the reused predictions, the messages dropped, and the wall
 time. Exit code 1 if any seed misses a target.
 """
@@ -54,10 +54,10 @@ def one(seed: int, args: argparse.Namespace, root: Path) -> dict:
 
 
 def held(row: dict) -> bool:
-    """The targets: completed, within 0.5 m of the goal, every clearance held."""
+    """The targets: completed, within 0.5 m of the goal, every clearance held (no hull touching another)."""
     if "error" in row:
         return False
-    return row["complete"] and row["final"] <= 0.5 and all(m is None or m >= 0 for m in row["margins"].values())
+    return row["complete"] and row["final"] <= 0.5 and all(m is None or m >= 0 for m in row["margins"].values()) and row["hull_gap"] > 0
 
 
 def main() -> int:

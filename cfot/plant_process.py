@@ -139,7 +139,8 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     log.info("everyone joined: %s; %s clock, %d steps at most", ", ".join(everyone), options.clock, step_limit(w))
     last_tau = np.zeros((n, 3))
     last_tow = np.zeros((n, 3))
-    # Each vessel's own autopilot: while its agent's command does not come, it follows the last plan, then holds station.
+    # Each vessel's own autopilot: while its agent's command does not come, it keeps its place in the
+    # formation about the object (cfot.plant.autopilot); before any word of the coordinator, its last plan.
     autopilots = [Autopilot(w.asv_model) for _ in range(n)]
     silent = np.zeros(n, dtype=int)  # steps since each ASV's last command
     object_silent = 0  # steps since the coordinator's last command
@@ -215,11 +216,15 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
                 silent[i] = 0
                 continue
             else:
-                log.warning("step %d: no command from agent/%d: its autopilot follows its last plan%s", k, i + 1,
-                            " (past its end: holding station)" if silent[i] + 1 >= w.config.asv.horizon else "")
+                log.warning("step %d: no command from agent/%d: its autopilot keeps its place in the formation", k, i + 1)
             silent[i] += 1
             if autopilots[i].engaged:  # within the thrust left beside the tow force, as the agent's own commands are
-                tau, _ = saturated_thrust(autopilots[i].input(asvs[i])[None], last_tow[i][None])
+                if last_object is not None and last_object.iterations > 0:  # its place in the formation is known
+                    accel = (obj[3:] - recorder.obj[-2][3:]) / dt if recorder.steps else None  # the object's, over the last step
+                    wanted = autopilots[i].keep_formation(asvs[i], obj, last_object.formation_offsets[i], accel)
+                else:
+                    wanted = autopilots[i].input(asvs[i])
+                tau, _ = saturated_thrust(wanted[None], last_tow[i][None])
                 last_tau[i] = tau[0]
         if object_command is not None:
             last_object, object_silent = object_command, 0
@@ -380,6 +385,8 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, st
     late: dict[int, tuple[int, object]] = {}
     object_command = None
     first: float | None = None  # when the first command that ends the negotiation came
+    if alive is not None and "coordinator" not in alive():
+        first = time.monotonic()  # no negotiation without it: an agent's command is a straggler's at most
     while True:
         if alive is None:
             complete = len(got) == n and object_command is not None

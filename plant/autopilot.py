@@ -9,6 +9,15 @@ while no command comes the vessel follows that plan, step by step, under feedbac
 (the plan's input plus time-varying LQR gains along it, heading error wrapped), then
 holds its last pose at rest (the same feedback about the pose, at zero velocity).
 
+Its vessel is tied to the towed object, so while the object's pose is known (the plant
+knows it; on water the towline and the object's own position fix tell it), the autopilot
+keeps the vessel at its place in the formation instead (:meth:`keep_formation`): the
+formation point of the object's pose now (the last commanded offset), moving with it, by
+the steady force of the point's velocity plus the same feedback about it. A plan made a
+few steps ago does not know what the object's plan has done since: followed open to the
+object for three lost commands in a row while the object braked, an ASV ran 0.24 m out
+of formation and, recovering, touched the object's hull (Rotterdam, --drop 0.2, measured).
+
 Plain data in, plain data out; the plant process calls it for each ASV whose command
 is missing.
 """
@@ -92,11 +101,33 @@ class Autopilot:
             self._hold_gain = self._station_gain(target)
         return self._hold_gain @ _error(target, x)
 
-    def _station_gain(self, target: np.ndarray) -> np.ndarray:
-        """The LQR gain about ``target`` at rest, zero input (the Riccati recursion run to convergence)."""
-        _, A, B = self.model.jacobians(target, np.zeros(3))
+    def keep_formation(self, x: np.ndarray, object_state: np.ndarray, offset: np.ndarray, object_acceleration: np.ndarray | None = None) -> np.ndarray:
+        """The own-motion input for the next step from state ``x``: to the formation point at body
+        ``offset`` [x, y] of the object's state ``object_state`` [6], moving with it.
+
+        The point's pose is the object's position plus the offset turned by its yaw, with its
+        yaw; its body velocity is the object's at that point, and its acceleration the
+        object's ``object_acceleration`` [u_dot, v_dot, r_dot] there (if known: the last step's
+        change). One step further along the last plan, as :meth:`input` (for a plan that comes
+        late after it).
+        """
+        obj = np.asarray(object_state, float)
+        ox, oy = np.asarray(offset, float)
+        c, s = np.cos(obj[2]), np.sin(obj[2])
+        u, v, r = obj[3:]
+        nu = np.array([u - r * oy, v + r * ox, r])
+        target = np.concatenate([[obj[0] + c * ox - s * oy, obj[1] + s * ox + c * oy, obj[2]], nu])
+        self.elapsed += 1
+        du, dv, dr = np.zeros(3) if object_acceleration is None else np.asarray(object_acceleration, float)
+        feed_forward = self.model.hull.steady_force(nu, np.array([du - dr * oy, dv + dr * ox, dr]))
+        return feed_forward + self._station_gain(target, feed_forward) @ _error(target, np.asarray(x, float))
+
+    def _station_gain(self, target: np.ndarray, tau: np.ndarray | None = None) -> np.ndarray:
+        """The LQR gain about ``target`` under ``tau`` (at rest: zero), the Riccati recursion run to convergence."""
+        tau = np.zeros(3) if tau is None else np.asarray(tau, float)
+        _, A, B = self.model.jacobians(target, tau)
         lin = Linearisation(
-            states=np.repeat(target[None], HOLD_HORIZON + 1, 0), inputs=np.zeros((HOLD_HORIZON, 3)),
+            states=np.repeat(target[None], HOLD_HORIZON + 1, 0), inputs=np.repeat(tau[None], HOLD_HORIZON, 0),
             A=np.repeat(A[None], HOLD_HORIZON, 0), B=np.repeat(B[None], HOLD_HORIZON, 0),
         )  # fmt: skip
         return tracking_gains(lin, self.settings.state_weight(), self.settings.input_weight())[0]

@@ -11,6 +11,7 @@ from cfot.plant.simulator import saturated_thrust
 from cfot.plant.vessel import CYBERSHIP_II, Hull
 
 MODEL = DiscreteModel(Hull(CYBERSHIP_II, "linear"), 1.0)
+CYBERSHIP_II_STEADY = Hull(CYBERSHIP_II, "linear").steady_force(np.array([0.5, 0.0, 0.0]))  # cruising at 0.5 m/s
 
 
 def sail(pilot: Autopilot, x: np.ndarray, steps: int) -> np.ndarray:
@@ -85,3 +86,26 @@ def test_a_plan_that_came_late_is_followed_from_where_the_vessel_is_along_it():
     assert np.allclose(late.input(plan[4]), inputs[4], atol=1e-6)  # on the plan: its input, no correction
     with pytest.raises(ValueError, match="ahead"):
         late.give(plan, inputs, elapsed=-1)
+
+
+def test_it_keeps_its_place_in_the_formation_while_the_object_brakes_where_a_stale_plan_would_run_on():
+    """The object at 0.5 m/s braking at 0.02 m/s^2, the ASV abeam at its offset (0, -0.6275): over 8 steps
+    without a command the autopilot keeps it within 3 cm of its formation point; following the plan it was
+    given before the object began to brake (on at 0.5 m/s) it ends more than 0.25 m ahead of it."""
+    offset = np.array([0.0, -0.6275])
+    obj = np.array([[0.0, 0.0, 0.0, 0.5 - 0.02 * k, 0.0, 0.0] for k in range(10)])
+    obj[:, 0] = np.concatenate([[0.0], np.cumsum(0.5 * (obj[:-1, 3] + obj[1:, 3]))])
+    x0 = np.array([0.0, -0.6275, 0.0, 0.5, 0.0, 0.0])
+    cruise = np.tile(CYBERSHIP_II_STEADY, (10, 1))
+    stale = plan_from(x0, cruise)
+    keeping, following = Autopilot(MODEL), Autopilot(MODEL)
+    for pilot in (keeping, following):
+        pilot.give(stale, cruise)
+    x_keep, x_follow = x0.copy(), x0.copy()
+    for k in range(1, 9):
+        x_keep = MODEL.step(x_keep, saturated_thrust(keeping.keep_formation(x_keep, obj[k - 1], offset, np.array([-0.02, 0.0, 0.0]))[None], np.zeros((1, 3)))[0][0])
+        x_follow = MODEL.step(x_follow, saturated_thrust(following.input(x_follow)[None], np.zeros((1, 3)))[0][0])
+    point = obj[8, :2] + offset
+    assert np.hypot(*(x_keep[:2] - point)) < 0.03
+    assert x_follow[0] - point[0] > 0.25
+    assert keeping.elapsed == following.elapsed == 8  # a plan that comes late is placed alike

@@ -263,7 +263,7 @@ def test_a_lost_command_costs_one_round_and_a_loss_at_step_0_does_not_end_the_ru
     assert done.returncode == 0, done.stderr[-2000:]
     log = (out / "logs" / "plant.log").read_text()
     assert "step 0: no word from the coordinator, and none before: no towline force" in log
-    assert "step 50: no command from agent/2: its autopilot follows its last plan" in log
+    assert "step 50: no command from agent/2: its autopilot keeps its place in the formation" in log
     results = np.load(out / "results.npz")
     assert bool(results["complete"]) and bool(results["reached_goal"]) and results["admm_iterations"].shape[0] >= 300
     assert took < 60.0, f"the run took {took:.0f} s: a lost command cost more than a round's deadline (2 s)"

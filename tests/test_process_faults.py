@@ -90,8 +90,8 @@ SHORT = 'name = "short"\ndt = 1.0\nspeed = 0.4\nwaypoints = [[0.0, 0.0], [5.0, 0
 
 @pytest.mark.parametrize("name", ["agent/2", "coordinator"])
 def test_a_participant_killed_and_not_restarted_stops_the_transport_when_its_last_plan_runs_out(tmp_path, name):
-    """Killed at 10 s and never back: its vessel's autopilot (an agent) or the agents (the coordinator) keep to
-    the last agreed plans, and when those run out, a plan's horizon (10 s) on, the plant stops the transport:
+    """Killed at 10 s and never back: its vessel's autopilot (an agent), or every vessel's (the coordinator: no
+    word to agree on), keeps its place in the formation, and a plan's horizon (10 s) on, the plant stops the transport:
     the run ends ``held``, naming who was gone and since when, every clearance held, every step recorded."""
     scenario = tmp_path / "short.toml"
     scenario.write_text(SHORT)
@@ -108,6 +108,6 @@ def test_a_participant_killed_and_not_restarted_stops_the_transport_when_its_las
     autopilot = results["autopilot"]  # [K, N]: the steps each vessel's autopilot drove (a command late on a busy host too)
     if name == "agent/2":
         assert autopilot[10:, 1].all() and autopilot[:10].sum() + autopilot[10:, [0, 2]].sum() <= 3
-    else:
-        assert autopilot.sum() <= 3  # the agents kept commanding, on their last agreed plans
+    else:  # no word to agree on: every agent leaves its vessel to its autopilot, in formation about the object
+        assert autopilot[11:].all() and autopilot[:10].sum() <= 3
     assert "the transport stopped" in (out / "logs" / "plant.log").read_text()
