@@ -348,7 +348,7 @@ class AsvCommand(Payload):
     )
     inputs: np.ndarray = wire(
         Array(("H", 3)), FORCE_UNITS,
-        "the applied plan's own-motion inputs over k..k+H-1; the vessel's autopilot follows the plan while no command comes",
+        "the applied plan's own-motion inputs over k..k+H-1; the vessel's autopilot follows it while no command comes before the coordinator's first word (then it keeps formation)",
     )
 
 

@@ -309,9 +309,10 @@ def test_a_run_that_loses_predictions_on_the_way_completes_and_records_what_was_
 def test_a_run_losing_a_fifth_of_every_links_messages_completes_with_every_clearance_held(tmp_path):
     """cfot run on Rotterdam, lockstep, --drop 0.2 on every link (--seed 2, --deadline 0.05): each lost
     message costs at most a round's deadline, the participants reuse the last broadcast predictions,
-    each vessel's autopilot follows its last plan while its command is lost. The run completes, the
-    object within 0.5 m of the goal, every clearance above its safety distance and no solver fault
-    ends a process (benchmarks/bench_lossy.py sweeps five seeds)."""
+    each vessel's autopilot keeps its place in the formation while its command is lost. The run completes,
+    the object within 0.5 m of the goal, every clearance above its safety distance, no hull touching the
+    object's (they touched here before the autopilot kept formation) and no solver fault ends a process
+    (benchmarks/bench_lossy.py sweeps five seeds)."""
     import json
 
     out = tmp_path / "drop20"
@@ -326,5 +327,5 @@ def test_a_run_losing_a_fifth_of_every_links_messages_completes_with_every_clear
     safety = summary["safety_distance_m"]
     for key, value in summary["clearance_m"].items():
         assert value is None or value >= safety[key.split("_")[0]], (key, value)
-    assert summary["asv_separation_min_m"] >= safety["asv"]
+    assert summary["asv_separation_min_m"] >= safety["asv"] and summary["hull_gap_min_m"] > 0
     assert summary["link"]["injected"]["drop"] > 1000 and summary["reused_predictions"] > 100
