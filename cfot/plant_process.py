@@ -218,14 +218,17 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
             else:
                 log.warning("step %d: no command from agent/%d: its autopilot keeps its place in the formation", k, i + 1)
             silent[i] += 1
-            if autopilots[i].engaged:  # within the thrust left beside the tow force, as the agent's own commands are
-                if last_object is not None and last_object.iterations > 0:  # its place in the formation is known
-                    accel = (obj[3:] - recorder.obj[-2][3:]) / dt if recorder.steps else None  # the object's, over the last step
-                    wanted = autopilots[i].keep_formation(asvs[i], obj, last_object.formation_offsets[i], accel)
-                else:
-                    wanted = autopilots[i].input(asvs[i])
-                tau, _ = saturated_thrust(wanted[None], last_tow[i][None])
-                last_tau[i] = tau[0]
+            # Within the thrust left beside the tow force, as the agent's own commands are.
+            formation = object_command if object_command is not None else last_object  # this step's, or the last
+            if formation is not None and formation.iterations > 0:  # its place in the formation is known
+                accel = (obj[3:] - recorder.obj[-2][3:]) / dt if recorder.steps else None  # the object's, over the last step
+                wanted = autopilots[i].keep_formation(asvs[i], obj, formation.formation_offsets[i], accel)
+            elif autopilots[i].engaged:  # before the coordinator's word: the plan of its last command
+                wanted = autopilots[i].input(asvs[i])
+            else:
+                continue  # nothing known to steer by: its last thrust (none at the start)
+            tau, _ = saturated_thrust(wanted[None], last_tow[i][None])
+            last_tau[i] = tau[0]
         if object_command is not None:
             last_object, object_silent = object_command, 0
             force = last_object.tau
