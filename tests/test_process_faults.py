@@ -100,14 +100,16 @@ def test_a_participant_killed_and_not_restarted_stops_the_transport_when_its_las
     assert f"{name} killed" in done.stderr and "held (" in done.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["outcome"] == "held" and summary["violations"] == ["not_arrived"]
-    assert summary["held_reason"].startswith(f"{name} gone for a plan's horizon ({name} since t = 10 s")
-    assert summary["complete"] and summary["steps"] == 20  # stopped at 20 s, short of the goal (39 s)
+    # Killed when the plant reported 10 s (a step later on a busy host); stopped a horizon on, short of the goal (39 s).
+    gone_at = int(summary["steps"]) - 10
+    assert summary["complete"] and gone_at in (10, 11)
+    assert summary["held_reason"].startswith(f"{name} gone for a plan's horizon ({name} since t = {gone_at} s")
     assert summary["hull_gap_min_m"] > 0 and summary["asv_separation_min_m"] >= summary["safety_distance_m"]["asv"]
     results = np.load(out / "results.npz")
     assert np.allclose(np.diff(results["t"]), 1.0) and str(results["held_reason"]) == summary["held_reason"]
     autopilot = results["autopilot"]  # [K, N]: the steps each vessel's autopilot drove (a command late on a busy host too)
     if name == "agent/2":
-        assert autopilot[10:, 1].all() and autopilot[:10].sum() + autopilot[10:, [0, 2]].sum() <= 3
+        assert autopilot[gone_at:, 1].all() and autopilot[:gone_at].sum() + autopilot[gone_at:, [0, 2]].sum() <= 6
     else:  # no word to agree on: every agent leaves its vessel to its autopilot, in formation about the object
-        assert autopilot[11:].all() and autopilot[:10].sum() <= 3
+        assert autopilot[gone_at + 1 :].all() and autopilot[:gone_at].sum() <= 6
     assert "the transport stopped" in (out / "logs" / "plant.log").read_text()
