@@ -168,7 +168,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
                 presence.wait_for([name], options.startup)
             except ReceiveTimeout as err:
                 log.warning("step %d: %s; going on without it", k, err)
-        held = _gone(silent, object_silent if last_object is not None else 0, w.config.asv.horizon, presence.alive(), options.clock, t, dt)
+        held = _gone(silent, object_silent if last_object is not None else 0, w.config.asv.horizon, presence.alive(), t, dt)
         done = reached or k == limit or bool(held)
         if held:
             log.warning("step %d: %s", k, held)
@@ -274,19 +274,19 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     return reached, ""
 
 
-def _gone(silent: np.ndarray, object_silent: int, horizon: int, alive: frozenset[str], clock: str, t: float, dt: float) -> str:
+def _gone(silent: np.ndarray, object_silent: int, horizon: int, alive: frozenset[str], t: float, dt: float) -> str:
     """Why the transport must stop now ("" if it need not): a participant gone too long.
 
     Gone too long: no command from it for a whole plan's horizon (``horizon`` steps), and its
-    liveliness token gone (its process or its host is gone: a participant that is only slow or
-    frozen keeps its token, and in lockstep the run waits for it); in realtime the silence
-    alone, as the water does not wait. By then the last plan it agreed has run out: its
+    liveliness token gone (its process or its host is gone, or its session's lease ran out: a
+    participant that is only slow keeps its token, and a busy host can make a live agent miss
+    ten realtime ticks in a row, measured). By then the last plan it agreed has run out: its
     vessel's autopilot holds station at the plan's end while the others would tow on (an
     agent), or the lines have no allocation left to give (the coordinator). The plant then
     ends the run, ``held``, as where the passage holds: every vessel is told to stop.
     """
     quiet = {f"agent/{i + 1}": int(q) for i, q in enumerate(silent)} | {"coordinator": int(object_silent)}
-    gone = [name for name, q in quiet.items() if q >= horizon and (clock == "realtime" or name not in alive)]
+    gone = [name for name, q in quiet.items() if q >= horizon and name not in alive]
     if not gone:
         return ""
     since = ", ".join(f"{name} since t = {t - quiet[name] * dt:g} s" for name in gone)
