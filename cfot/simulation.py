@@ -141,7 +141,7 @@ def run(sim: Simulation, progress: Callable[[Progress], None] | None = None) -> 
         words = negotiate(sim, replies, lambda s, k=k: faults.extend(take_faults(sim, k, s)))
         record = coord.finish()
         commands = [asv.command(words[i]) for i, asv in enumerate(sim.asvs)]
-        faults += take_faults(sim, k, record.iterations)  # the velocity filters' 
+        faults += take_faults(sim, k, record.iterations)  # the velocity filters'
         seconds = wallclock.perf_counter() - start
         tau = np.array([c[0] for c in commands])
         tow = np.array([c[1] for c in commands])
