@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pytest
 from scipy.integrate import quad
 
 from cfot.config import load_config

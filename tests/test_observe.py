@@ -26,7 +26,7 @@ import zenoh
 from cfot.cli import main
 from cfot.launch import free_ports
 from cfot.plant.scenario import BUILTIN_DIR
-from cfot.protocol.codec import decode, encode, to_wire
+from cfot.protocol.codec import decode, to_wire
 from cfot.protocol.json_schema import json_view, schema_name
 from cfot.protocol.messages import Kind
 from cfot.protocol.samples import sample_messages
