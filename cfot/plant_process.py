@@ -148,7 +148,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     reached = False
     limit = step_limit(w)
     tick = time.monotonic()
-    late: list[float] = []  # realtime: by how much each tick was passed late (s, 0 if on time)
+    tick_lateness: list[float] = []  # realtime: by how much each tick was passed late (s, 0 if on time)
     slipped = 0.0  # realtime: s of wall time the clock gave up, ticks passed more than a tick late
     expected = sorted(options.expect, key=lambda e: e[1])  # restarted participants to wait for, and when
     holds = sorted(options.hold)
@@ -259,7 +259,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         if ticking:
             now = time.monotonic()
             behind = now - tick
-            late.append(max(behind, 0.0))
+            tick_lateness.append(max(behind, 0.0))
             if behind < 0:
                 time.sleep(-behind)
             if behind > period:
@@ -270,7 +270,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
                 tick = now
                 log.warning("step %d: the tick passed %.0f ms late: the clock starts again from now (%.1f s slipped so far)", k, 1e3 * behind, slipped)
             if (k + 1) % LOG_EVERY == 0:
-                _log_late(k, late, period, slipped)
+                _log_late(k, tick_lateness, period, slipped)
     return reached, ""
 
 
