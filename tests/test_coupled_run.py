@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from cfot.config import load_config
+from cfot.outcome import Limits, judge
 from cfot.simulation import build, run
 
 SHORT_TOW = """\
@@ -39,7 +40,8 @@ def test_a_distributed_coupled_run_in_a_current_repeats_the_one_process_run(tmp_
         text=True,
         timeout=600,
     )
-    assert done.returncode == 0, done.stderr[-2000:]
+    # 0 reached, 1 failed (a verdict: in a current an ASV may end astern by mm/s at rest, README), not a crash
+    assert done.returncode in (0, 1), done.stderr[-2000:]
     d = np.load(out / "results.npz")
     r = in_process
     assert bool(d["reached_goal"]) and bool(r["reached_goal"])
@@ -49,3 +51,6 @@ def test_a_distributed_coupled_run_in_a_current_repeats_the_one_process_run(tmp_
     np.testing.assert_array_equal(d["admm_iterations"], r["admm_iterations"])
     np.testing.assert_allclose(d["towline_tension_peak"], r["towline_tension_peak"], atol=1e-6)
     np.testing.assert_array_equal(d["towline_snaps"], r["towline_snaps"])
+    config = load_config(str(scenario), "towline", "coupled")
+    goal = config.scenario.waypoints_array()[-1]
+    assert judge(d, goal, Limits.of(config)).violations == judge(r, goal, Limits.of(config)).violations
