@@ -11,7 +11,8 @@ the recorder heard (every lockstep run without message faults) so gives the plan
 arrays. With faults the plant may have missed one (they are injected where each
 participant receives); where an ASV's command is missing from a step its last one stands
 in (the plant's autopilot is not replayed). The replay says at how many steps
-(``missing_commands``, ``state_mismatches``).
+(``missing_commands``, ``state_mismatches``). The solver faults (``solver_fault_*`` of a
+run's results.npz) are logged by each controller process, not sent: a replay has none.
 
 ``inspect`` feeds a :class:`cfot.traffic.Traffic` with the recording, as the live monitor
 is fed, and checks each message against its channel: that it decodes and passes the

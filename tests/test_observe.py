@@ -230,7 +230,8 @@ def test_the_recording_holds_the_liveliness_changes_and_the_refused_samples(obse
 def test_a_replay_of_the_recording_is_the_runs_results_array_for_array(observed, tmp_path):
     assert main(["replay", str(observed["mcap"]), "--out", str(tmp_path / "replay"), "--no-figures"]) == 0
     replayed = dict(np.load(tmp_path / "replay" / "results.npz"))
-    run = observed["results"]
+    # the solver faults are logged by each controller process, not sent: not in a recording
+    run = {name: array for name, array in observed["results"].items() if not name.startswith("solver_fault_")}
     assert set(replayed) == set(run)
     for name, array in run.items():
         assert replayed[name].dtype == array.dtype and np.array_equal(replayed[name], array), name
