@@ -38,6 +38,11 @@ Two parts, each the smallest change to the paper's reference that makes it safe:
    half-planes against where the vessel is while the transport is there; then the
    timing is checked again.
 
+Where the deviation cannot clear static discs (a cluster too tight to pass between, a
+disc near a corner, the start or the goal), ``plan_route`` takes the route itself round
+them: the shortest way through the free water on a grid, within ``reroute_reach`` of the
+route, cut to straight legs, smoothed and planned again.
+
 What the passage cannot resolve is reported (``Passage.unresolved``) and left to the
 MPCs' half-planes. The margins are the planner's, on top of the safety distances the
 run is judged by, for what tracking adds.
