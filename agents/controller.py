@@ -33,7 +33,7 @@ from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, tangent_halfplanes
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.velocity_filter import FilteredInput, filter_velocity
-from cfot.optim.qp import QPError
+from cfot.optim.qp import FaultCount, QPError
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from cfot.plant.discrete import DiscreteModel, Linearisation
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
@@ -62,7 +62,7 @@ class AsvSettings:
         return 1.0 / np.asarray(self.velocity_scale, float) ** 2
 
 
-class AsvController:
+class AsvController(FaultCount):
     """One ASV's MPC and ADMM state."""
 
     def __init__(
@@ -219,15 +219,6 @@ class AsvController:
         self._fallback = self._prediction  # should the solve fail: this step's last plan
         self._prediction = self._solve(self._target(word))
         return AsvReply(self._prediction, self._dual.copy(), res)
-
-    def take_faults(self) -> list[str]:
-        """The solver faults since the last call, oldest first (for the process's log and record)."""
-        faults, self.faults = self.faults, []
-        return faults
-
-    def _fail(self, reason: str) -> None:
-        self.solver_faults += 1
-        self.faults.append(reason)
 
     def _solve(self, target: np.ndarray) -> Plan:
         """The QP's plan for ``target``; if the solver fails or its plan is not finite, the fallback plan (counted)."""

@@ -30,7 +30,7 @@ from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import Encounter, forecast
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import Plan, shifted
-from cfot.optim.qp import QPError
+from cfot.optim.qp import FaultCount, QPError
 from cfot.plant.reference import Reference
 
 
@@ -50,7 +50,7 @@ class StepRecord:
     allocation_residual: float = 0.0
 
 
-class Coordinator:
+class Coordinator(FaultCount):
     """The object's MPC, the allocation and the negotiation state."""
 
     def __init__(
@@ -119,15 +119,6 @@ class Coordinator:
         self._penalty = np.ones(self.n_asv)  # rho per ASV is admm.rho times this (residual balancing)
         self._words = self._words_for(opening, self._allocate(seed), asv_yaw=None)
         return self._words
-
-    def take_faults(self) -> list[str]:
-        """The solver faults since the last call (for the process's log)."""
-        faults, self.faults = self.faults, []
-        return faults
-
-    def _fail(self, reason: str) -> None:
-        self.solver_faults += 1
-        self.faults.append(reason)
 
     def _solve(self, targets: np.ndarray) -> Plan:
         """The object QP's plan; if it fails or is not finite, this step's last plan (the shifted previous one at first), counted."""

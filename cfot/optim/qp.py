@@ -46,6 +46,25 @@ class SolverError(QPError):
         self.status = status
 
 
+class FaultCount:
+    """A controller's solver faults: counted, and what failed kept until its process takes them.
+
+    Mixed into the ASV controller and the coordinator, which set ``solver_faults = 0`` and
+    ``faults = []`` in their ``__init__`` and call ``_fail`` where a solve falls back."""
+
+    solver_faults: int
+    faults: list[str]
+
+    def take_faults(self) -> list[str]:
+        """The solver faults since the last call, oldest first (for the process's log and record)."""
+        faults, self.faults = self.faults, []
+        return faults
+
+    def _fail(self, reason: str) -> None:
+        self.solver_faults += 1
+        self.faults.append(reason)
+
+
 @dataclass
 class QP:
     P: np.ndarray  # [n, n], symmetric positive definite
