@@ -958,15 +958,7 @@ def _round_the_block(waypoints: np.ndarray, base: Path, blocked_at: float, stati
     at = np.array([float(base.s[np.argmin(np.hypot(*(base.position - w).T))]) for w in waypoints])
     head = [w for w, a in zip(waypoints, at) if a < s_in - 0.5]
     tail = [w for w, a in zip(waypoints, at) if a > s_out + 0.5]
-    if s_in <= 0.0:
-        head = []
-    if s_out >= base.length:
-        tail = []
-    route = head + [entry] + list(corridor[1:-1]) + [exit_] + tail
-    if s_out >= base.length:
-        route[-1] = waypoints[-1]
-    if s_in <= 0.0:
-        route[0] = waypoints[0]
+    route = head + [entry] + list(corridor[1:-1]) + [exit_] + tail  # at s 0 and the length, entry and exit are the route's ends
     out = [np.asarray(route[0], float)]
     for w in route[1:]:
         if np.hypot(*(np.asarray(w, float) - out[-1])) > 0.5:
