@@ -158,6 +158,10 @@ def _follow(w, asv, options: ProcessOptions, me: Participant, index: int, timeou
             # Lockstep: each wait counts from when its message is due, the link's latency on (cfot.protocol.latency).
             lag = 2.0 * max(upstream.latency.estimate(), applied.latency()) if options.clock == "lockstep" else 0.0
             wait = (timeouts[1] + (w.config.admm.max_iterations + 2) * lag if step.opened else timeouts[0] + lag) if waiting else options.startup + options.deadline
+            if waiting and not step.opened and step.k == 0 and options.clock == "realtime":
+                # Realtime's first step is waited for as in lockstep (it starts the plant's clock): the coordinator's
+                # first plan may come a few ticks late (its one-off costs; its state lost and said again).
+                wait = max(wait, options.deadline)
             if waiting and "coordinator" in left:
                 wait = 0.0  # no plan will come: keep to the last one at once
             message = upstream.receive(wait)

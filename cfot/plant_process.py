@@ -36,7 +36,7 @@ from cfot.config import Config, ProcessOptions
 from cfot.link_record import LinkReport, write_link_record
 from cfot.protocol.codec import message_key
 from cfot.protocol.errors import Interrupted, ReceiveTimeout, Reject
-from cfot.protocol.keys import command_selector, sender_name
+from cfot.protocol.keys import command_selector, coordinator_plan_key, sender_name
 from cfot.protocol.messages import AsvCommand, ObjectCommand, PlantState
 from cfot.plant.autopilot import Autopilot
 from cfot.plant.simulator import saturated_thrust
@@ -128,6 +128,9 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
     period = dt / options.time_scale
     # The agents' and the coordinator's commands, in one queue.
     commands = me.subscribe(command_selector(options.run))
+    # The steps the coordinator has opened (its plans): a state it has not answered within a deadline is said again.
+    opened = _Opened()
+    me.subscribe(coordinator_plan_key(options.run), callback=opened.heard)  # the participant keeps it
     presence = me.watch()  # who joins and leaves is logged by the silence watch, with the times
     me.declare_alive()
     everyone = ["coordinator"] + [sender_name("agent", i) for i in range(1, n + 1)]
@@ -197,7 +200,12 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         lag = 0.0 if ticking else commands.latency.estimate()
         deadline = tick if ticking else time.monotonic() + (options.deadline + 2.0 * lag) * (admm.max_iterations + 2)
         straggler = options.deadline if ticking else lambda: options.deadline + commands.latency.estimate()  # learnt as they come
-        got, object_command, late = _gather(commands, k, n, deadline, not ticking, straggler, presence.alive)
+        # Un-ticked, the coordinator's word is waited for: if it has not opened the step a deadline on (realtime's
+        # first step: a tick), its state was lost to it or is late, and the state is said again (each step is
+        # negotiated once: the others skip a step said twice).
+        again = (lambda: period) if options.clock == "realtime" else (lambda: options.deadline + 2.0 * commands.latency.estimate())
+        resend = None if ticking else (again, _resender(me, last_word, k, opened))
+        got, object_command, late = _gather(commands, k, n, deadline, not ticking, straggler, presence.alive, resend)
         if not ticking:
             tick = time.monotonic()
         for i in range(n):
@@ -369,7 +377,29 @@ def _within_limits(command: AsvCommand) -> bool:
     return bool(np.all(np.abs(command.tow) <= limit) and np.all(np.abs(command.tau + command.tow) <= limit))
 
 
-def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, straggler=math.inf, alive=None):
+class _Opened:
+    """The newest step of which a CoordinatorPlan has come (-1: none), fed from the plan subscription's callback."""
+
+    def __init__(self) -> None:
+        self.step = -1
+
+    def heard(self, message) -> None:
+        self.step = max(self.step, message.header.step)
+
+
+def _resender(me: Participant, state: PlantState, k: int, opened: _Opened):
+    """What to do when the coordinator's word of step ``k`` is overdue: say the state again unless it has opened the step."""
+
+    def resend() -> None:
+        if opened.step >= k:
+            return
+        log.warning("step %d: the coordinator has not opened the step: its state is said again", k)
+        me.publish(state, step=k)
+
+    return resend
+
+
+def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, straggler=math.inf, alive=None, resend=None):
     """The step's AsvCommand payloads by ASV (0-based), its ObjectCommand, and the AsvCommands of earlier
     steps that came late (by ASV: the newest, with its step), as they come until ``deadline``.
 
@@ -383,11 +413,14 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, st
     may go on: it does not start that wait. ``alive()``, if given, names the participants
     there: one that has left (its process gone) is not waited for. An AsvCommand over the
     vessel's limits is refused as it comes (``over_limits``): its ASV's command is still waited for.
+    ``resend``, if given, is ``(interval, say)``: while the ObjectCommand has not come, ``say()`` is called
+    every ``interval()`` seconds (the plant's state lost to the coordinator costs a deadline, not the run).
     """
     got: dict[int, object] = {}
     late: dict[int, tuple[int, object]] = {}
     object_command = None
     first: float | None = None  # when the first command that ends the negotiation came
+    nudge: float | None = None  # when the state is said again (``resend``)
     if alive is not None and "coordinator" not in alive():
         first = time.monotonic()  # no negotiation without it: an agent's command is a straggler's at most
     while True:
@@ -398,12 +431,22 @@ def _gather(commands, step: int, n: int, deadline: float, wait_for_all: bool, st
             complete = all(i in got for i in range(n) if f"agent/{i + 1}" in there) and (object_command is not None or "coordinator" not in there)
         if first is not None:
             deadline = min(deadline, first + (straggler() if callable(straggler) else straggler))
-        remaining = deadline - time.monotonic()
+        now = time.monotonic()
+        remaining = deadline - now
         if (complete and wait_for_all) or remaining <= 0:
             return got, object_command, late
+        if resend is not None and object_command is None:
+            if nudge is None:
+                nudge = now + resend[0]()
+            elif now >= nudge:
+                resend[1]()
+                nudge = now + resend[0]()
+            remaining = min(remaining, max(nudge - now, 0.0))
         try:
             message = commands.receive(remaining, where=lambda m: m.header.step <= step)
         except ReceiveTimeout:
+            if resend is not None and object_command is None and time.monotonic() < deadline:
+                continue  # time to say the state again
             return got, object_command, late
         if isinstance(message.payload, AsvCommand):
             if message.header.step < step:  # of a step gone by: a plan for the autopilot, if the newest

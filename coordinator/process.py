@@ -75,6 +75,7 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
     me.declare_alive()  # after subscribing: the plant starts once everyone is alive
     last: list[tuple[int, AsvReply] | None] = [None] * n
     links = LinkReport(me, options.link_log, log)
+    negotiated = -1  # the last step negotiated: a state said again (its first saying was lost to a peer), or late, is not
     while True:
         try:
             message = states.receive_latest(options.startup + options.deadline)
@@ -82,13 +83,17 @@ def _negotiate(coordinator, w, options: ProcessOptions, me: Participant, timeout
             log.error("the plant went quiet: %s", err)
             return 1
         state = message.payload
-        me.set_time(state.time)
         if state.done:
+            me.set_time(state.time)
             log.info("the plant's last word at step %d: done", message.header.step)
             if me.silence is not None:
                 me.silence.end()
             return 0
         k = message.header.step
+        if k <= negotiated:
+            continue
+        negotiated = k
+        me.set_time(state.time)
         links.step(k, state.time)
         started = time.perf_counter()
         words = coordinator.begin(state.time, state.object_state, state.asv_states)

@@ -307,7 +307,7 @@ class AsvPrediction(Payload):
 
 @message_kind(
     Kind.COORDINATOR_PLAN, topic="plan", publishers=("coordinator",),
-    listeners=("agent", "monitor"),
+    listeners=("plant", "agent", "monitor"),
 )
 @dataclass(frozen=True, eq=False)
 class CoordinatorPlan(Payload):

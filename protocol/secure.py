@@ -41,6 +41,7 @@ from cfot.protocol.keys import (
     TOPICS,
     agent_command_selector,
     command_selector,
+    coordinator_plan_key,
     plant_state_key,
     prediction_selector,
     run_selector,
@@ -139,7 +140,7 @@ def _any_run(key: str) -> str:
 
 
 SUBSCRIPTIONS: dict[str, tuple[Callable[[str], str], ...]] = {
-    "plant": (command_selector,),
+    "plant": (command_selector, coordinator_plan_key),  # the plans: whether the coordinator has opened a step
     "coordinator": (plant_state_key, prediction_selector),
     "agent": (upstream_selector, agent_command_selector),  # the plant's and the coordinator's keys, in one queue
     "monitor": (run_selector,),

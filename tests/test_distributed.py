@@ -180,6 +180,38 @@ def test_a_realtime_run_ten_times_faster_than_the_clock_holds_every_clearance(tm
     assert wall >= 0.9 * (steps - 1) * dt / 10, f"{steps} steps of {dt} s at x10 in {wall:.1f} s of wall time"
 
 
+@pytest.mark.slow
+def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_state_holds_every_clearance(tmp_path):
+    """--clock realtime --time-scale 10 --drop 0.1 (seed 34, run rtdrop: its draws lose the coordinator's first
+    PlantState). The plant says the state again, a tick on, until the coordinator has opened the step (it hears
+    the plans for that), so the loss at step 0 costs a tick, not the run; the rest of the way lost messages are
+    stood in for by the last broadcast predictions. Rotterdam completes, every clearance above its safety distance,
+    no hull touching the object's."""
+    import json
+
+    out = tmp_path / "rtdrop"
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--clock", "realtime", "--time-scale", "10", "--drop", "0.1", "--seed", "34",
+         "--out", str(out), "--no-figures", "--quiet", "--run", "rtdrop"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    events = [json.loads(line) for line in (out / "logs" / "coordinator.faults.jsonl").read_text().splitlines()]
+    assert {"fault": "drop", "key": "cfot/rtdrop/plant/state", "n": 0}.items() <= events[0].items(), events[0]
+    plant_log = (out / "logs" / "plant.log").read_text()
+    assert "step 0: the coordinator has not opened the step: its state is said again" in plant_log
+    # Step 0 was negotiated (before, the plant went on without the coordinator's word, and the agents stayed put).
+    assert "no word from the coordinator, and none before" not in plant_log
+    assert int(np.load(out / "results.npz")["admm_iterations"][0]) >= 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"], done.stderr[-2000:]
+    assert summary["final_distance_to_goal_m"] <= 0.5
+    safety = summary["safety_distance_m"]
+    for key, value in summary["clearance_m"].items():
+        assert value is None or value >= safety[key.split("_")[0]], (key, value)
+    assert summary["asv_separation_min_m"] >= safety["asv"] and summary["hull_gap_min_m"] > 0
+    assert summary["link"]["injected"]["drop"] > 100
+
+
 def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process):
     """cfot run --router: a Zenoh router process, everyone else a client of it; same trajectories.
     Joinable at --listen (the router listens there too) and recorded by a client of the router

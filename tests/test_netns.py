@@ -188,6 +188,7 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
                     nft(ns, CUT_SELF if host == "plant" else CUT_FROM.format(address=addresses["plant"]))
                 cut["from"] = time.time()
                 time.sleep(CUT_S)
+                cut["healing"] = time.time()  # host by host: a host healed first may hear the plant before the last is
                 for ns in spaces.values():
                     subprocess.run(["ip", "netns", "exec", ns, "nft", "delete", "table", "inet", "cfotcut"], check=True)
                 cut["to"] = time.time()
@@ -244,7 +245,7 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
         assert any(CUT_AT - 2 <= float(t) <= CUT_AT + 1 for t in silences), f"{host}'s log does not say the plant went silent at its cut: {silences}"
         assert any(CUT_AT - 2 <= float(since) <= CUT_AT + 1 and CUT_S - 1.0 <= float(quiet) <= cut["to"] - cut["from"] + 3.0 for _, quiet, since in backs), backs
         (silence,) = [s for s in records[f"{host}.link.json"]["silences"] if s["peer"] == "plant" and abs(s["from_wall"] - cut["from"]) < 2.0]
-        assert cut["to"] <= silence["to_wall"] <= cut["to"] + 3.0
+        assert cut["healing"] <= silence["to_wall"] <= cut["to"] + 3.0
     plant_log = (logs / "plant.log").read_text()
     for peer in ("coordinator", "agent/1", "agent/2", "agent/3"):
         assert f"plant: {peer} silent: nothing heard" in plant_log and f"plant: {peer} heard again at" in plant_log
