@@ -212,6 +212,42 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
     assert summary["link"]["injected"]["drop"] > 100
 
 
+SHORT_LEG = """# A short leg past an anchored vessel just beside the route.
+name = "short_leg"
+dt = 1.0
+speed = 0.5
+waypoints = [[0.0, 0.0], [12.0, 0.0]]
+[[static_obstacles]]
+position = [6.0, 4.5]
+radius = 1.0
+"""
+
+
+def test_a_tenth_of_a_sample_of_delay_on_every_link_costs_time_not_messages(tmp_path):
+    """Lockstep, --delay 0.1 (0.1 Ts on every link, twice the --deadline of 0.05 s): each wait adds its link's
+    measured latency to its deadline, so no message counts as lost, no prediction is stood in for, and the run
+    is the one-process run's, exactly (benchmarks/bench_lossy.py --delay 0.1 runs Rotterdam on five seeds)."""
+    import json
+
+    scenario = tmp_path / "short_leg.toml"
+    scenario.write_text(SHORT_LEG)
+    alone = run(build(config_from_scenario(load_scenario(str(scenario)))))
+    out = tmp_path / "delayed"
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--delay", "0.1", "--deadline", "0.05",
+         "--out", str(out), "--no-figures", "--quiet", "--run", "delayed"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "reached" and summary["final_distance_to_goal_m"] <= 0.5
+    assert summary["link"]["injected"]["delay"] > 1000 and summary["link"]["injected"]["drop"] == 0
+    assert summary["reused_predictions"] == 0
+    d = np.load(out / "results.npz")
+    np.testing.assert_array_equal(d["object_state"], alone["object_state"])
+    np.testing.assert_array_equal(d["asv_state"], alone["asv_state"])
+
+
 def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process):
     """cfot run --router: a Zenoh router process, everyone else a client of it; same trajectories.
     Joinable at --listen (the router listens there too) and recorded by a client of the router
