@@ -199,7 +199,9 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         # Lockstep: each wait counts from when its message is due, the links' latency on (cfot.protocol.latency).
         lag = 0.0 if ticking else commands.latency.estimate()
         deadline = tick if ticking else time.monotonic() + (options.deadline + 2.0 * lag) * (admm.max_iterations + 2)
-        straggler = options.deadline if ticking else lambda: options.deadline + commands.latency.estimate()  # learnt as they come
+        # A straggler's wait, once the negotiation's end is heard: lockstep, a deadline; realtime's first step, a tick.
+        wait = period if options.clock == "realtime" else options.deadline
+        straggler = options.deadline if ticking else lambda: wait + commands.latency.estimate()  # learnt as they come
         # Un-ticked, the coordinator's word is waited for: if it has not opened the step a deadline on (realtime's
         # first step: a tick), its state was lost to it or is late, and the state is said again (each step is
         # negotiated once: the others skip a step said twice).

@@ -248,6 +248,35 @@ def test_a_tenth_of_a_sample_of_delay_on_every_link_costs_time_not_messages(tmp_
     np.testing.assert_array_equal(d["asv_state"], alone["asv_state"])
 
 
+def test_in_realtime_a_command_lost_in_the_first_step_costs_a_tick_not_a_deadline(tmp_path):
+    """Realtime x10 with --deadline 30: agent/1's commands of the first step are lost to the plant (a faults
+    file). The first step is waited for as in lockstep (it starts the clock), but once the negotiation's end is
+    heard a straggler is waited for a tick, not a deadline: the first step ends well inside the 30 s, the
+    vessel's autopilot standing in, and the run completes."""
+    import re
+    from datetime import datetime
+
+    scenario, faults = tmp_path / "short_leg.toml", tmp_path / "first.toml"
+    scenario.write_text(SHORT_LEG)
+    faults.write_text('[[rule]]\nsender = "agent/1"\nreceiver = "plant"\ntopic = "command"\nuntil = 0.5\ndrop = 1.0\n')
+    out = tmp_path / "first"
+    done = subprocess.run(
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--clock", "realtime", "--time-scale", "10",
+         "--deadline", "30", "--faults", str(faults), "--out", str(out), "--no-figures", "--quiet", "--run", "firstlost"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    log = (out / "logs" / "plant.log").read_text()
+    assert "step 0: no command from agent/1: its autopilot keeps its place in the formation" in log
+
+    def when(text: str) -> datetime:
+        (stamp,) = re.findall(r"^(\S+ \S+) \S+ cfot\.plant: " + text, log, re.M)
+        return datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f")
+
+    waited = (when("first step done") - when("everyone joined")).total_seconds()
+    assert waited < 15.0, f"the first step took {waited:.1f} s: a straggler was waited for a deadline (30 s)"
+
+
 def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process):
     """cfot run --router: a Zenoh router process, everyone else a client of it; same trajectories.
     Joinable at --listen (the router listens there too) and recorded by a client of the router
