@@ -14,7 +14,7 @@
     cfot export FILE.mcap --foxglove OUT.mcap   a recording as a file Foxglove reads
     cfot monitor --foxglove [PORT]   a live run over the Foxglove WebSocket protocol
     cfot study linearization [--out DIR]
-    cfot study campaign --count N --seed S [--config constant|towline] [--jobs J] [--out DIR] [--max-leg M]
+    cfot study campaign --count N --seed S [--config constant|towline] [--plant ideal|coupled] [--jobs J] [--out DIR] [--max-leg M]
     cfot study faults [--seeds S ...] [--jobs J] [--out DIR] [--scenario ...] [--deadline S] [--burst-at T] [--cases NAME ...]
 
 Every bad argument, unusable path or refused scenario gives one line ``cfot: ...``
@@ -625,13 +625,13 @@ def _campaign(args: argparse.Namespace) -> int:
     from cfot.campaign.generate import GeneratorSettings
     from cfot.campaign.runner import run_campaign
 
-    out = _out_dir(args.out, f"runs/campaign-{args.seed}-{args.config}")
+    out = _out_dir(args.out, f"runs/campaign-{args.seed}-{args.config}" + ("" if args.plant == "ideal" else f"-{args.plant}"))
     settings = GeneratorSettings(leg_length=(min(10.0, args.max_leg), args.max_leg))
 
     def progress(done: int, total: int, row: dict) -> None:
         print(f"[{done}/{total}] seed {row['seed']}: {row['outcome']} {row.get('violations') or ''}", file=sys.stderr, flush=True)
 
-    result = run_campaign(args.count, args.seed, out, args.config, args.jobs, settings, progress)
+    result = run_campaign(args.count, args.seed, out, args.config, args.jobs, settings, progress, plant=args.plant)
     counts = Counter(row["outcome"] for row in result.rows)
     print(f"{', '.join(f'{o} {c}' for o, c in sorted(counts.items()))} of {len(result.rows)} in {result.wall_s:.0f} s. Results in {out}/")
     return 0
@@ -940,6 +940,7 @@ def parser() -> argparse.ArgumentParser:
     study.add_argument("--count", type=_positive_int, default=200, help="campaign: scenarios to run (after the feasibility filter)")
     study.add_argument("--seed", type=int, default=0, help="campaign: its seed; scenario i has the seed S*100000+i")
     study.add_argument("--config", choices=CONFIGURATIONS, default="constant", help="campaign: the configuration")
+    study.add_argument("--plant", choices=PLANT_KINDS, default="ideal", help="campaign: the paper's ideal plant or the coupled catenary plant")
     study.add_argument("--jobs", type=_positive_int, default=None, help="campaign: worker processes (default: os.cpu_count())")
     study.add_argument("--max-leg", type=_seconds, default=80.0, help="campaign: longest leg drawn (m), to bound runs")
     study.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="faults: the seeds of the cases that draw at random")

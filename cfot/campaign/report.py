@@ -41,7 +41,7 @@ def write_summary(path: Path, result, meta: dict) -> None:
     n = len(rows)
     outcomes = Counter(row["outcome"] for row in rows)
     lines = [
-        f"# Campaign: seed {meta['seed']}, {n} scenarios, {meta['configuration']} configuration, ideal plant",
+        f"# Campaign: seed {meta['seed']}, {n} scenarios, {meta['configuration']} configuration, {meta.get('plant', 'ideal')} plant",
         "",
         f"Run with {meta['jobs']} worker processes in {result.wall_s:.0f} s of wall time "
         f"(load average over 1, 5, 15 min at the start {', '.join(f'{x:.2f}' for x in meta['load_start'])}, "

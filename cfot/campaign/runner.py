@@ -93,7 +93,7 @@ def draw_kept(seed: int, count: int, settings: GeneratorSettings, needs: Transpo
     return kept, discarded, index
 
 
-def run_one(seed: int, settings: GeneratorSettings, configuration: str) -> tuple[dict, str]:
+def run_one(seed: int, settings: GeneratorSettings, configuration: str, plant: str = "ideal") -> tuple[dict, str]:
     """Draw, write and run the scenario of ``seed``; its CSV row and file text."""
     from cfot.config import config_from_scenario
     from cfot.simulation import build, run
@@ -104,7 +104,7 @@ def run_one(seed: int, settings: GeneratorSettings, configuration: str) -> tuple
     row = {"seed": seed, **features(scenario), "encounters": drawn.encounters}
     start = time.perf_counter()
     try:
-        config = config_from_scenario(scenario, configuration=configuration, plant="ideal")
+        config = config_from_scenario(scenario, configuration=configuration, plant=plant)
         results = run(build(config))
         row |= assess(results, scenario, Limits.of(config))
     except Exception as err:  # a run that raises is a failed run, with the error as its violation
@@ -115,8 +115,8 @@ def run_one(seed: int, settings: GeneratorSettings, configuration: str) -> tuple
         + ("" if settings == GeneratorSettings() else f", {settings}")
         + ")",
         f"Encounters: {drawn.encounters} (static: {', '.join(drawn.static_kinds) or '-'}; moving: {', '.join(drawn.moving_kinds) or '-'})",
-        f"Outcome in the {configuration} configuration: {row['outcome']} ({row.get('violations') or 'no violation'})",
-        f"Re-run alone: cfot simulate --config {configuration} --scenario <this file>",
+        f"Outcome in the {configuration} configuration, {plant} plant: {row['outcome']} ({row.get('violations') or 'no violation'})",
+        f"Re-run alone: cfot simulate --config {configuration} --plant {plant} --scenario <this file>",
     ]
     return row, scenario_toml(drawn.scenario, comments)
 
@@ -149,6 +149,7 @@ def run_campaign(
     jobs: int | None = None,
     settings: GeneratorSettings = GeneratorSettings(),
     progress: Callable[[int, int, dict], None] | None = None,
+    plant: str = "ideal",
 ) -> CampaignResult:
     """Draw ``count`` feasible scenarios of campaign ``seed``, run them on ``jobs`` processes, write ``out``."""
     from cfot.campaign.report import write_figure, write_summary
@@ -166,7 +167,7 @@ def run_campaign(
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
     previous = signal.signal(signal.SIGTERM, _terminated) if threading.current_thread() is threading.main_thread() else None
     try:
-        futures = {pool.submit(run_one, s, settings, configuration): s for s in seeds}
+        futures = {pool.submit(run_one, s, settings, configuration, plant): s for s in seeds}
         for future in as_completed(futures):
             try:
                 row, text = future.result()
@@ -193,7 +194,7 @@ def run_campaign(
             signal.signal(signal.SIGTERM, previous)
     result = CampaignResult(rows, discarded, drawn, time.perf_counter() - started)
     write_csv(out / CSV_NAME, rows)
-    meta = {"count": count, "seed": seed, "configuration": configuration, "jobs": jobs, "settings": settings, "load_start": load}
+    meta = {"count": count, "seed": seed, "configuration": configuration, "plant": plant, "jobs": jobs, "settings": settings, "load_start": load}
     write_summary(out / "summary.md", result, meta)
-    write_figure(out / "outcomes.png", rows, f"campaign seed {seed}, {configuration} configuration, {len(rows)} scenarios")
+    write_figure(out / "outcomes.png", rows, f"campaign seed {seed}, {configuration} configuration, {plant} plant, {len(rows)} scenarios")
     return result
