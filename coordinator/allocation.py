@@ -12,8 +12,11 @@ Two configurations:
   tensions fix both spans, hence its position by the law of cosines (7), hence the
   angles and Gamma. The free variables are the five tensions; the problem is
   nonlinear and solved by SQP (a QP per iteration on the linearised equality,
-  angle and tow-force rows, inside a trust region), warm-started from the last
-  solution, which after the first step is one or two iterations.
+  angle and tow-force rows, inside a trust region), started from the last step's
+  solution, shifted, which after the first step is one or two iterations. Every call
+  of a step starts there, so that within a step the allocation is a function of the
+  object's force: started from the call before, an SQP left unconverged went on where
+  it stopped, and the negotiation's words moved under an unchanged plan.
 
 The last constraint is not in the paper: without it the allocation happily asks an
 ASV for more tow force than it has thrust, and the object MPC then plans on forces
@@ -230,6 +233,7 @@ class TowlineAllocation:
         lead = (geometry.lead_line(catenary), s.lead_tension_min) if s.lead_on_catenary else None
         self._terms = compiled(_towline_terms(geometry, catenary, lead).map(horizon))
         self._F = np.tile(self.f_hat, (horizon, 1))
+        self._start = self._F.copy()  # where every SQP of the step starts: the last step's solution, shifted
         self._warm = None
         self.M = M
 
@@ -253,7 +257,7 @@ class TowlineAllocation:
         if H != self.horizon:
             raise ValueError(f"tau has {H} steps, the allocation was built for {self.horizon}")
         s = self.settings
-        F = self._F.copy()
+        F = self._start.copy()
         lim = np.tile(s.tow_limit, 3)
         mu = s.equality_weight
         for _ in range(s.sqp_iterations):
@@ -309,6 +313,7 @@ class TowlineAllocation:
     def shift(self) -> None:
         """Start the next step from this step's solution shifted by one sample."""
         self._F = np.vstack([self._F[1:], self._F[-1:]])
+        self._start = self._F.copy()
 
     def envelope(self) -> tuple[np.ndarray, np.ndarray]:
         """Force limits from the nominal geometry's linearisation, with the side tension range.

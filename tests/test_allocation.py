@@ -214,7 +214,8 @@ def test_towline_vertices_are_reachable_exactly():
 
 
 def test_towline_allocation_meets_the_force_when_warm(towline_cases):
-    """Warm (third call on the same tau*), Gamma F = tau* to 1e-6 N at every vertex and interior point."""
+    """The third call on the same tau* (within a step every call starts where the step's first did), Gamma F = tau*
+    to 1e-6 N at every vertex and interior point."""
     _, tau, _, _, third = towline_cases
     assert third.residual < 1e-6
     np.testing.assert_allclose(third.force, tau, atol=1e-6)
@@ -279,3 +280,20 @@ def test_with_the_lead_on_its_catenary_asv3_sits_at_its_lines_span_for_its_tensi
     np.testing.assert_allclose(result.offsets[:, 2, 1], 0.0, atol=0)
     for h in range(H):
         np.testing.assert_allclose(GEOMETRY.gamma(result.offsets[h]) @ result.tension[h], result.force[h], atol=1e-9)
+
+
+def test_within_a_step_the_towline_allocation_is_a_function_of_tau():
+    """Every call of a step starts its SQP from the last step's solution, shifted, not from the call before: the
+    same tau* gets the same tensions and formation whatever was asked in between (the negotiation's words are
+    then a function of the object's plan). Started from the call before, an SQP left unconverged after its ten
+    iterations went on from there, and an unchanged plan got offsets 2.4 cm apart call after call (a period-3
+    cycle of the negotiation at its cap, seen in a campaign harbour)."""
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, SETTINGS, H)
+        tau = np.tile([rng.uniform(-4, 8), rng.uniform(-7, 7), rng.uniform(-7, 7)], (H, 1))
+        first = allocation.allocate(tau)
+        allocation.allocate(np.zeros((H, 3)))
+        again = allocation.allocate(tau)
+        np.testing.assert_array_equal(again.tension, first.tension)
+        np.testing.assert_array_equal(again.offsets, first.offsets)
