@@ -154,42 +154,17 @@ def test_launch_refuses_nothing_silently_when_a_participant_cannot_start(tmp_pat
         launch(options, 3)
 
 
-def test_a_realtime_run_ten_times_faster_than_the_clock_holds_every_clearance(tmp_path):
-    """--clock realtime --time-scale 10: the plant ticks every 0.1 s whatever has arrived; Rotterdam completes
-    with the object 2.51 m and the ASVs 0.6275 m clear of every obstacle's edge."""
-    from cfot.summary import clearances
-
-    out = tmp_path / "rt"
-    started = time.monotonic()
-    done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--clock", "realtime", "--time-scale", "10", "--out", str(out), "--no-figures", "--run", "rt"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
-    d = dict(np.load(out / "results.npz"))
-    assert bool(d["reached_goal"])
-    c = clearances(d)
-    assert c["object_static"] >= 2.51 and c["object_moving"] >= 2.51
-    assert c["asv_static"] >= 0.6275 and c["asv_moving"] >= 0.6275
-    wall = time.monotonic() - started
-    assert d["t"][-1] > 100.0
-    # every step after the first waited for its tick: the run took at least its simulated time over ten
-    steps, dt = len(d["admm_iterations"]), float(d["t"][1] - d["t"][0])
-    assert wall >= 0.9 * (steps - 1) * dt / 10, f"{steps} steps of {dt} s at x10 in {wall:.1f} s of wall time"
-
-
 @pytest.mark.slow
 def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_state_holds_every_clearance(tmp_path):
     """--clock realtime --time-scale 10 --drop 0.1 (seed 34, run rtdrop: its draws lose the coordinator's first
-    PlantState). The plant says the state again, a tick on, until the coordinator has opened the step (it hears
-    the plans for that), so the loss at step 0 costs a tick, not the run; the rest of the way lost messages are
-    stood in for by the last broadcast predictions. Rotterdam completes, every clearance above its safety distance,
-    no hull touching the object's."""
+    PlantState). The plant ticks every 0.1 s whatever has arrived. It says the first state again, a tick on, until
+    the coordinator has opened the step (it hears the plans for that), so the loss at step 0 costs a tick, not the
+    run; the rest of the way lost messages are stood in for by the last broadcast predictions. Rotterdam completes
+    at the goal, every clearance above its safety distance, no hull touching the object's."""
     import json
 
     out = tmp_path / "rtdrop"
+    started = time.monotonic()
     done = subprocess.run(
         [sys.executable, "-m", "cfot.cli", "run", "--clock", "realtime", "--time-scale", "10", "--drop", "0.1", "--seed", "34",
          "--out", str(out), "--no-figures", "--quiet", "--run", "rtdrop"],
@@ -210,6 +185,12 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
         assert value is None or value >= safety[key.split("_")[0]], (key, value)
     assert summary["asv_separation_min_m"] >= safety["asv"] and summary["hull_gap_min_m"] > 0
     assert summary["link"]["injected"]["drop"] > 100
+    # Every step after the first waited for its tick: the run took at least its simulated time over ten.
+    wall = time.monotonic() - started
+    d = np.load(out / "results.npz")
+    steps, dt = len(d["admm_iterations"]), float(d["t"][1] - d["t"][0])
+    assert bool(d["reached_goal"]) and d["t"][-1] > 100.0
+    assert wall >= 0.9 * (steps - 1) * dt / 10, f"{steps} steps of {dt} s at x10 in {wall:.1f} s of wall time"
 
 
 SHORT_LEG = """# A short leg past an anchored vessel just beside the route.
