@@ -42,3 +42,16 @@ def test_a_vessel_met_head_on_is_passed_port_to_port_clear_of_the_safety_distanc
     starboard = -s * rel[k, 0] + c * rel[k, 1]  # the other vessel's body-frame y: > 0 to starboard
     assert starboard < 0.0, "the vessel met head-on was passed starboard to starboard"
     assert "object_moving_clearance" not in verdict.violations and "asv_moving_clearance" not in verdict.violations
+
+
+CLEARANCES = ("object_static_clearance", "asv_static_clearance", "object_moving_clearance", "asv_moving_clearance", "asv_separation", "hull_contact")
+
+
+def test_a_slow_vessel_is_not_crossed_just_ahead_of_its_bow(runs):
+    """A vessel crossing from port at 40 deg, slow enough that the transport could cross ahead of it:
+    the run reaches the goal or holds, and neither the object nor an ASV comes within its safety
+    distance of the vessel (the controllers never cross a sailing vessel's bow within their reach,
+    so the passage must not plan to)."""
+    config, r, verdict = _run(runs, "bow_crossing", "constant")
+    assert verdict.outcome in ("reached", "held"), verdict.violations
+    assert not set(verdict.violations) & set(CLEARANCES), verdict.violations

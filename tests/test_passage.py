@@ -164,3 +164,12 @@ def test_a_wall_beyond_the_reroute_reach_still_holds():
     assert passage.rerouted == []
     wider = route_plan([[0.0, 0.0], [30.0, 0.0]], wall, PassageSettings(reroute_reach=80.0))
     assert wider.held_reason == "" and len(wider.rerouted) == 1
+
+
+def test_the_passage_keeps_out_of_every_bow_box_the_controllers_close():
+    """The controllers keep a vessel ahead of a moving one's bow on its side of the track within
+    moving_reach of its clearance; the passage must keep the transport out of at least that box."""
+    from cfot.agents.controller import AsvSettings
+    from cfot.coordinator.object_mpc import ObjectSettings
+
+    assert PassageSettings().bow_reach >= max(ObjectSettings().moving_reach, AsvSettings().moving_reach)

@@ -32,7 +32,10 @@ Two parts, each the smallest change to the paper's reference that makes it safe:
    or stops short of a crossing vessel's track and goes on behind it. A vessel
    crossing from starboard is given way to (COLREG rule 15): its track is closed from
    ``give_way_lead`` seconds before it arrives, so the transport never crosses ahead
-   of it. A meeting that waiting cannot avoid (a vessel head-on or overtaking along
+   of it. No vessel's track is crossed just ahead of its bow while it sails, from either
+   side: the controllers' half-planes keep a vessel there on its side of the track
+   (``bow_reach``), so a crossing planned there would stop the transport on the track.
+   A meeting that waiting cannot avoid (a vessel head-on or overtaking along
    the route) is resolved in space instead: the path steps aside, to starboard for a
    vessel met head-on (rule 14, port to port), away from the vessel otherwise, by
    half-planes against where the vessel is while the transport is there; then the
@@ -101,6 +104,7 @@ class PassageSettings:
     time_margin: float = 5.0  # s either side of a meeting, for the transport running early or late
     give_way_lead: float = 30.0  # s before a vessel crossing from starboard reaches a point that the transport keeps off it
     head_on_angle: float = 30.0  # deg off the reciprocal course within which a vessel is met head-on
+    bow_reach: float = 6.0  # m beyond its clearance ahead of a moving vessel's bow that the transport keeps off its track (the controllers' ``moving_reach``)
     substeps: int = 4  # of the time law per sample of the reference
     rounds: int = 6  # of re-linearisation of the path's half-planes
     reroutes: int = 3  # times the route may be taken round a cluster that blocks it (``plan_route``)
@@ -112,7 +116,7 @@ class PassageSettings:
         for name in ("spacing", "ramp", "added_curvature", "reroute_reach"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PassageSettings.{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare"):
+        for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare", "bow_reach"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PassageSettings.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -424,7 +428,32 @@ class _Traffic:
         # Rule 15: off a starboard crosser's track from give_way_lead before it arrives there.
         if self.settings.give_way_lead > 0:
             near |= self._ahead_of_bow(i, pts, t)
+        near |= self._in_bow_box(i, pts, t)
         return near
+
+    def _in_bow_box(self, i: int, pts: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Whether the transport is on vessel i's track just ahead of its bow while it sails, any vessel, any side.
+
+        The controllers' half-planes against a moving vessel never point ahead of it
+        (``cfot.optim.avoidance.moving_halfplanes``): within ``moving_reach`` of its
+        clearance, a vessel ahead of its bow must stay on its side of the track, so a
+        transport planned to cross there is stopped on the track by its own MPC and run
+        down. The passage keeps the whole formation out of that box: each point off the
+        track by the vessel's radius and the point's safety distance (with the margin),
+        or farther ahead than that plus ``bow_reach``, with ``time_margin`` either way.
+        """
+        o = self.movings[i]
+        tm = self.settings.time_margin
+        start, direction = np.asarray(o.start, float), (np.asarray(o.end, float) - np.asarray(o.start, float)) / o.length
+        rel = pts - start  # [K, 1 + N, 2]
+        along = rel @ direction
+        across = np.abs(rel @ np.array([-direction[1], direction[0]]))
+        width = o.radius + self.safety[None, :]
+        sailing = ((t + tm >= o.depart) & (t - tm < o.arrival))[:, None]
+        early = np.clip((t + tm - o.depart) * o.speed, 0.0, o.length)[:, None]  # as far along as it can be
+        late = np.clip((t - tm - o.depart) * o.speed, 0.0, o.length)[:, None]  # as far back
+        box = (across < width) & (along > late) & (along < early + width + self.settings.bow_reach) & (along < o.length + width)
+        return np.any(box & sailing, axis=1)
 
     def _ahead_of_bow(self, i: int, pts: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Whether the transport is on vessel i's track where it will be within give_way_lead seconds (crossing from starboard only)."""
