@@ -3,10 +3,14 @@ discs, when the time law gives way, and where it holds."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from cfot.config import config_from_scenario
+from cfot.agents.controller import AsvSettings
+from cfot.config import config_from_scenario, load_config
+from cfot.coordinator.object_mpc import ObjectSettings
 from cfot.optim.passage import Footprint, PassageSettings, plan_passage, plan_route
 from cfot.outcome import Limits, judge
 from cfot.plant.formation import TowGeometry
@@ -14,6 +18,7 @@ from cfot.plant.reference import ReferenceSettings, make_reference, smoothed_pat
 from cfot.plant.scenario import MovingObstacle, Scenario, StaticObstacle
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
 from cfot.simulation import build, run
+from cfot.world import build_world, footprint
 
 FOOTPRINT = Footprint(OBJECT_LIMITS.safety_distance, ASV_LIMITS.safety_distance, TowGeometry().constant_offsets())
 SETTINGS = PassageSettings()
@@ -169,7 +174,24 @@ def test_a_wall_beyond_the_reroute_reach_still_holds():
 def test_the_passage_keeps_out_of_every_bow_box_the_controllers_close():
     """The controllers keep a vessel ahead of a moving one's bow on its side of the track within
     moving_reach of its clearance; the passage must keep the transport out of at least that box."""
-    from cfot.agents.controller import AsvSettings
-    from cfot.coordinator.object_mpc import ObjectSettings
-
     assert PassageSettings().bow_reach >= max(ObjectSettings().moving_reach, AsvSettings().moving_reach)
+
+
+def _planned_gaps(config, passage) -> np.ndarray:
+    """[V]: over the planned passage and the rest at its end until every vessel has arrived, the least
+    gap of the object or an ASV (at its formation place) to each vessel's edge, less its safety distance."""
+    fp = footprint(config)
+    ref = passage.reference
+    movings = config.scenario.moving_obstacles
+    t = np.arange(0.0, max([ref.t[-1]] + [o.arrival for o in movings]) + 30.0, 0.25)
+    position = np.column_stack([np.interp(t, ref.t, ref.position[:, 0]), np.interp(t, ref.t, ref.position[:, 1])])
+    pts = fp.points(position, np.interp(t, ref.t, np.unwrap(ref.yaw)))
+    return np.array([np.min(np.hypot(*(pts - o.position(t)[:, None, :]).transpose(2, 0, 1)) - o.radius - fp.safeties) for o in movings])
+
+
+def test_a_vessel_overtaking_across_the_route_past_a_corner_is_stepped_aside_of():
+    """Campaign harbour 424200011: the planned formation keeps every safety distance to both vessels."""
+    config = load_config(Path(__file__).parent / "scenarios" / "overtaken_at_a_corner.toml")
+    passage = build_world(config).passage
+    assert passage.held_reason == "" and passage.unresolved == []
+    assert np.all(_planned_gaps(config, passage) >= 0.0), _planned_gaps(config, passage)

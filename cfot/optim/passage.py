@@ -38,8 +38,11 @@ Two parts, each the smallest change to the paper's reference that makes it safe:
    A meeting that waiting cannot avoid (a vessel head-on or overtaking along
    the route) is resolved in space instead: the path steps aside, to starboard for a
    vessel met head-on (rule 14, port to port), away from the vessel otherwise, by
-   half-planes against where the vessel is while the transport is there; then the
-   timing is checked again.
+   half-planes against where the vessel is while the transport is there, and where it
+   will be just ahead of its bow; then the timing is checked again. Where that leaves a
+   meeting (an overtaking vessel drifting across the route, or sailing on past a corner
+   the route turns at), each side is tried for each such vessel, whole, and the passage
+   with the fewest meetings kept.
 
 Where the deviation cannot clear static discs (a cluster too tight to pass between, a
 disc near a corner, the start or the goal), ``plan_route`` takes the route itself round
@@ -683,8 +686,33 @@ def plan_passage(
     settings: PassageSettings = PassageSettings(),
 ) -> Passage:
     """The reference along ``base`` made safe against the static discs ``statics`` [S, 3]
-    (north, east, radius) and the moving obstacles ``movings`` (see the module docstring)."""
+    (north, east, radius) and the moving obstacles ``movings`` (see the module docstring).
+
+    A vessel met along the route is stepped aside of away from it, knot by knot, or to
+    starboard of it head-on; where that leaves a meeting (a vessel that drifts across the
+    route as it overtakes, one that passes a corner the route turns at), each side is tried
+    for each such vessel and the passage with the fewest meetings kept.
+    """
     movings = list(movings)
+    passage, meetings = _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, {})
+    along = [i for i in range(len(movings)) if _Traffic(movings, base, footprint, settings).along_track(i)]
+    if meetings == 0 or not along:
+        return passage
+    best = (meetings, bool(passage.held_reason))
+    for i in along:
+        for side in (1.0, -1.0):
+            sides = {i: side}
+            trial, count = _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, sides)
+            if (count, bool(trial.held_reason)) < best:
+                passage, best = trial, (count, bool(trial.held_reason))
+            if best[0] == 0:
+                return passage
+    return passage
+
+
+def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, sides: dict[int, float]) -> tuple[Passage, int]:
+    """``plan_passage`` with the sides given in ``sides`` (vessel: +1 to starboard of it, -1 to port) for vessels met
+    along the route; with the number of reference samples at which some vessel is still met (judged leniently)."""
     knots = _Knots.of(base, settings.spacing)
     fixed = 2
     nominal = timed_reference(base, speed, dt, reference_settings)
@@ -737,7 +765,7 @@ def plan_passage(
             passage.give_way = _give_way_notes(reference, nominal_here.duration)
         # The vessels met along the route: where they are while the transport is there.
         met = _meetings(reference, path, traffic, along)
-        if not met or held or not _add_along_rows(knots, deviation, reference, path, traffic, met, half, settings, extra):
+        if not met or held or not _add_along_rows(knots, deviation, reference, path, traffic, met, half, settings, extra, sides):
             break
     # What is left, judged with half the margins and no time margin: for the MPCs' half-planes to keep.
     lenient = _Traffic(movings, path, footprint, replace(settings, moving_margin=0.5 * settings.moving_margin, time_margin=0.0, give_way_lead=0.0))
@@ -759,7 +787,7 @@ def plan_passage(
     ]
     passage.reference = reference
     passage.held_reason = held
-    return passage
+    return passage, _meeting_count(reference, path, traffic)
 
 
 def _meetings(reference: Reference, path: Path, traffic: _Traffic, vessels) -> dict[int, tuple[float, float]]:
@@ -780,7 +808,7 @@ def _meeting_count(reference: Reference, path: Path, traffic: _Traffic) -> int:
     return sum(int(np.count_nonzero(traffic.blocking_one(i, s_t, t))) for i in range(len(traffic.movings)))
 
 
-def _add_along_rows(knots, deviation, reference: Reference, path: Path, traffic: _Traffic, met, half, settings: PassageSettings, extra: _Rows) -> bool:
+def _add_along_rows(knots, deviation, reference: Reference, path: Path, traffic: _Traffic, met, half, settings: PassageSettings, extra: _Rows, sides: dict[int, float] = {}) -> bool:
     """Half-planes stepping the path aside of each vessel met along the route, where it is while the transport is near it:
     to starboard of a vessel met head-on (port to port, rule 14), away from one overtaking."""
     points = knots.base + deviation
@@ -797,9 +825,11 @@ def _add_along_rows(knots, deviation, reference: Reference, path: Path, traffic:
             rel = c - knots.base
             lon = np.einsum("ij,ij->i", rel, knots.tangent)
             lat = np.einsum("ij,ij->i", rel, knots.normal)
-            near = np.nonzero((np.abs(lon) <= clearance + 2.0) & (np.abs(lat) < clearance + 2.0))[0]
+            ahead = np.einsum("ij,ij->i", knots.base - c, o.velocity(knot_time + shift)) / o.speed  # how far ahead of its bow, while it sails
+            bow = (ahead > 0.0) & (ahead <= clearance + settings.bow_reach + 2.0)
+            near = np.nonzero(((np.abs(lon) <= clearance + 2.0) | bow) & (np.abs(lat) < clearance + 2.0))[0]
             for j in near:
-                side = 1.0 if head_on else (-1.0 if lat[j] > 0 else 1.0)
+                side = sides.get(i, 1.0 if head_on else (-1.0 if lat[j] > 0 else 1.0))
                 n = side * knots.normal[j]
                 extra.add(j, n, n @ c[j] + clearance, f"moving_obstacles[{i}]")
                 added = True
