@@ -195,3 +195,12 @@ def test_a_vessel_overtaking_across_the_route_past_a_corner_is_stepped_aside_of(
     passage = build_world(config).passage
     assert passage.held_reason == "" and passage.unresolved == []
     assert np.all(_planned_gaps(config, passage) >= 0.0), _planned_gaps(config, passage)
+
+
+def test_a_vessel_at_rest_where_the_delayed_transport_passes_is_kept_clear_of():
+    """Campaign harbour 100071: the planned formation keeps every safety distance to both vessels,
+    the one it gave way to and the one lying at rest beside the route when it passes, later than planned."""
+    config = load_config(Path(__file__).parent / "scenarios" / "resting_place.toml")
+    passage = build_world(config).passage
+    assert passage.give_way and passage.held_reason == ""
+    assert np.all(_planned_gaps(config, passage) >= 0.0), _planned_gaps(config, passage)

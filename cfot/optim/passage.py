@@ -22,7 +22,8 @@ Two parts, each the smallest change to the paper's reference that makes it safe:
    deviation clears (two discs closer than the transport is wide, or a disc on the
    start), the passage ends at rest before the first knot that cannot be cleared: the
    run ends ``held`` there, saying which discs and how much room there was. A moving
-   obstacle's waiting and resting places count as discs while it is there.
+   obstacle's waiting and resting places count as discs while it is there (on the timing
+   the time law gives way with, which may pass them later than the paper's).
 2. **When: a time law that gives way.** The transport's nominal timing along that path
    (``timed_reference``) is checked against every moving obstacle's published route,
    the object and each ASV at its formation place, with ``moving_margin`` in space and
@@ -716,7 +717,8 @@ def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settin
     knots = _Knots.of(base, settings.spacing)
     fixed = 2
     nominal = timed_reference(base, speed, dt, reference_settings)
-    discs = [d for d in _discs(statics, movings) if _waiting_relevant(d, movings, nominal, footprint.half_width)]
+    every_disc = _discs(statics, movings)
+    discs = [d for d in every_disc if _waiting_relevant(d, movings, nominal, footprint.half_width)]
     half = footprint.half_width
     base_traffic = _Traffic(movings, base, footprint, settings)
     along = [i for i in range(len(movings)) if base_traffic.along_track(i)]
@@ -764,6 +766,12 @@ def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settin
             reference = reference_along(path, s_t, u, dt)
             passage.give_way = _give_way_notes(reference, nominal_here.duration)
         # The vessels met along the route: where they are while the transport is there.
+        # A vessel's waiting or resting place that the timing given way with now passes while it is there.
+        kept = {d.key for d in discs}
+        later = [d for d in every_disc if d.key not in kept and _waiting_relevant(d, movings, reference, half)]
+        if later and not held:
+            discs += later
+            continue
         met = _meetings(reference, path, traffic, along)
         if not met or held or not _add_along_rows(knots, deviation, reference, path, traffic, met, half, settings, extra, sides):
             break
