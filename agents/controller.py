@@ -31,11 +31,12 @@ import numpy as np
 
 from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, tangent_halfplanes
+from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.velocity_filter import FilteredInput, filter_velocity
 from cfot.optim.qp import FaultCount, QPError
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
-from cfot.plant.discrete import DiscreteModel, Linearisation
+from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
 
 
@@ -72,6 +73,7 @@ class AsvController(FaultCount):
         settings: AsvSettings = AsvSettings(),
         admm: AdmmSettings = AdmmSettings(),
         limits: VesselLimits = ASV_LIMITS,
+        disturbance: DisturbanceSettings = DisturbanceSettings(),
     ) -> None:
         self.index = index
         self.model = model
@@ -97,6 +99,10 @@ class AsvController(FaultCount):
         self.solver_faults = 0  # solves (or linearisations) that failed, each replaced by the shifted previous plan
         self.faults: list[str] = []  # what failed, since the process last took them (take_faults)
         self._fallback: Plan | None = None  # the plan a failed solve of this step is replaced by
+        # The current (and whatever else the model lacks), estimated from each sample's prediction error.
+        self.disturbance = DisturbanceEstimate(model.hull, disturbance)
+        self._drift_force: np.ndarray | None = None  # [H, 3] the estimate's force along this step's seed
+        self._drift_now: np.ndarray | None = None  # [6] its change of the state over this sample
 
     @property
     def horizon(self) -> int:
@@ -118,14 +124,20 @@ class AsvController(FaultCount):
         self.prepare(state, others, obstacles)
         return self.open(word)
 
-    def prepare(self, state: np.ndarray, others: list[np.ndarray], obstacles: ObstacleForecast) -> None:
+    def prepare(self, state: np.ndarray, others: list[np.ndarray], obstacles: ObstacleForecast, measured: bool = True) -> None:
         """The part of :meth:`begin` that needs no word: linearise, and the half-planes.
 
         A process calls it as soon as the state is measured, while the coordinator
-        computes its opening word; :meth:`open` then finishes the step's start.
+        computes its opening word; :meth:`open` then finishes the step's start. Not
+        ``measured`` (the state is this ASV's own prediction): the disturbance estimate
+        is not updated from it.
         """
         s, lim = self.settings, self.limits
         state = np.asarray(state, float)
+        if measured:
+            self.disturbance.update(state)
+        else:
+            self.disturbance.forget()
         if self._seed_states is None:
             lin = self.model.linearise(state, self._inputs)
         else:
@@ -157,6 +169,13 @@ class AsvController(FaultCount):
             separation_halfplanes(predicted_xy, others, s.separation_distance, penalty=s.slack),
         ]
         H = self.horizon
+        self._drift_force = self._drift_now = None
+        if self.disturbance.active:  # the seed moved by the estimate (the affine term of the prediction)
+            self._drift_force = self.disturbance.force(lin.states[:-1])
+            increments = np.einsum("hij,hj->hi", lin.B, self._drift_force)
+            gains = tracking_gains(lin, np.concatenate([self.Q, s.velocity_weights()]), self.R)
+            lin = disturbed(lin, increments, gains)
+            self._drift_now = increments[0]
         eye = np.broadcast_to(np.eye(3), (H, 3, 3))
         self._structure = horizon_structure(
             lin,
@@ -179,6 +198,8 @@ class AsvController(FaultCount):
         s, lim = self.settings, self.limits
         structure, self._structure = self._structure, None
         tau_ff, nu_ff = self._feed_forward(word)
+        if self._drift_force is not None:  # the steady input with the disturbance (offset-free target)
+            tau_ff = tau_ff - self._drift_force
         tow = word.tow
         tau_min = np.asarray(lim.force_min) - tow
         tau_max = np.asarray(lim.force_max) - tow
@@ -258,7 +279,7 @@ class AsvController(FaultCount):
         self._word = word
         return res
 
-    def command(self, word: CoordinatorWord, elapsed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def command(self, word: CoordinatorWord, elapsed: int = 0, applied: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """The input to apply now (body frame) and the tow force delivered with it.
 
         The plan is the one whose residuals ended the negotiation (or the latest one
@@ -266,7 +287,8 @@ class AsvController(FaultCount):
         the coordinator's final tow force. Without an agreement this step, ``elapsed``
         is the number of steps since the last command: the plan kept since then is
         advanced by as many steps (its last input held), and ``word`` must be the word
-        of that command advanced alike (``exchange.shifted_word``).
+        of that command advanced alike (``exchange.shifted_word``). Not ``applied`` (the
+        process does not send it): the disturbance estimate takes no prediction from it.
         """
         plan = self._applied if self._applied is not None else self._prediction
         assert plan is not None
@@ -284,14 +306,20 @@ class AsvController(FaultCount):
         lo = np.minimum(lo, hi)
         # The plan bounds the linearised prediction's velocities; the filter holds the box
         # on the nonlinear model one sample on (surge u >= 0 included, Table 2).
+        state = self._qp.lin.states[0]
         self.last_filter = filter_velocity(
-            self.model, self._qp.lin.states[0], plan.first_input, lo, hi, self.limits.velocity_min, self.limits.velocity_max
+            self.model, state, plan.first_input, lo, hi, self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now
         )
         tau = self.last_filter.tau
         if not _finite(tau):  # the filter's model step failed: the plan's input, within the thrust limits
             self._fail("the velocity filter's input is not finite")
             tau = np.clip(np.nan_to_num(plan.first_input, nan=0.0), lo, hi)
         self._applied = None
+        if applied and not elapsed:
+            _, _, B = self.model.jacobians(state, tau)
+            self.disturbance.remember(self.model.step(state, tau), B, state)
+        else:
+            self.disturbance.forget()
         return tau, tow.copy()
 
     def _target(self, word: CoordinatorWord) -> np.ndarray:

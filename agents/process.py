@@ -324,7 +324,7 @@ def _prepare(w, asv, applied: "_Plans", step: _Step, peers: list[int], grace: fl
             if k > 0:
                 log.warning("agent/%d: no command from agent/%d for step %d: keeping clear of where it is", index, j, k - 1)
             others.append(np.repeat(step.positions[j - 1 : j], H, 0))
-    asv.prepare(step.x, others, forecast(w.encounters, w.moving_obstacles, step.time, w.scenario.dt, H))
+    asv.prepare(step.x, others, forecast(w.encounters, w.moving_obstacles, step.time, w.scenario.dt, H), measured=step.measured)
 
 
 def _count_faults(asv, record: SolverFaults, index: int, k: int, iteration: int) -> None:
@@ -345,7 +345,7 @@ def _command(me: Participant, asv, word, step: int, index: int, iteration: int =
     input replayed without a word of this step (the coordinator silent for steps on end: the replay
     drifted and swung +-6 N step by step, measured).
     """
-    tau, tow = asv.command(word, elapsed)
+    tau, tow = asv.command(word, elapsed, applied=send)
     if not send:
         log.warning("agent/%d: step %d: no command sent: the vessel's autopilot keeps its place in the formation", index, step)
         return

@@ -94,14 +94,16 @@ class Coordinator(FaultCount):
         H = self.horizon
         object_state = np.asarray(object_state, float)
         self._asv_states = np.asarray(asv_states, float)
+        self.controller.observe(object_state)
         if self._first and time > 0:  # started (again) in the middle of a run: resume where the object is
             index = self.clock.resume(object_state[:2], int(round(time / self.dt)))
         else:
             index = self.clock.advance(object_state[:2], first=self._first)
         self._first = False
         position, yaw, velocity, acceleration = self.reference.window(index, H + 1)
-        reference_state = np.column_stack([position[1:], yaw[1:], velocity[1:]])
-        tau_ff = self.controller.feed_forward(velocity, acceleration)
+        reference_states = np.column_stack([position, yaw, velocity])
+        reference_state = reference_states[1:]
+        tau_ff = self.controller.feed_forward(velocity, acceleration, reference_states)
         seed = tau_ff.copy() if self._inputs is None else shifted(self._inputs, tau_ff[-1])
         if self._alloc is None:
             self._alloc = self.allocation.allocate(seed)
@@ -217,6 +219,7 @@ class Coordinator(FaultCount):
         assert self._plan is not None and self._alloc is not None
         alloc = self._alloc
         self._inputs = self._plan.inputs.copy()
+        self.controller.applied(self._opening.states[0], alloc.force[0])
         self.allocation.shift()
         record = StepRecord(
             object_force=alloc.force[0].copy(),

@@ -17,8 +17,9 @@ import numpy as np
 
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import Encounter, moving_halfplanes, tangent_halfplanes
+from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
-from cfot.plant.discrete import DiscreteModel, Linearisation
+from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.reference import Reference
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
 
@@ -110,6 +111,7 @@ class ObjectController:
         admm: AdmmSettings = AdmmSettings(),
         limits: VesselLimits = OBJECT_LIMITS,
         asv_limits: VesselLimits = ASV_LIMITS,
+        disturbance: DisturbanceSettings = DisturbanceSettings(),
     ) -> None:
         self.asv_limits = asv_limits
         self.asv_safety = asv_limits.safety_distance
@@ -124,21 +126,43 @@ class ObjectController:
         self.rho = np.asarray(admm.rho, float)
         self._qp: HorizonQP | None = None
         self.lin: Linearisation | None = None
+        # The current on the object (and the lines' errors on the coupled plant), from each sample's prediction error.
+        self.disturbance = DisturbanceEstimate(model.hull, disturbance)
 
     @property
     def horizon(self) -> int:
         return self.settings.horizon
 
-    def feed_forward(self, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
-        """tau_ff(l), l = 0..H-1, from reference body velocities and accelerations [H+1, 3]."""
+    def feed_forward(self, velocity: np.ndarray, acceleration: np.ndarray, states: np.ndarray | None = None) -> np.ndarray:
+        """tau_ff(l), l = 0..H-1, from reference body velocities and accelerations [H+1, 3].
+
+        With the reference's states [H+1, 6] and a disturbance estimate, less the estimate's force
+        along them: the steady input with the disturbance (the offset-free target).
+        """
         nu_mid = 0.5 * (velocity[:-1] + velocity[1:])
         nu_dot = 0.5 * (acceleration[:-1] + acceleration[1:])
         tau = self.model.hull.steady_force(nu_mid, nu_dot)
+        if states is not None and self.disturbance.active:
+            tau = tau - self.disturbance.force(np.asarray(states, float)[:-1])
         return np.clip(tau, self.force_lower, self.force_upper)
 
     def linearise(self, state: np.ndarray, seed_inputs: np.ndarray) -> Linearisation:
-        """The seed rollout of this step from ``state`` (the opening plan) and its linearisation."""
-        return self.model.linearise(np.asarray(state, float), seed_inputs)
+        """The seed rollout of this step from ``state`` (the opening plan) and its linearisation,
+        moved by the disturbance estimate (the affine term of the prediction, ``disturbance.disturbed``)."""
+        lin = self.model.linearise(np.asarray(state, float), seed_inputs)
+        if self.disturbance.active and np.isfinite(lin.states).all():
+            gains = tracking_gains(lin, self.Q, self.R)
+            lin = disturbed(lin, self.disturbance.increments(lin.states[:-1], lin.B), gains)
+        return lin
+
+    def observe(self, state: np.ndarray) -> None:
+        """The object's measured state: the disturbance estimate learns from the last sample's prediction error."""
+        self.disturbance.update(state)
+
+    def applied(self, state: np.ndarray, force: np.ndarray) -> None:
+        """The force the lines were allocated to give the object at ``state`` this sample (body frame)."""
+        _, _, B = self.model.jacobians(state, force)
+        self.disturbance.remember(self.model.step(state, force), B, state)
 
     def prepare(
         self,

@@ -45,8 +45,14 @@ def filter_velocity(
     velocity_lower: np.ndarray,
     velocity_upper: np.ndarray,
     iterations: int = 4,
+    drift: np.ndarray | None = None,
 ) -> FilteredInput:
-    """``tau`` [3] changed as little as possible so that the model's velocity one sample on stays in the box."""
+    """``tau`` [3] changed as little as possible so that the model's velocity one sample on stays in the box.
+
+    ``drift`` [6], if given, is the disturbance estimate's change of the state over the
+    sample (``cfot.optim.disturbance``): the model's next velocity is then g(x, tau) + drift's.
+    """
+    offset = np.zeros(3) if drift is None else np.asarray(drift, float)[3:]
     lo = np.asarray(velocity_lower, float) + INSIDE
     hi = np.asarray(velocity_upper, float) - INSIDE
     t_lo, t_hi = np.asarray(tau_lower, float), np.asarray(tau_upper, float)
@@ -54,7 +60,7 @@ def filter_velocity(
     current = tau0
     if not np.all(np.isfinite(state)) or not np.all(np.isfinite(tau0)):
         return FilteredInput(current, False, False)
-    nu = model.step(state, current)[3:]
+    nu = model.step(state, current)[3:] + offset
     if np.all(nu >= lo - INSIDE) and np.all(nu <= hi + INSIDE):
         return FilteredInput(current, False, True)
     for _ in range(iterations):
@@ -72,17 +78,17 @@ def filter_velocity(
         except QPError:
             break
         current = tau0 + d
-        nu = model.step(state, current)[3:]
+        nu = model.step(state, current)[3:] + offset
         if np.all(nu >= lo - INSIDE) and np.all(nu <= hi + INSIDE):
             return FilteredInput(current, True, True)
     # No input in the thrust box holds the box: the one that comes closest (brake hardest).
-    best = _closest(model, state, tau0, t_lo, t_hi, lo, hi)
+    best = _closest(model, state, tau0, t_lo, t_hi, lo, hi, offset)
     return FilteredInput(best, True, False)
 
 
-def _closest(model, state, tau0, t_lo, t_hi, lo, hi) -> np.ndarray:
+def _closest(model, state, tau0, t_lo, t_hi, lo, hi, offset) -> np.ndarray:
     """The thrust-box input minimising the velocity's violation of the box, linearised at tau0."""
-    nu = model.step(state, tau0)[3:]
+    nu = model.step(state, tau0)[3:] + offset
     _, _, B = model.jacobians(state, tau0)
     Bv = B[3:, :]
     target = np.clip(nu, lo, hi)
