@@ -65,6 +65,12 @@ class DisturbanceSettings:
     scales of integral action), and averaging a line's 0.85 s oscillation on the coupled plant over
     about ten periods (its noise in the estimate down by sqrt(L / (2 - L)) = 0.23)."""
 
+    gate: float = 0.1
+    """m/s: a sample whose own estimate of the current lies further than this from the estimate
+    is not taken (innovation gating)."""
+    yaw_moment: bool = False
+    """Whether a yaw moment bias is estimated beside the current (from the yaw rate's error)."""
+
     def __post_init__(self) -> None:
         if not (0.0 <= self.gain <= 1.0):
             raise ValueError(f"gain must be within [0, 1], got {self.gain!r}")
@@ -140,6 +146,7 @@ class DisturbanceEstimate:
         self.value = np.zeros(DIMENSION)  # d = [V_n m/s, V_e m/s, m_z N m]
         self._predicted: tuple[np.ndarray, np.ndarray] | None = None  # (x+ without d, G) of the last applied input
         self.innovation = np.zeros(6)  # the last measured state less its prediction (with d), for the record
+        self.rejected = 0  # samples whose error the gate refused
 
     @property
     def active(self) -> bool:
@@ -170,8 +177,14 @@ class DisturbanceEstimate:
         if not np.any(np.abs(error[3:]) > ROUNDING):
             return  # predicted to rounding (the nominal plant, no current): the estimate stays as it is
         try:
-            step = np.linalg.solve(G[3:, :], error[3:])
+            if self.settings.yaw_moment:
+                step = np.linalg.solve(G[3:, :], error[3:])
+            else:  # the current alone, from the surge and sway errors
+                step = np.concatenate([np.linalg.solve(G[3:5, :2], error[3:5]), [0.0]])
         except np.linalg.LinAlgError:
+            return
+        if np.hypot(step[0], step[1]) > self.settings.gate:
+            self.rejected += 1  # not a current: a transient the model lacks (a line gone slack or taut)
             return
         self.value = self.value + self.settings.gain * step
 
