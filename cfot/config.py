@@ -51,6 +51,10 @@ LINKS: tuple[str, ...] = ("tcp", "udp")
 TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "reference", "passage", "environment")
 
 
+#: On which plants the controllers estimate the current: RunSettings.current_estimate.
+CURRENT_ESTIMATES = ("ideal", "both", "none")
+
+
 @dataclass(frozen=True)
 class RunSettings:
     """How a run starts and ends, and what the water is."""
@@ -63,6 +67,8 @@ class RunSettings:
     coupled_rtol: float = 1e-8  # the coupled plant's integrator (LSODA): relative tolerance on the joint state
     tension_loop: float = 320.0  # N s/m: the ASVs' onboard tension loop on a taut line's stretch rate (coupled plant; 0: off)
     max_duration: float = 4 * 3600.0  # s of model time a run may last at most: its records are kept in memory, its realtime run in wall time
+    current_estimate: str = "ideal"  # on which plants the controllers estimate the current (cfot.optim.disturbance): "ideal", "both" or "none"
+    current_gain: float = 0.1  # per sample: the estimate's filter gain L (DisturbanceSettings.gain)
 
     def __post_init__(self) -> None:
         if self.damping not in DAMPING_KINDS:
@@ -70,6 +76,19 @@ class RunSettings:
         if not (math.isfinite(self.coupled_rtol) and 0.0 < self.coupled_rtol < 1e-3):
             raise ValueError(f"run.coupled_rtol must be a relative tolerance within (0, 1e-3), got {self.coupled_rtol!r}")
         TensionLoopSettings(damping=self.tension_loop)  # ValueError naming damping
+        if self.current_estimate not in CURRENT_ESTIMATES:
+            raise ValueError(f"run.current_estimate must be one of {CURRENT_ESTIMATES}, got {self.current_estimate!r}")
+        if not (math.isfinite(self.current_gain) and 0.0 <= self.current_gain <= 1.0):
+            raise ValueError(f"run.current_gain must be within [0, 1], got {self.current_gain!r}")
+
+    def estimates_current(self, plant: str) -> bool:
+        """Whether the controllers estimate the current on ``plant`` (one of PLANT_KINDS).
+
+        Not on the coupled plant by default: there the lines' force errors, which a constant
+        disturbance does not model, were taken for currents of up to 0.38 m/s and the runs came
+        out worse than without (README, "The coupled plant").
+        """
+        return self.current_estimate == "both" or self.current_estimate == plant
 
 
 @dataclass(frozen=True)

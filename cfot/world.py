@@ -20,6 +20,7 @@ from cfot.coordinator.allocation import AllocationSettings, ConstantAllocation, 
 from cfot.coordinator.negotiation import Coordinator
 from cfot.coordinator.object_mpc import ObjectController
 from cfot.optim.avoidance import Encounter, plan_encounters
+from cfot.optim.disturbance import DisturbanceSettings
 from cfot.optim.passage import Footprint, Passage, plan_route
 from cfot.plant.catenary import MODEL_SCALE, Catenary
 from cfot.plant.discrete import DiscreteModel
@@ -167,7 +168,7 @@ def build_coordinator(w: World) -> Coordinator:
     config = w.config
     allocation = ALLOCATIONS[config.configuration](w.geometry, MODEL_SCALE, allocation_settings(config), config.object.horizon)
     lo, hi = allocation.envelope()
-    controller = ObjectController(w.object_model, lo, hi, config.object, config.admm, OBJECT_LIMITS)
+    controller = ObjectController(w.object_model, lo, hi, config.object, config.admm, OBJECT_LIMITS, disturbance=disturbance_settings(config))
     return Coordinator(controller, allocation, w.reference, w.encounters, w.moving_obstacles, config.admm, w.geometry.n_asv)
 
 
@@ -175,4 +176,10 @@ def build_agent(w: World, index: int) -> AsvController:
     """ASV ``index`` (0-based) of the formation."""
     if not 0 <= index < w.geometry.n_asv:
         raise ValueError(f"ASV index {index} is outside the formation of {w.geometry.n_asv}")
-    return AsvController(index, w.asv_model, w.config.asv, w.config.admm, ASV_LIMITS)
+    return AsvController(index, w.asv_model, w.config.asv, w.config.admm, ASV_LIMITS, disturbance_settings(w.config))
+
+
+def disturbance_settings(config: Config) -> DisturbanceSettings:
+    """The controllers' disturbance filter: the run's gain, or none (gain 0: the estimate stays zero) where they do not estimate."""
+    run = config.run
+    return DisturbanceSettings(gain=run.current_gain if run.estimates_current(config.plant) else 0.0)
