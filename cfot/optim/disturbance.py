@@ -125,8 +125,9 @@ def disturbed(lin: Linearisation, increments: np.ndarray, gains: np.ndarray) -> 
     With w(l) [H, 6] the disturbance's change of the state over sample l, the linearised
     prediction is x(l+1) = x_seed(l+1) + A_l (x(l) - x_seed(l)) + B_l (tau(l) - tau_seed(l)) + w(l).
     Rolled out open loop, the drift of a constant w grows along the vessels' unstable yaw mode
-    (an ASV's 0.65 /s at 0.5 m/s: e^6.5 over the horizon; measured, a yaw moment estimate of
-    0.005 N m put the seed's heading radians off and the ASVs' inputs swung +-10 N within 20 s).
+    (an ASV's 0.65 /s at 0.5 m/s: e^6.5 over the horizon; measured on Rotterdam, towline, ideal,
+    0.05 m/s from S, with estimates of 0.04 m/s and 0.005 N m the ASVs' inputs swung +-10 N
+    within 20 s).
     So the drift is rolled out under the seed's own stabilising feedback ``gains`` K(l) [H, 3, 6]
     (``tracking_gains``, Rossiter et al. 1998, as the seed itself):
 
