@@ -889,7 +889,7 @@ def parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=_simulate)
     for name, text in (("plant", "the plant process (owns the clock)"), ("coordinator", "the coordinator process"), ("agent", "an ASV agent process")):
         part = sub.add_parser(name, help=text, description=DESCRIPTIONS[name])
-        _scenario_flags(part, plant=name in ("plant", "coordinator"))  # the coordinator places ASV 3 by the plant's lines (cfot.world.allocation_settings)
+        _scenario_flags(part)  # the coordinator places ASV 3 by the plant's lines (cfot.world.allocation_settings); the controllers estimate the current on the plants [run] current_estimate names
         _process_flags(part)
         add_connection_arguments(part)
         _log_flag(part)

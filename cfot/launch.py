@@ -163,7 +163,7 @@ def commands(
         elif name == "coordinator":
             role = ["coordinator", "--plant", options.plant]  # its allocation places ASV 3 by the plant's lines
         else:
-            role = ["agent", "--id", name.split("/")[1]]
+            role = ["agent", "--id", name.split("/")[1], "--plant", options.plant]  # its current estimate is on or off by the plant ([run] current_estimate)
         out[name] = base + role + _common(options) + links_of[name] + secure_flags + link_flags
     return out
 
