@@ -154,6 +154,21 @@ def test_launch_refuses_nothing_silently_when_a_participant_cannot_start(tmp_pat
         launch(options, 3)
 
 
+def _completed_safely(out: Path, done: subprocess.CompletedProcess) -> dict:
+    """The run's summary.json, having checked that it completed within 0.5 m of the goal with every clearance
+    above its safety distance, the ASVs apart and no hull touching another."""
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"], done.stderr[-2000:]
+    assert summary["final_distance_to_goal_m"] <= 0.5
+    safety = summary["safety_distance_m"]
+    for key, value in summary["clearance_m"].items():
+        assert value is None or value >= safety[key.split("_")[0]], (key, value)
+    assert summary["asv_separation_min_m"] >= safety["asv"] and summary["hull_gap_min_m"] > 0
+    return summary
+
+
 @pytest.mark.slow
 def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_state_holds_every_clearance(tmp_path):
     """--clock realtime --time-scale 10 --drop 0.1 (seed 34, run rtdrop: its draws lose the coordinator's first
@@ -177,13 +192,7 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
     # Step 0 was negotiated (before, the plant went on without the coordinator's word, and the agents stayed put).
     assert "no word from the coordinator, and none before" not in plant_log
     assert int(np.load(out / "results.npz")["admm_iterations"][0]) >= 1
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["complete"], done.stderr[-2000:]
-    assert summary["final_distance_to_goal_m"] <= 0.5
-    safety = summary["safety_distance_m"]
-    for key, value in summary["clearance_m"].items():
-        assert value is None or value >= safety[key.split("_")[0]], (key, value)
-    assert summary["asv_separation_min_m"] >= safety["asv"] and summary["hull_gap_min_m"] > 0
+    summary = _completed_safely(out, done)
     assert summary["link"]["injected"]["drop"] > 100
     # Every step after the first waited for its tick: the run took at least its simulated time over ten.
     wall = time.monotonic() - started
@@ -391,19 +400,11 @@ def test_a_run_losing_a_fifth_of_every_links_messages_completes_with_every_clear
     the object within 0.5 m of the goal, every clearance above its safety distance, no hull touching the
     object's (they touched here before the autopilot kept formation) and no solver fault ends a process
     (benchmarks/bench_lossy.py sweeps five seeds)."""
-    import json
-
     out = tmp_path / "drop20"
     done = subprocess.run(
         [sys.executable, "-m", "cfot.cli", "run", "--out", str(out), "--no-figures", "--quiet", "--run", "drop20",
          "--deadline", "0.05", "--drop", "0.2", "--seed", "2"],
         capture_output=True, text=True, timeout=900,
     )  # fmt: skip
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["complete"], done.stderr[-2000:]
-    assert summary["final_distance_to_goal_m"] <= 0.5
-    safety = summary["safety_distance_m"]
-    for key, value in summary["clearance_m"].items():
-        assert value is None or value >= safety[key.split("_")[0]], (key, value)
-    assert summary["asv_separation_min_m"] >= safety["asv"] and summary["hull_gap_min_m"] > 0
+    summary = _completed_safely(out, done)
     assert summary["link"]["injected"]["drop"] > 1000 and summary["reused_predictions"] > 100
