@@ -399,12 +399,12 @@ def _run(args: argparse.Namespace) -> int:
     try:
         with bar:
             outcome = launch(options, n_asv=N_ASV, router=args.router, log_dir=out / "logs", on_progress=update, secure=args.secure, faults=faults,
-                             links=args.links, listen=listen, record=record)
+                             links=args.links, listen=listen, record=record, on_death=_named_at_once)
     except SessionError as err:  # the door or the recorder could not open (a port in use)
         print(f"cfot: run: {err}", file=sys.stderr)
         return 1
-    except LaunchError as err:
-        print(f"cfot run: {err}; every process it started is stopped", file=sys.stderr)
+    except LaunchError:  # named already, by _named_at_once
+        print("cfot run: every process it started is stopped", file=sys.stderr)
         _report_partial(results_file, config, out, args)
         return 3
     if outcome.stopped:
@@ -416,6 +416,15 @@ def _run(args: argparse.Namespace) -> int:
         return 3
     results = _with_force_limits(results_file, config, build)
     return _report(results, config, out, args, _run_meta(args, out))
+
+
+def _named_at_once(death: str) -> None:
+    """cfot run's first words on a participant that died: said before the others are stopped
+    (above the progress bar, if one is drawn)."""
+    from tqdm import tqdm
+
+    tqdm.write(f"cfot run: {death}", file=sys.stderr)
+    sys.stderr.flush()
 
 
 def _door_endpoints(args: argparse.Namespace) -> tuple[str, ...]:

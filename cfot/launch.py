@@ -194,6 +194,7 @@ def launch(
     links: str = "tcp",
     listen: tuple[str, ...] = (),
     record: RecordTarget | None = None,
+    on_death: Callable[[str], None] | None = None,
 ) -> Outcome:
     """Start everyone, wait for the plant; return how it ended.
 
@@ -208,7 +209,8 @@ def launch(
     simulated time reaches them (``cfot.process_faults``). ``links``: "tcp", or "udp" for the
     samples best effort on Zenoh UDP links (``endpoints_of``). ``listen``: endpoints where the
     run can be joined (``cfot.door``); ``record``: an MCAP file to record it into, opened
-    before any participant starts.
+    before any participant starts. ``on_death`` is told the LaunchError's words the
+    moment a death is seen, before the others are stopped (that takes up to STOP_GRACE).
     """
     from cfot.door import Door
 
@@ -264,6 +266,10 @@ def launch(
                 if child is not plant and rc != 0:
                     raise LaunchError(_death(child, rc, log_dir, after_end=True))
             return Outcome(code)
+        except LaunchError as err:
+            if on_death is not None:
+                on_death(str(err))
+            raise
         finally:
             stop_all(children, STOP_GRACE)
 

@@ -101,10 +101,14 @@ def test_a_plant_killed_mid_run_is_named_at_once(tmp_path):
     plant = next(pid for pid in participants("deadplant") if b"plant" in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[3:4])
     os.kill(plant, signal.SIGKILL)
     killed = time.monotonic()
-    _, stderr = proc.communicate(timeout=30)
-    assert time.monotonic() - killed < 2.0, f"the death was reported {time.monotonic() - killed:.1f} s later"
+    first = proc.stderr.readline()  # said before the others are stopped, which takes a moment more
+    named = time.monotonic() - killed
+    rest = proc.communicate(timeout=30)[1]
+    stderr = first + rest
+    assert named < 2.0, f"the death was named {named:.1f} s later"
+    assert time.monotonic() - killed < 10.0, "cfot run took 10 s to stop the others"
     assert proc.returncode != 0
-    first = stderr.strip().splitlines()[0]
+    assert "every process it started is stopped" in rest, stderr
     assert first.startswith(f"cfot run: plant (pid {plant}) was killed by SIGKILL"), stderr
     assert "coordinator" not in first
     assert gone_within("deadplant", 5.0) == []
