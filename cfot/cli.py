@@ -403,9 +403,9 @@ def _run(args: argparse.Namespace) -> int:
     except SessionError as err:  # the door or the recorder could not open (a port in use)
         print(f"cfot: run: {err}", file=sys.stderr)
         return 1
-    except LaunchError:  # named already, by _named_at_once
+    except LaunchError as err:  # named already, by _named_at_once
         print("cfot run: every process it started is stopped", file=sys.stderr)
-        _report_partial(results_file, config, out, args)
+        _report_partial(results_file, config, out, args, str(err).split("; the end of ")[0])
         return 3
     if outcome.stopped:
         print(f"cfot run: {outcome.stopped}; every participant is stopped", file=sys.stderr)
@@ -593,10 +593,12 @@ def _with_force_limits(results_file: Path, config: Config, build) -> dict:
     return results
 
 
-def _report_partial(results_file: Path, config: Config, out: Path, args: argparse.Namespace) -> None:
+def _report_partial(results_file: Path, config: Config, out: Path, args: argparse.Namespace, failed: str = "") -> None:
     """Whatever the plant recorded of a run stopped early: summary and figures, marked incomplete.
 
-    If the plant died before it wrote results.npz, they are built from its journal.
+    If the plant died before it wrote results.npz, they are built from its journal. ``failed``:
+    why the run failed though the plant may have ended it as usual (a participant that ended
+    early): its results, if they say complete, are marked incomplete for it.
     """
     from cfot.record import JOURNAL, replay_journal
     from cfot.simulation import build
@@ -620,6 +622,10 @@ def _report_partial(results_file: Path, config: Config, out: Path, args: argpars
     if not results_file.exists():
         print(f"cfot run: nothing was recorded ({results_file} was not written)", file=sys.stderr)
         return
+    if failed and bool(np.load(results_file)["complete"]):
+        with np.load(results_file) as stored:
+            marked = dict(stored) | {"complete": np.array(False), "stop_reason": np.array(failed)}
+        np.savez_compressed(results_file, **marked)
     results = _with_force_limits(results_file, config, build)
     if results["admm_iterations"].shape[0] == 0:
         print(f"cfot run: the run was stopped before its first step; {results_file} holds the start only", file=sys.stderr)

@@ -83,6 +83,7 @@ class Child:
     name: str
     process: subprocess.Popen
     gone: str = ""  # why it is not running on purpose (a --kill), "" if it should be
+    faulted: str = ""  # the last process fault carried out on it ("" if none): its leaving may be ours
 
 
 def _common(options: ProcessOptions) -> list[str]:
@@ -229,8 +230,9 @@ def launch(
                 if name == "router":
                     door.open(argvs["router"][argvs["router"].index("--listen") + 1])
             plant = next(c for c in children if c.name == "plant")
-            plant_done = threading.Event()
-            reader = threading.Thread(target=_read_progress, args=(plant.process.stdout, on_progress, plant_done), name="cfot-progress", daemon=True)
+            word = _PlantWord()
+            plant_done = word.done
+            reader = threading.Thread(target=_read_progress, args=(plant.process.stdout, on_progress, word), name="cfot-progress", daemon=True)
             reader.start()
             schedule = _Schedule(faults, children, argvs, env, log_dir)
             while stop.reason is None:
@@ -239,6 +241,11 @@ def launch(
                 if code is not None:
                     if code not in PLANT_FINISHED:
                         raise LaunchError(_death(plant, code, log_dir) + (f" ({plant.gone})" if plant.gone else ""))
+                    reader.join(5.0)  # the plant's last lines, its word among them
+                    # These had left before the plant ended the run, by no fault of ours (a --kill or a
+                    # --freeze is): their exits came before its word, though they may be seen after it.
+                    if left := [c for c in children if c.name in word.left and not (c.gone or c.faulted)]:
+                        raise LaunchError(_early(left, log_dir, every=True))
                     break
                 for child in children:
                     rc = child.process.poll()
@@ -300,6 +307,7 @@ class _Schedule:
             _, what, fault = self._todo.pop(0)
             index, child = next((i, c) for i, c in enumerate(self._children) if c.name == fault.name)
             spec = f"--{fault.action} {fault.name}@{fault.at:g}" + (f":{fault.duration:g}" if fault.duration is not None else "")
+            child.faulted = spec
             if what == "start" and fault.action == "kill":
                 child.gone = spec
                 _signal(child, signal.SIGKILL)
@@ -308,6 +316,7 @@ class _Schedule:
                 _signal(child, signal.SIGSTOP)
             elif fault.action == "kill":  # the restart: the same command line, its log appended to
                 self._children[index] = _start(fault.name, self._argvs[fault.name], self._env, self._log_dir, append=True)
+                self._children[index].faulted = spec
             else:
                 _signal(child, signal.SIGCONT)
             print(f"cfot run: {spec}: {fault.name} {_DONE[(what, fault.action)]} at t = {now:g} s", file=sys.stderr, flush=True)
@@ -339,18 +348,33 @@ def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = Fals
 EARLY_GRACE = 0.5  # s the others that heard the same word (a forged 'done') have to exit too, to be named with the first
 
 
-def _early(others: list[Child], log_dir: Path | None) -> str:
+def _early(others: list[Child], log_dir: Path | None, every: bool = False) -> str:
     """What to say when participants (of ``others``, the plant's fellows) exited before the
-    plant ended the run: every one that has, once those still running had a moment to follow."""
+    plant ended the run: every one that has, once those still running had a moment to follow.
+    ``every``: all of ``others`` left before (the plant says so), a process still closing
+    its session then named as having left."""
     deadline = time.monotonic() + EARLY_GRACE
     while any(c.process.poll() is None for c in others) and time.monotonic() < deadline:
         time.sleep(POLL)
-    ended = [c for c in others if c.process.poll() is not None]
+    ended = others if every else [c for c in others if c.process.poll() is not None]
     codes = {c.process.returncode for c in ended}
-    named = [f"{c.name} (pid {c.process.pid})" + ("" if len(codes) == 1 else f" {_how(c.process.returncode)}") for c in ended]
+    named = [f"{c.name} (pid {c.process.pid})" + ("" if len(codes) == 1 else f" {_ended(c.process.returncode)}") for c in ended]
     who = named[0] if len(named) == 1 else ", ".join(named[:-1]) + " and " + named[-1]
-    how = f" {_how(codes.pop())}" if len(codes) == 1 else ""
+    how = f" {_ended(codes.pop())}" if len(codes) == 1 else ""
     return f"{who}{how} before the plant ended the run (told by a forged 'done'?){_tail(log_dir, ended[0])}"
+
+
+def _ended(code: int | None) -> str:
+    return "left" if code is None else _how(code)
+
+
+class _PlantWord:
+    """What the plant's progress lines said of the run's end: ``done`` is set when it ends the
+    run; ``left``, the participants that had left by then (their names)."""
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.left: tuple[str, ...] = ()
 
 
 def _signal_name(number: int) -> str:
@@ -360,9 +384,9 @@ def _signal_name(number: int) -> str:
         return f"signal {number}"
 
 
-def _read_progress(stream, on_progress: Callable[[Progress], None] | None, plant_done: threading.Event) -> None:
+def _read_progress(stream, on_progress: Callable[[Progress], None] | None, word: _PlantWord) -> None:
     """The plant's lines of progress, as they come, until it closes its standard output;
-    ``plant_done`` is set when the plant says it ends the run."""
+    ``word`` is told when the plant says it ends the run."""
     for line in stream:
         text = line.decode(errors="replace").strip()
         if not text.startswith(PROGRESS_PREFIX.strip()):
@@ -370,7 +394,8 @@ def _read_progress(stream, on_progress: Callable[[Progress], None] | None, plant
         try:
             fields = json.loads(text[len(PROGRESS_PREFIX.strip()) :])
             if fields.get("done"):
-                plant_done.set()
+                word.left = tuple(str(name) for name in fields.get("left", ()))
+                word.done.set()
             elif on_progress is not None:
                 on_progress(Progress(**fields))
         except (ValueError, TypeError, AttributeError):

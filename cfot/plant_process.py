@@ -185,7 +185,7 @@ def _run(w, options: ProcessOptions, me: Participant, recorder: Recorder, obj: n
         if held:
             log.warning("step %d: %s", k, held)
         if done:
-            _announce_done(options)
+            _announce_done(options, [name for name in everyone if name not in presence.alive()])
             if me.silence is not None:
                 me.silence.end()
         last_word = PlantState(
@@ -344,12 +344,13 @@ def _progress_line(line: dict) -> None:
         sys.stdout = open(os.devnull, "w")
 
 
-def _announce_done(options: ProcessOptions) -> None:
+def _announce_done(options: ProcessOptions, left: list[str] = ()) -> None:
     """Tell the launcher, before the others hear it, that the plant ends the run: a
     participant that exits after this has followed the plant's last word; one that exits
-    before has ended early (a forged ``done``, a crash that exited 0)."""
+    before has ended early (a forged ``done``, a crash that exited 0). ``left``: those whose
+    liveliness tokens went before the plant's word (whenever their exits are seen)."""
     if options.progress:
-        _progress_line({"done": True})
+        _progress_line({"done": True, "left": list(left)})
 
 
 def _report(options: ProcessOptions, k: int, t: float, duration: float, iterations: int, seconds: float, reused: int, recorder: Recorder) -> None:
