@@ -365,17 +365,18 @@ def test_a_final_plan_that_repeats_the_words_answered_applies_the_plan_they_were
 
 
 def test_a_run_that_loses_predictions_on_the_way_completes_and_records_what_was_lost(tmp_path):
-    """cfot run on Rotterdam, lockstep, --seed 1, a faults file that loses 5 % of the predictions on their
-    way to the coordinator (--deadline 0.2): the run completes; the coordinator's fault log lists each
+    """cfot run on a short leg, lockstep, --seed 1, a faults file that loses 20 % of the predictions on their
+    way to the coordinator (--deadline 0.05): the run completes; the coordinator's fault log lists each
     prediction lost, summary.json adds them up, and each lost prediction was stood in for (reused)."""
     import json
 
-    faults = tmp_path / "lossy.toml"
-    faults.write_text('[[rule]]\nsender = "agent/*"\nreceiver = "coordinator"\ntopic = "prediction"\ndrop = 0.05\n')
+    scenario, faults = tmp_path / "short_leg.toml", tmp_path / "lossy.toml"
+    scenario.write_text(SHORT_LEG)
+    faults.write_text('[[rule]]\nsender = "agent/*"\nreceiver = "coordinator"\ntopic = "prediction"\ndrop = 0.2\n')
     out = tmp_path / "lossy"
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--out", str(out), "--no-figures", "--run", "lossy",
-         "--deadline", "0.2", "--faults", str(faults), "--seed", "1"],
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--out", str(out), "--no-figures", "--run", "lossy",
+         "--deadline", "0.05", "--faults", str(faults), "--seed", "1"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]

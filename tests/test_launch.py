@@ -118,9 +118,22 @@ def test_a_plant_killed_mid_run_is_named_at_once(tmp_path):
     assert np.all(np.isfinite(results["object_state"])) and results["object_state"].shape[0] == steps + 1
 
 
+SHORT_LEG = """# A short leg past an anchored vessel beside the route (Rotterdam's run is compared in tests/test_distributed.py).
+name = "short_leg"
+dt = 1.0
+speed = 0.5
+waypoints = [[0.0, 0.0], [12.0, 0.0]]
+[[static_obstacles]]
+position = [6.0, 4.5]
+radius = 1.0
+"""
+
+
 def test_run_and_simulate_write_the_same_files_and_arrays(tmp_path):
-    sim, run = tmp_path / "sim", tmp_path / "run"
-    for argv in (["simulate", "--quiet", "--out", str(sim)], ["run", "--quiet", "--out", str(run), "--run", "same"]):
+    sim, run, scenario = tmp_path / "sim", tmp_path / "run", tmp_path / "short_leg.toml"
+    scenario.write_text(SHORT_LEG)
+    for argv in (["simulate", "--quiet", "--scenario", str(scenario), "--out", str(sim)],
+                 ["run", "--quiet", "--scenario", str(scenario), "--out", str(run), "--run", "same"]):
         done = subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=600)
         assert done.returncode == 0, done.stderr[-2000:]
     files = {p.name for p in sim.iterdir()}
