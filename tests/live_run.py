@@ -1,7 +1,8 @@
 """A live ``cfot run`` for a test to attack: its processes, their endpoints, a monitor of
 every sample, and messages forged from the newest real ones.
 
-Shared by tests/test_secure.py (secure runs) and tests/test_forged.py (plain runs).
+Shared by tests/test_secure.py (secure runs) and tests/test_forged.py (plain runs); the short
+leg is also tests/test_distributed.py's and tests/test_launch.py's.
 """
 
 from __future__ import annotations
@@ -26,6 +27,23 @@ from cfot.protocol.messages import with_header
 CLI = [sys.executable, "-m", "cfot.cli"]
 WAIT_S = 5.0  # s, bound on the waits for a link or a sample
 LISTEN_S = 60.0  # s, bound on the wait for every process of a run to listen
+
+SHORT_LEG = """# A short leg past an anchored vessel just beside the route: 49 steps, for a claim that needs no Rotterdam.
+name = "short_leg"
+dt = 1.0
+speed = 0.5
+waypoints = [[0.0, 0.0], [12.0, 0.0]]
+[[static_obstacles]]
+position = [6.0, 4.5]
+radius = 1.0
+"""
+
+
+def short_leg(directory: Path) -> Path:
+    """SHORT_LEG written to ``directory``: its scenario file."""
+    path = directory / "short_leg.toml"
+    path.write_text(SHORT_LEG)
+    return path
 
 
 def cfot_run(out: Path, run: str, *extra: str) -> subprocess.Popen:

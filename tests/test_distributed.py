@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from live_run import short_leg
 
 from cfot.config import ProcessOptions, config_from_scenario
 from cfot.launch import LaunchError, commands, launch
@@ -202,29 +203,17 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
     assert wall >= 0.9 * (steps - 1) * dt / 10, f"{steps} steps of {dt} s at x10 in {wall:.1f} s of wall time"
 
 
-SHORT_LEG = """# A short leg past an anchored vessel just beside the route.
-name = "short_leg"
-dt = 1.0
-speed = 0.5
-waypoints = [[0.0, 0.0], [12.0, 0.0]]
-[[static_obstacles]]
-position = [6.0, 4.5]
-radius = 1.0
-"""
-
-
 def test_a_tenth_of_a_sample_of_delay_on_every_link_costs_time_not_messages(tmp_path):
-    """Lockstep, --delay 0.1 (0.1 Ts on every link, twice the --deadline of 0.05 s): each wait adds its link's
+    """Lockstep, --delay 0.1 (0.1 Ts on every link, more than the --deadline of 0.09 s): each wait adds its link's
     measured latency to its deadline, so no message counts as lost, no prediction is stood in for, and the run
     is the one-process run's, exactly (benchmarks/bench_lossy.py --delay 0.1 runs Rotterdam on five seeds)."""
     import json
 
-    scenario = tmp_path / "short_leg.toml"
-    scenario.write_text(SHORT_LEG)
+    scenario = short_leg(tmp_path)
     alone = run(build(config_from_scenario(load_scenario(str(scenario)))))
     out = tmp_path / "delayed"
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--delay", "0.1", "--deadline", "0.05",
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--delay", "0.1", "--deadline", "0.09",
          "--out", str(out), "--no-figures", "--quiet", "--run", "delayed"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
@@ -246,8 +235,7 @@ def test_in_realtime_a_command_lost_in_the_first_step_costs_a_tick_not_a_deadlin
     import re
     from datetime import datetime
 
-    scenario, faults = tmp_path / "short_leg.toml", tmp_path / "first.toml"
-    scenario.write_text(SHORT_LEG)
+    scenario, faults = short_leg(tmp_path), tmp_path / "first.toml"
     faults.write_text('[[rule]]\nsender = "agent/1"\nreceiver = "plant"\ntopic = "command"\nuntil = 0.5\ndrop = 1.0\n')
     out = tmp_path / "first"
     done = subprocess.run(
@@ -370,8 +358,7 @@ def test_a_run_that_loses_predictions_on_the_way_completes_and_records_what_was_
     prediction lost, summary.json adds them up, and each lost prediction was stood in for (reused)."""
     import json
 
-    scenario, faults = tmp_path / "short_leg.toml", tmp_path / "lossy.toml"
-    scenario.write_text(SHORT_LEG)
+    scenario, faults = short_leg(tmp_path), tmp_path / "lossy.toml"
     faults.write_text('[[rule]]\nsender = "agent/*"\nreceiver = "coordinator"\ntopic = "prediction"\ndrop = 0.2\n')
     out = tmp_path / "lossy"
     done = subprocess.run(

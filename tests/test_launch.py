@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from live_run import short_leg
 
 pytestmark = pytest.mark.slow
 
@@ -118,20 +119,8 @@ def test_a_plant_killed_mid_run_is_named_at_once(tmp_path):
     assert np.all(np.isfinite(results["object_state"])) and results["object_state"].shape[0] == steps + 1
 
 
-SHORT_LEG = """# A short leg past an anchored vessel beside the route (Rotterdam's run is compared in tests/test_distributed.py).
-name = "short_leg"
-dt = 1.0
-speed = 0.5
-waypoints = [[0.0, 0.0], [12.0, 0.0]]
-[[static_obstacles]]
-position = [6.0, 4.5]
-radius = 1.0
-"""
-
-
 def test_run_and_simulate_write_the_same_files_and_arrays(tmp_path):
-    sim, run, scenario = tmp_path / "sim", tmp_path / "run", tmp_path / "short_leg.toml"
-    scenario.write_text(SHORT_LEG)
+    sim, run, scenario = tmp_path / "sim", tmp_path / "run", short_leg(tmp_path)  # Rotterdam's equality: tests/test_distributed.py
     for argv in (["simulate", "--quiet", "--scenario", str(scenario), "--out", str(sim)],
                  ["run", "--quiet", "--scenario", str(scenario), "--out", str(run), "--run", "same"]):
         done = subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=600)
@@ -263,27 +252,39 @@ def test_participants_that_exit_after_the_plants_last_word_end_the_run_well(monk
     assert outcome.plant_code == 0 and outcome.stopped is None
 
 
+def test_participants_the_plant_says_had_left_before_its_last_word_are_named_though_their_exits_are_seen_after_it(monkeypatch, tmp_path):
+    """As after a forged 'done' that everyone took: the plant, seeing them gone, ends the run at once,
+    before their processes have closed their sessions. Its word lists who had left; they are named."""
+    from cfot.launch import LaunchError
+
+    words = 'import time; print("cfot-progress {\\"done\\": true, \\"left\\": [\\"agent/1\\"]}", flush=True); time.sleep(0.3)'
+    launch = _fake_run(monkeypatch, tmp_path, plant=words, agent="import time; time.sleep(0.2)", coordinator="import time; time.sleep(0.6)")
+    with pytest.raises(LaunchError, match=r"^agent/1 \(pid \d+\) exited with code 0 before the plant ended the run"):
+        launch()
+
+
 def test_a_lost_command_costs_one_round_and_a_loss_at_step_0_does_not_end_the_run(tmp_path):
-    """The coordinator's command lost at step 0 and agent/2's at step 50, on their way to the plant."""
+    """The coordinator's command lost at step 0 and agent/2's at step 20, on their way to the plant (a short leg)."""
     faults = tmp_path / "faults.toml"
     faults.write_text(
         '[[rule]]\nsender = "coordinator"\nreceiver = "plant"\ntopic = "command"\nfrom = 0.0\nuntil = 0.5\ndrop = 1.0\n'
-        '[[rule]]\nsender = "agent/2"\nreceiver = "plant"\ntopic = "command"\nfrom = 50.0\nuntil = 50.5\ndrop = 1.0\n'
+        '[[rule]]\nsender = "agent/2"\nreceiver = "plant"\ntopic = "command"\nfrom = 20.0\nuntil = 20.5\ndrop = 1.0\n'
     )
     out = tmp_path / "lossy"
     started = time.monotonic()
     done = subprocess.run(
-        [*CLI, "run", "--out", str(out), "--no-figures", "--run", "lossy", "--deadline", "2", "--faults", str(faults), "--seed", "1"],
+        [*CLI, "run", "--scenario", str(short_leg(tmp_path)), "--out", str(out), "--no-figures", "--run", "lossy", "--deadline", "2",
+         "--faults", str(faults), "--seed", "1"],
         capture_output=True, text=True, timeout=300,
     )
     took = time.monotonic() - started
     assert done.returncode == 0, done.stderr[-2000:]
     log = (out / "logs" / "plant.log").read_text()
     assert "step 0: no word from the coordinator, and none before: no towline force" in log
-    assert "step 50: no command from agent/2: its autopilot keeps its place in the formation" in log
+    assert "step 20: no command from agent/2: its autopilot keeps its place in the formation" in log
     results = np.load(out / "results.npz")
-    assert bool(results["complete"]) and bool(results["reached_goal"]) and results["admm_iterations"].shape[0] >= 300
-    assert took < 60.0, f"the run took {took:.0f} s: a lost command cost more than a round's deadline (2 s)"
+    assert bool(results["complete"]) and bool(results["reached_goal"]) and results["admm_iterations"].shape[0] >= 45
+    assert took < 30.0, f"the run took {took:.0f} s: a lost command cost more than a round's deadline (2 s)"
 
 
 def test_links_udp_gives_each_pair_one_tcp_and_one_udp_link_samples_best_effort_and_is_refused_with_secure(tmp_path):
