@@ -23,3 +23,15 @@ def nothing_starts(monkeypatch):
         monkeypatch.setattr(module, "open_session", started)
     monkeypatch.setattr(cfot.launch, "launch", started)
     monkeypatch.setattr(cfot.launch, "router_main", started)
+
+
+@pytest.fixture(scope="session")
+def rotterdam_in_process() -> dict:
+    """cfot simulate's Rotterdam (constant configuration, ideal plant), run once for the session: what a
+    lockstep distributed run must repeat (to 1e-9 m, tests/test_launch.py). Read it, never change it."""
+    from cfot.config import config_from_scenario
+    from cfot.plant.scenario import load_scenario
+    from cfot.simulation import build, run
+
+    return run(build(config_from_scenario(load_scenario("rotterdam"))))
+

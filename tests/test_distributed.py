@@ -57,8 +57,8 @@ def processes_alive(pids: list[int]) -> list[int]:
 
 
 @pytest.fixture(scope="module")
-def in_process():
-    return run(build(config_from_scenario(load_scenario("rotterdam"))))
+def in_process(rotterdam_in_process):
+    return rotterdam_in_process
 
 
 def test_the_distributed_run_repeats_the_one_process_run(tmp_path, in_process):

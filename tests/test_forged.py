@@ -42,9 +42,9 @@ MAX_DEVIATION = 1e-6  # m from the plain run's positions
 
 
 @pytest.fixture(scope="module")
-def plain_run(tmp_path_factory) -> dict[str, np.ndarray]:
-    out = tmp_path_factory.mktemp("plain") / "run"
-    return finished(cfot_run(out, "forged-plain"), out, RUN_S)
+def plain_run(rotterdam_in_process) -> dict[str, np.ndarray]:
+    """The run unattacked: cfot simulate's, which a plain lockstep cfot run repeats (tests/test_launch.py)."""
+    return rotterdam_in_process
 
 
 @contextlib.contextmanager

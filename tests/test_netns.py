@@ -26,11 +26,10 @@ import uuid
 import numpy as np
 import pytest
 
-from cfot.config import ProcessOptions, config_from_scenario
+from cfot.config import ProcessOptions
 from cfot.launch import commands
 from cfot.plant.scenario import load_scenario
 from cfot.record import PROGRESS_PREFIX
-from cfot.simulation import build, run
 from cfot.summary import summarise
 
 pytestmark = pytest.mark.slow
@@ -111,7 +110,7 @@ def hosts():
         subprocess.run(["ip", "link", "del", bridge], capture_output=True)
 
 
-def test_each_participant_on_its_own_host_gives_the_same_trajectories(hosts, tmp_path):
+def test_each_participant_on_its_own_host_gives_the_same_trajectories(hosts, tmp_path, rotterdam_in_process):
     """Plant, coordinator and agents in five namespaces, Zenoh over TCP between their addresses:
     the run completes with cfot simulate's trajectories (within 1e-6 m)."""
     spaces, addresses = hosts
@@ -135,7 +134,7 @@ def test_each_participant_on_its_own_host_gives_the_same_trajectories(hosts, tmp
                 child.kill()
                 child.wait()
     d = np.load(tmp_path / "results.npz")
-    r = run(build(config_from_scenario(load_scenario("rotterdam"))))
+    r = rotterdam_in_process
     assert d["object_state"].shape == r["object_state"].shape
     assert np.abs(d["object_state"][:, :2] - r["object_state"][:, :2]).max() <= 1e-6
     assert np.abs(d["asv_state"][:, :, :2] - r["asv_state"][:, :, :2]).max() <= 1e-6
