@@ -103,6 +103,7 @@ class AsvController(FaultCount):
         self.disturbance = DisturbanceEstimate(model.hull, disturbance)
         self._drift_force: np.ndarray | None = None  # [H, 3] the estimate's force along this step's seed
         self._drift_now: np.ndarray | None = None  # [6] its change of the state over this sample
+        model.prepare(H)  # its compiled calls, now rather than in the first steps
 
     @property
     def horizon(self) -> int:

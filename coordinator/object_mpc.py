@@ -128,6 +128,7 @@ class ObjectController:
         self.lin: Linearisation | None = None
         # The current on the object (and the lines' errors on the coupled plant), from each sample's prediction error.
         self.disturbance = DisturbanceEstimate(model.hull, disturbance)
+        model.prepare(settings.horizon, tracking=False)  # its compiled call, now rather than in the first step
 
     @property
     def horizon(self) -> int:

@@ -205,6 +205,15 @@ class DiscreteModel:
             x = np.asarray(xn).ravel()
         return out
 
+    def prepare(self, horizon: int, tracking: bool = True) -> None:
+        """Build and load now the compiled calls ``linearise`` (and, with ``tracking``,
+        ``linearise_tracking``) make for ``horizon``. Each costs some 0.1 s once, its code
+        generation, which would otherwise fall in the first step that needs it: in a
+        process of its own, inside a round's deadline (a controller prepares at its start)."""
+        for key, build in ((("seed", horizon), self._horizon_function), (("tracking", horizon), self._tracking_function))[: 2 if tracking else 1]:
+            if key not in self._buffered:
+                self._buffered[key] = BufferedFunction(build(horizon))
+
     def _horizon_function(self, horizon: int) -> ca.Function:
         fn = self._horizons.get(horizon)
         if fn is None:

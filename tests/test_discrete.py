@@ -286,3 +286,22 @@ def test_linearise_tracking_equals_its_steps(compiled):
     drift_open = np.abs(model.linearise(x0, plan.inputs).states[1:, 2] - plan.states[1:, 2]).max()
     drift_held = np.abs(got.states[1:, 2] - plan.states[1:, 2]).max()
     assert drift_held < drift_open
+
+
+def test_a_prepared_model_builds_nothing_in_its_first_steps(monkeypatch):
+    """prepare(H) builds the compiled calls of linearise and linearise_tracking for H up front: in a
+    process of its own each took some 0.1 s at the first step that needed it (steps 0 and 1), and
+    the predictions of those steps came near a 0.3 s deadline (0.2-0.36 s steps measured)."""
+    import cfot.plant.discrete as discrete
+
+    model = DiscreteModel(Hull(CYBERSHIP_II, "linear"), TS)
+    H = 10
+    model.prepare(H)
+
+    def built(*_args, **_kw):
+        raise AssertionError("a compiled call was built after prepare()")
+
+    monkeypatch.setattr(discrete, "compiled", built)
+    lin = model.linearise(np.zeros(6), np.zeros((H, 3)))
+    weights = np.ones(6)
+    model.linearise_tracking(np.zeros(6), lin.states[:-1], lin.inputs, lin, weights, np.ones(3))

@@ -114,18 +114,27 @@ def test_killing_an_agent_stops_every_process_and_names_it(tmp_path):
     assert processes_alive([int(p) for p in leftovers]) == []
 
 
+QUIET_AFTER = 5  # plant states before agent 3 goes quiet ("after a few steps"), the run under way
+
+
 def test_a_quiet_agent_is_stood_in_for_by_its_last_prediction(tmp_path):
     """Agent 3 stops answering after a few steps (SIGSTOP): within each round's deadline the coordinator
     replaces its prediction with its last broadcast one, counts it in reused_predictions, and the run goes on."""
     options = ProcessOptions(run="quiet", scenario=CHANNEL, deadline=0.3, startup=60.0, out=str(tmp_path))
     argv = commands(options, 3)
     children = {name: subprocess.Popen(a, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True) for name, a in argv.items()}
-    stepping = threading.Event()
+    stepping, states = threading.Event(), []
+
+    def heard(sample) -> None:
+        states.append(sample)
+        if len(states) >= QUIET_AFTER:
+            stepping.set()
+
     try:
-        # A client of the plant alone tells when the steps begin (it joins no peer mesh).
+        # A client of the plant alone tells when the steps are under way (it joins no peer mesh).
         with open_when_listening(client_config(argv["plant"][argv["plant"].index("--listen") + 1])) as session:
-            listener = session.declare_subscriber(plant_state_key(options.run), lambda _: stepping.set())
-            assert stepping.wait(90), "the plant never sent a state"
+            listener = session.declare_subscriber(plant_state_key(options.run), heard)
+            assert stepping.wait(90), f"the plant sent {len(states)} states, not {QUIET_AFTER}"
             listener.undeclare()
         # then freeze agent 3 again and again (0.5 s stopped, longer than a round's 0.3 s
         # deadline; 0.3 s running) until the run ends
@@ -144,7 +153,7 @@ def test_a_quiet_agent_is_stood_in_for_by_its_last_prediction(tmp_path):
     d = np.load(tmp_path / "results.npz")
     reused = d["reused_predictions"]
     assert reused[:, 2].sum() > 0, "the frozen agent's predictions were never reused"
-    assert reused[:, :2].sum() == 0
+    assert reused[:, :2].sum() == 0, f"agent/1's or agent/2's predictions reused at steps {np.flatnonzero(reused[:, :2].sum(axis=1)).tolist()}"
     assert d["admm_iterations"].shape[0] > 10
 
 
