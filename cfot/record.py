@@ -136,13 +136,14 @@ class Recorder:
         held = self.world.passage.held_reason
         K = len(self.iterations)
         M = self.world.geometry.n_lines
+        N = self.world.geometry.n_asv  # given, not inferred: a run stopped before its first step has no rows to infer it from
         times = np.array(self.t)
         out = {
             "t": times,
             "object_state": np.array(self.obj),
             "asv_state": np.array(self.asv).transpose(1, 0, 2),
-            "asv_tau": np.array(self.tau).reshape(K, -1, 3).transpose(1, 0, 2),
-            "asv_tow": np.array(self.tow).reshape(K, -1, 3).transpose(1, 0, 2),
+            "asv_tau": np.array(self.tau).reshape(K, N, 3).transpose(1, 0, 2),
+            "asv_tow": np.array(self.tow).reshape(K, N, 3).transpose(1, 0, 2),
             "object_tau": np.array(self.object_tau).reshape(K, 3),
             "towline_tension": np.array(self.tension).reshape(K, M),
             "towline_span": np.array(self.span).reshape(K, M),
@@ -165,11 +166,11 @@ class Recorder:
         notes = [f"the route taken round {owners}" for owners in passage.rerouted]
         notes += ([f"detours for {', '.join(passage.detours)}"] if passage.detours else []) + passage.give_way + passage.unresolved
         out["passage_notes"] = np.array("; ".join(notes))
-        out["reused_predictions"] = np.array(self.reused).reshape(K, -1)
+        out["reused_predictions"] = np.array(self.reused).reshape(K, N)
         if self.tension_peak and len(self.tension_peak) == K:
             out["towline_tension_peak"] = np.array(self.tension_peak).reshape(K, M)
             out["towline_snaps"] = np.array(self.snaps, int).reshape(K, M)
-        out["autopilot"] = np.array(self.autopilot, bool).reshape(K, -1)
+        out["autopilot"] = np.array(self.autopilot, bool).reshape(K, N)
         out["complete"] = np.array(not stop_reason)
         out["stop_reason"] = np.array(stop_reason)
         if self.hardest is not None:

@@ -52,3 +52,17 @@ def test_a_run_that_died_before_its_first_step_is_reported_in_a_line(tmp_path, c
     _report_partial(tmp_path / "results.npz", sim.config, tmp_path, argparse.Namespace(no_figures=True))
     assert "nothing was recorded" in capsys.readouterr().err
     assert not (tmp_path / "results.npz").exists()
+
+
+def test_a_run_stopped_before_its_first_step_has_results_of_no_step():
+    """The plant stopping at step 0 (not everyone joined) writes results.npz of the start alone: every
+    per-step array has no row, and the ASVs' arrays keep their shape (seen in CI: a ValueError instead,
+    reshaping no rows into an ASV count it inferred from them)."""
+    sim = build(load_config("rotterdam"))
+    obj, asvs, offsets = initial_states(sim)
+    results = Recorder(sim.world, obj, asvs, offsets).results(False, "linear", "not every participant joined")
+    n = len(asvs)
+    assert results["admm_iterations"].shape == (0,) and results["object_state"].shape == (1, 6)
+    assert results["asv_tau"].shape == (n, 0, 3) and results["asv_tow"].shape == (n, 0, 3)
+    assert results["reused_predictions"].shape == (0, n) and results["autopilot"].shape == (0, n)
+    assert not bool(results["complete"])
