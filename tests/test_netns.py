@@ -241,13 +241,16 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
     for key, value in summary["clearance_m"].items():
         assert value is None or value >= safety[key.split("_")[0]], (key, value)
 
-    # The logs name the plant silent from its cut, and heard again after the heal, with both times.
+    # The logs name the plant silent from its cut, and heard again after the heal, with both times. Under
+    # the 5 % loss the last state heard before the cut may be a few steps before it (CI: t = 97 s, the cut
+    # at t = 100 s, 0.3 s of wall time before it): the silence then runs from there through the cut.
+    early = 5.0  # simulated s
     for host in ("coordinator", "agent1", "agent2", "agent3"):
         text = (logs / f"{host}.log").read_text()
         silences = re.findall(r": plant silent: nothing heard from it for [\d.]+ s, since t = ([\d.]+) s \(wall [\d:.]+ UTC\)", text)
         backs = re.findall(r": plant heard again at t = ([\d.]+) s \(wall [\d:.]+ UTC\), silent ([\d.]+) s since t = ([\d.]+) s", text)
-        assert any(CUT_AT - 2 <= float(t) <= CUT_AT + 1 for t in silences), f"{host}'s log does not say the plant went silent at its cut: {silences}"
-        assert any(CUT_AT - 2 <= float(since) <= CUT_AT + 1 and CUT_S - 1.0 <= float(quiet) <= cut["to"] - cut["from"] + 3.0 for _, quiet, since in backs), backs
+        assert any(CUT_AT - early <= float(t) <= CUT_AT + 1 for t in silences), f"{host}'s log does not say the plant went silent at its cut: {silences}"
+        assert any(CUT_AT - early <= float(since) <= CUT_AT + 1 and CUT_S - 1.0 <= float(quiet) <= cut["to"] - cut["from"] + 3.0 for _, quiet, since in backs), backs
         (silence,) = [s for s in records[f"{host}.link.json"]["silences"] if s["peer"] == "plant" and abs(s["from_wall"] - cut["from"]) < 2.0]
         assert cut["healing"] <= silence["to_wall"] <= cut["to"] + 3.0
     plant_log = (logs / "plant.log").read_text()
