@@ -405,7 +405,7 @@ def _run(args: argparse.Namespace) -> int:
         return 1
     except LaunchError as err:  # named already, by _named_at_once
         print("cfot run: every process it started is stopped", file=sys.stderr)
-        _report_partial(results_file, config, out, args, str(err).split("; the end of ")[0])
+        _report_partial(results_file, config, out, args, err.reason)
         return 3
     if outcome.stopped:
         print(f"cfot run: {outcome.stopped}; every participant is stopped", file=sys.stderr)
@@ -581,12 +581,17 @@ def _run_meta(args: argparse.Namespace, out: Path) -> dict:
     return {"clock": args.clock, "distributed": True, "link": totals(out / "logs")}
 
 
-def _with_force_limits(results_file: Path, config: Config, build) -> dict:
+def _with_force_limits(results_file: Path, config: Config, build, failed: str = "") -> dict:
     """The plant's results with the object's force limits (the coordinator's, which the plant does not know)
-    and the solver faults the controllers' processes recorded in ``logs/`` (``cfot.solver_record``)."""
+    and the solver faults the controllers' processes recorded in ``logs/`` (``cfot.solver_record``),
+    written back. ``failed``: why the run failed though the plant may have ended it as usual; results
+    that say complete are marked incomplete for it."""
     from cfot.solver_record import as_arrays, read_records
 
-    results = dict(np.load(results_file))
+    with np.load(results_file) as stored:
+        results = dict(stored)
+    if failed and bool(results["complete"]):
+        results |= {"complete": np.array(False), "stop_reason": np.array(failed)}
     results["object_force_lower"], results["object_force_upper"] = build(config).force_limits
     results |= as_arrays(read_records(results_file.parent / "logs"))
     np.savez_compressed(results_file, **results)
@@ -622,11 +627,7 @@ def _report_partial(results_file: Path, config: Config, out: Path, args: argpars
     if not results_file.exists():
         print(f"cfot run: nothing was recorded ({results_file} was not written)", file=sys.stderr)
         return
-    if failed and bool(np.load(results_file)["complete"]):
-        with np.load(results_file) as stored:
-            marked = dict(stored) | {"complete": np.array(False), "stop_reason": np.array(failed)}
-        np.savez_compressed(results_file, **marked)
-    results = _with_force_limits(results_file, config, build)
+    results = _with_force_limits(results_file, config, build, failed)
     if results["admm_iterations"].shape[0] == 0:
         print(f"cfot run: the run was stopped before its first step; {results_file} holds the start only", file=sys.stderr)
         return

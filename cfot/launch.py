@@ -41,7 +41,13 @@ if TYPE_CHECKING:
 
 
 class LaunchError(RuntimeError):
-    """A participant died, or would not start; the message names it."""
+    """A participant died, or would not start. ``reason`` names it and says how; ``tail`` is
+    the end of its log ("" without one); the message is the two together."""
+
+    def __init__(self, reason: str, tail: str = "") -> None:
+        super().__init__(reason + tail)
+        self.reason = reason
+        self.tail = tail
 
 
 #: Where listen ports are drawn from: below Linux's ephemeral range (32768-60999), which
@@ -240,21 +246,21 @@ def launch(
                 code = plant.process.poll()
                 if code is not None:
                     if code not in PLANT_FINISHED:
-                        raise LaunchError(_death(plant, code, log_dir) + (f" ({plant.gone})" if plant.gone else ""))
+                        raise _death(plant, code, log_dir, gone=plant.gone)
                     reader.join(5.0)  # the plant's last lines, its word among them
                     # These had left before the plant ended the run, by no fault of ours (a --kill or a
                     # --freeze is): their exits came before its word, though they may be seen after it.
                     if left := [c for c in children if c.name in word.left and not (c.gone or c.faulted)]:
-                        raise LaunchError(_early(left, log_dir, every=True))
+                        raise _early(left, log_dir, every=True)
                     break
                 for child in children:
                     rc = child.process.poll()
                     if child is plant or rc is None or child.gone:
                         continue
                     if rc != 0:
-                        raise LaunchError(_death(child, rc, log_dir))
+                        raise _death(child, rc, log_dir)
                     if not plant_done.wait(POLL):  # 0, but before the plant ended the run (its word may be in the pipe still)
-                        raise LaunchError(_early([c for c in children if c is not plant and not c.gone], log_dir))
+                        raise _early([c for c in children if c is not plant and not c.gone], log_dir)
                 time.sleep(POLL)
             if stop.reason is not None:  # passed on as it came, so that the plant records the same reason
                 forwarded = stop.exit_code - 128 if stop.exit_code - 128 in SIGNALS else signal.SIGTERM
@@ -269,9 +275,9 @@ def launch(
                 try:
                     rc = child.process.wait(max(0.0, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    raise LaunchError(f"{child.name} (pid {child.process.pid}) did not stop within 15 s of the run's end{_tail(log_dir, child)}") from None
+                    raise LaunchError(f"{child.name} (pid {child.process.pid}) did not stop within 15 s of the run's end", _tail(log_dir, child)) from None
                 if child is not plant and rc != 0:
-                    raise LaunchError(_death(child, rc, log_dir, after_end=True))
+                    raise _death(child, rc, log_dir, after_end=True)
             return Outcome(code)
         except LaunchError as err:
             if on_death is not None:
@@ -339,16 +345,17 @@ def _how(code: int) -> str:
     return f"was killed by {_signal_name(-code)}" if code < 0 else f"exited with code {code}"
 
 
-def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = False) -> str:
-    """What to say of a participant that ended as it should not have."""
+def _death(child: Child, code: int, log_dir: Path | None, after_end: bool = False, gone: str = "") -> LaunchError:
+    """What to say of a participant that ended as it should not have (``gone``: what our own
+    fault plan did to it, if anything)."""
     when = "after the run ended" if after_end else "before the run ended"
-    return f"{child.name} (pid {child.process.pid}) {_how(code)} {when}{_tail(log_dir, child)}"
+    return LaunchError(f"{child.name} (pid {child.process.pid}) {_how(code)} {when}" + (f" ({gone})" if gone else ""), _tail(log_dir, child))
 
 
 EARLY_GRACE = 0.5  # s the others that heard the same word (a forged 'done') have to exit too, to be named with the first
 
 
-def _early(others: list[Child], log_dir: Path | None, every: bool = False) -> str:
+def _early(others: list[Child], log_dir: Path | None, every: bool = False) -> LaunchError:
     """What to say when participants (of ``others``, the plant's fellows) exited before the
     plant ended the run: every one that has, once those still running had a moment to follow.
     ``every``: all of ``others`` left before (the plant says so), a process still closing
@@ -361,7 +368,7 @@ def _early(others: list[Child], log_dir: Path | None, every: bool = False) -> st
     named = [f"{c.name} (pid {c.process.pid})" + ("" if len(codes) == 1 else f" {_ended(c.process.returncode)}") for c in ended]
     who = named[0] if len(named) == 1 else ", ".join(named[:-1]) + " and " + named[-1]
     how = f" {_ended(codes.pop())}" if len(codes) == 1 else ""
-    return f"{who}{how} before the plant ended the run (told by a forged 'done'?){_tail(log_dir, ended[0])}"
+    return LaunchError(f"{who}{how} before the plant ended the run (told by a forged 'done'?)", _tail(log_dir, ended[0]))
 
 
 def _ended(code: int | None) -> str:

@@ -183,10 +183,14 @@ class DiscreteModel:
 
     def _call(self, key, build, *args: np.ndarray) -> list[np.ndarray]:
         """The function ``build(horizon)`` of ``key`` called through its buffer (see ``BufferedFunction``)."""
+        return self._buffer(key, build)(*args)
+
+    def _buffer(self, key, build) -> BufferedFunction:
+        """The buffered function of ``key`` (kind, horizon), built by ``build(horizon)`` the first time."""
         fn = self._buffered.get(key)
         if fn is None:
             fn = self._buffered[key] = BufferedFunction(build(key[1]))
-        return fn(*args)
+        return fn
 
     def tracking_seed(self, x0: np.ndarray, states: np.ndarray, inputs: np.ndarray, gains: np.ndarray) -> np.ndarray:
         """Seed inputs [H, 3] that hold the model near ``states`` [H, 6] (x(0..H-1)) from ``x0``.
@@ -211,8 +215,7 @@ class DiscreteModel:
         generation, which would otherwise fall in the first step that needs it: in a
         process of its own, inside a round's deadline (a controller prepares at its start)."""
         for key, build in ((("seed", horizon), self._horizon_function), (("tracking", horizon), self._tracking_function))[: 2 if tracking else 1]:
-            if key not in self._buffered:
-                self._buffered[key] = BufferedFunction(build(horizon))
+            self._buffer(key, build)
 
     def _horizon_function(self, horizon: int) -> ca.Function:
         fn = self._horizons.get(horizon)

@@ -229,11 +229,14 @@ def test_a_participant_that_exits_before_the_plant_ends_the_run_is_named_at_once
     """As after a forged 'done': an agent exits 0 while the plant runs on. cfot run names it and stops the rest."""
     from cfot.launch import LaunchError
 
-    launch = _fake_run(monkeypatch, tmp_path, plant="import time; time.sleep(60)", agent="pass")
+    launch = _fake_run(monkeypatch, tmp_path, plant="import time; time.sleep(60)", agent="import sys; print('last words of the agent', file=sys.stderr)")
     started = time.monotonic()
-    with pytest.raises(LaunchError, match=r"agent/1 \(pid \d+\) exited with code 0 before the plant ended the run"):
+    with pytest.raises(LaunchError, match=r"agent/1 \(pid \d+\) exited with code 0 before the plant ended the run") as raised:
         launch()
     assert time.monotonic() - started < 10.0
+    # The reason, which cfot run records as why the results are incomplete, without the log's end; the message with it.
+    assert "last words" not in raised.value.reason and "last words" in raised.value.tail
+    assert str(raised.value) == raised.value.reason + raised.value.tail
 
 
 def test_every_participant_that_exits_before_the_plant_ends_the_run_is_named(monkeypatch, tmp_path):
