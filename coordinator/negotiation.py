@@ -31,6 +31,7 @@ from cfot.optim.avoidance import Encounter, forecast
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.mpc import Plan, shifted
 from cfot.optim.qp import FaultCount, QPError
+from cfot.optim.velocity_filter import FilteredInput
 from cfot.plant.reference import Reference
 
 
@@ -86,6 +87,7 @@ class Coordinator(FaultCount):
         self._first = True
         self.horizon = H
         self._opening: Plan | None = None  # this step's seed plan: the previous plan, shifted
+        self.last_filter: FilteredInput | None = None  # what the object's velocity filter did to the last plan's first force
         self.solver_faults = 0  # object QPs or allocations that failed, replaced by the last plan or allocation
         self.faults: list[str] = []  # what failed, since the process last took them (take_faults)
 
@@ -133,6 +135,20 @@ class Coordinator(FaultCount):
                 return plan
             self._fail("the object QP's plan is not finite")
         return self._plan if self._iteration > 0 and self._plan is not None else self._opening
+
+    def _within_velocity_box(self, plan: Plan) -> Plan:
+        """``plan`` with its first force through the object's velocity filter (``ObjectController.filtered``):
+        the force the lines are allocated, and the object receives, keeps its velocity in Table 2's box."""
+        assert self._opening is not None
+        self.last_filter = self.controller.filtered(self._opening.states[0], plan.inputs[0])
+        if not self.last_filter.corrected:
+            return plan
+        if not np.isfinite(self.last_filter.tau).all():
+            self._fail("the object's velocity filter's force is not finite")
+            return plan
+        inputs = plan.inputs.copy()
+        inputs[0] = self.last_filter.tau
+        return Plan(states=plan.states, inputs=inputs, slack=plan.slack)
 
     def _allocate(self, inputs: np.ndarray) -> Allocation:
         """The allocation of ``inputs``; if it fails, the last one (counted)."""
@@ -183,7 +199,7 @@ class Coordinator(FaultCount):
             raise ValueError(f"expected {self.n_asv} replies, got {len(replies)}")
         targets = np.stack([r.prediction.poses + r.scaled_dual for r in replies])
         self.prepare()
-        plan = self._solve(targets)
+        plan = self._within_velocity_box(self._solve(targets))
         alloc = self._allocate(plan.inputs)
         asv_yaw = np.stack([r.prediction.states[:, 2] for r in replies])  # [N, H+1]
         self._plan = plan

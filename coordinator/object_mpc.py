@@ -19,6 +19,7 @@ from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import Encounter, moving_halfplanes, tangent_halfplanes
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
+from cfot.optim.velocity_filter import FilteredInput, filter_velocity
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.reference import Reference
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
@@ -37,8 +38,11 @@ class ObjectSettings:
     moving_reach: float = 6.0  # m: a moving vessel's only this close (its rule "never ahead of its bow" holds across its whole track: from afar it herded the object off a planned passage)
     clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
     velocity_margin: float = 0.01  # m/s kept inside the ASVs' sway limits at their formation points
-    sideslip_limit: float = 0.05  # m/s of sway the object may plan (ObjectController.velocity_lower)
+    sideslip_limit: float = 0.05  # m/s of sway the object may plan (ObjectController._sideslip_rows)
     slack: SlackPenalty = field(default_factory=SlackPenalty)
+    # Table 2's velocity box: its slack a hundred times dearer than a clearance's, so that a plan
+    # breaks it only where nothing else gives (its rows' multipliers stay under 1e6 here).
+    velocity_slack: SlackPenalty = field(default_factory=lambda: SlackPenalty(1e6, 1e6))
 
     def weights(self) -> np.ndarray:
         """The tracking weight of the state [north, east, yaw, u, v, r]."""
@@ -128,6 +132,7 @@ class ObjectController:
         self.lin: Linearisation | None = None
         # The current on the object (and the lines' errors on the coupled plant), from each sample's prediction error.
         self.disturbance = DisturbanceEstimate(model.hull, disturbance)
+        self._drift_now: np.ndarray | None = None  # [6] the disturbance estimate's change of the state over this sample
         model.prepare(settings.horizon, tracking=False)  # its compiled call, now rather than in the first step
 
     @property
@@ -151,10 +156,23 @@ class ObjectController:
         """The seed rollout of this step from ``state`` (the opening plan) and its linearisation,
         moved by the disturbance estimate (the affine term of the prediction, ``disturbance.disturbed``)."""
         lin = self.model.linearise(np.asarray(state, float), seed_inputs)
+        self._drift_now = None
         if self.disturbance.active and np.isfinite(lin.states).all():
             gains = tracking_gains(lin, self.Q, self.R)
-            lin = disturbed(lin, self.disturbance.increments(lin.states[:-1], lin.B), gains)
+            increments = self.disturbance.increments(lin.states[:-1], lin.B)
+            lin = disturbed(lin, increments, gains)
+            self._drift_now = increments[0]
         return lin
+
+    def filtered(self, state: np.ndarray, force: np.ndarray) -> FilteredInput:
+        """The first force of a plan changed as little as possible so that the object's velocity
+        one sample on, on the nonlinear model (and the disturbance estimate), stays in Table 2's
+        box (``cfot.optim.velocity_filter``): the plan bounds its linearised prediction only,
+        and a plan that stops the object at u = 0 put it at u = -0.0006 m/s in the plant."""
+        return filter_velocity(
+            self.model, state, force, self.force_lower, self.force_upper,
+            self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now,
+        )
 
     def observe(self, state: np.ndarray) -> None:
         """The object's measured state: the disturbance estimate learns from the last sample's prediction error."""
@@ -203,6 +221,7 @@ class ObjectController:
                     formation_rows.append(HalfPlanes(hp.step, normal, bound))
         halfplanes.append(HalfPlanes.join(formation_rows, s.slack))
         halfplanes.append(self._formation_velocity_rows(offsets))
+        halfplanes.append(self._sideslip_rows())
         consensus = []
         for i in range(offsets.shape[1]):
             G, c = formation_linearisation(yaw, offsets[:, i])
@@ -218,7 +237,7 @@ class ObjectController:
             input_upper=np.broadcast_to(self.force_upper, (H, 3)),
             velocity_lower=self.velocity_lower,
             velocity_upper=self.velocity_upper,
-            velocity_penalty=s.slack,
+            velocity_penalty=s.velocity_slack,
             consensus=consensus,
             halfplanes=halfplanes,
         )
@@ -227,24 +246,30 @@ class ObjectController:
 
     @property
     def velocity_lower(self) -> np.ndarray:
-        """The planned velocity box: Table 2's, with the sway held to ``sideslip_limit``.
+        """The planned velocity box: Table 2's, with ``velocity_slack`` (the sway is held
+        tighter by ``_sideslip_rows``, softly)."""
+        return np.array(self.limits.velocity_min, float)
+
+    @property
+    def velocity_upper(self) -> np.ndarray:
+        return np.array(self.limits.velocity_max, float)
+
+    def _sideslip_rows(self) -> HalfPlanes:
+        """The object's planned sway held to ``sideslip_limit``, with the obstacles' slack.
 
         A hull that sideslips at v while it makes way at u feels the Munk moment
         (m22 - m11) u v, which turns it further across its course: for the object
         (m22 - m11 = 64 kg) at 0.6 m/s and 0.05 m/s of sway it is 1.9 N m, all of the
         2 N m of yaw moment its ASVs may give it (Table 2). Planned past that, the object
         was carried round broadside in a sharp corner (harbour 100043: sway 0.6 m/s,
-        heading 1.1 rad off the path) and the negotiation ran at its cap.
+        heading 1.1 rad off the path) and the negotiation ran at its cap. It is a
+        planning choice, not a bound of Table 2: where it and a clearance cannot both be
+        met, it gives way as the clearances' rows do, not at the velocity box's price.
         """
-        lower = np.array(self.limits.velocity_min, float)
-        lower[1] = max(lower[1], -self.settings.sideslip_limit)
-        return lower
-
-    @property
-    def velocity_upper(self) -> np.ndarray:
-        upper = np.array(self.limits.velocity_max, float)
-        upper[1] = min(upper[1], self.settings.sideslip_limit)
-        return upper
+        H, limit = self.horizon, self.settings.sideslip_limit
+        sway = np.zeros((H, 6))
+        sway[:, 4] = 1.0
+        return HalfPlanes(np.tile(np.arange(H), 2), np.vstack([sway, -sway]), np.full(2 * H, -limit), self.settings.slack)
 
     def _formation_velocity_rows(self, offsets: np.ndarray) -> HalfPlanes:
         """Keep the ASVs' formation points within the ASVs' surge and sway limits.
@@ -273,7 +298,7 @@ class ObjectController:
                 steps.append(np.arange(H))
                 normals.append(normal)
                 bounds.append(np.full(H, bound))
-        return HalfPlanes(np.concatenate(steps), np.vstack(normals), np.concatenate(bounds), self.settings.slack)
+        return HalfPlanes(np.concatenate(steps), np.vstack(normals), np.concatenate(bounds), self.settings.velocity_slack)
 
     def set_penalty(self, index: int, scale: float) -> None:
         """ASV ``index``'s consensus term with rho times ``scale`` (residual balancing), from the next solve on."""
