@@ -276,9 +276,13 @@ class ObjectController:
 
         An ASV at body offset o moves with nu_i = [u - r o_y, v + r o_x, r]: when the
         object turns slowly, an ASV abeam on the inside of the turn would have to go
-        astern, which it cannot (u_min = 0, Table 2). Rows on the object's state:
-        u - r o_y >= u_min, and v + r o_x within the sway limits less ``velocity_margin``.
-        The surge row has no margin: with u_min = 0 a margin would forbid the transport to
+        astern, which it cannot (u_min = 0, Table 2); one on the outside of a turn made at
+        speed would have to go faster than it can (u_max = 0.7 m/s: harbour 100207, the
+        object catching up with its reference at 0.7 m/s round a corner, ASV 2 held at its
+        bound, the formation 2.7 cm off and the negotiation at its cap for 25 steps). Rows
+        on the object's state: u - r o_y within [u_min, u_max - ``velocity_margin``], and
+        v + r o_x within the sway limits less ``velocity_margin``, all at the velocity box's
+        price. The lower surge row has no margin: with u_min = 0 a margin would forbid the transport to
         stop (it crept on at the margin's speed past every point where its reference
         waited, and stopped dead when the reference went on without it). The ASVs' own
         velocity filter holds u >= 0 in the plant.
@@ -294,7 +298,7 @@ class ObjectController:
             one = np.ones(H)
             surge = np.stack([zero, zero, zero, one, zero, -oy], axis=1)
             sway = np.stack([zero, zero, zero, zero, one, ox], axis=1)
-            for normal, bound in ((surge, lo[0]), (sway, lo[1] + margin), (-sway, -hi[1] + margin)):
+            for normal, bound in ((surge, lo[0]), (-surge, -hi[0] + margin), (sway, lo[1] + margin), (-sway, -hi[1] + margin)):
                 steps.append(np.arange(H))
                 normals.append(normal)
                 bounds.append(np.full(H, bound))

@@ -10,7 +10,7 @@ import pytest
 
 from cfot.config import load_config
 from cfot.optim.avoidance import Encounter
-from cfot.plant.vessel import OBJECT_LIMITS
+from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
 from cfot.coordinator.object_mpc import formation_poses
 from cfot.world import build_coordinator, build_world, rest_offsets
 
@@ -65,3 +65,25 @@ def test_a_disc_the_object_could_clear_only_by_going_astern_is_entered_rather_th
     assert discs > 0.1, f"the disc's rows should carry the slack: {plan.slack}"
     assert velocity <= 1e-6 and formation_velocity <= 1e-6, f"the velocity rows' slack was used: {plan.slack}"
     assert plan.states[1:, 3].min() >= -1e-6, "the plan went astern"
+
+
+def test_the_plan_keeps_every_asv_within_its_speed_on_the_outside_of_a_turn(world, coordinator):
+    """The reference asks for the object's top speed while it turns: the ASV on the outside
+    of the turn, at u - r o_y, would need more than its own top speed (Table 2), so the plan
+    makes way slower (harbour 100207: ASV 2 held at 0.7 m/s, the formation 2.7 cm off)."""
+    ctrl = coordinator.controller
+    H = ctrl.horizon
+    u_max = OBJECT_LIMITS.velocity_max[0]
+    state = np.array([0.0, 0.0, 0.0, u_max - 0.02, 0.0, 0.0])
+    lin = ctrl.linearise(state, np.zeros((H, 3)))
+    reference = np.zeros((H, 6))
+    reference[:, 0] = u_max * np.arange(1, H + 1)  # straight ahead at top speed ...
+    reference[:, 2] = -0.03 * np.arange(1, H + 1)  # ... turning to port, ASVs to starboard on the outside
+    reference[:, 3], reference[:, 5] = u_max, -0.03
+    offsets = np.broadcast_to(rest_offsets(world), (H, world.geometry.n_asv, 2))
+    none = np.zeros((0, H, 2))
+    ctrl.prepare(lin, reference, np.zeros((H, 3)), offsets, [], none, none, np.zeros(0))
+    plan = ctrl.solve(formation_poses(reference[:, :3], offsets))
+    u, r = plan.states[1:, 3], plan.states[1:, 5]
+    fastest = max(float(np.max(u - r * offsets[0, i, 1])) for i in range(offsets.shape[1]))
+    assert fastest <= ASV_LIMITS.velocity_max[0] + 1e-6, f"an ASV would need {fastest:.4f} m/s"
