@@ -43,6 +43,7 @@ class ObjectSettings:
     # Table 2's velocity box: its slack a hundred times dearer than a clearance's, so that a plan
     # breaks it only where nothing else gives (its rows' multipliers stay under 1e6 here).
     velocity_slack: SlackPenalty = field(default_factory=lambda: SlackPenalty(1e6, 1e6))
+    sideslip_slack: SlackPenalty = field(default_factory=SlackPenalty)  # the sideslip limit's rows
 
     def weights(self) -> np.ndarray:
         """The tracking weight of the state [north, east, yaw, u, v, r]."""
@@ -269,7 +270,7 @@ class ObjectController:
         H, limit = self.horizon, self.settings.sideslip_limit
         sway = np.zeros((H, 6))
         sway[:, 4] = 1.0
-        return HalfPlanes(np.tile(np.arange(H), 2), np.vstack([sway, -sway]), np.full(2 * H, -limit), self.settings.slack)
+        return HalfPlanes(np.tile(np.arange(H), 2), np.vstack([sway, -sway]), np.full(2 * H, -limit), self.settings.sideslip_slack)
 
     def _formation_velocity_rows(self, offsets: np.ndarray) -> HalfPlanes:
         """Keep the ASVs' formation points within the ASVs' surge and sway limits.
