@@ -30,14 +30,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
-from cfot.optim.avoidance import ObstacleForecast, moving_halfplanes, separation_halfplanes, tangent_halfplanes
+from cfot.optim.avoidance import ObstacleForecast, carried, moving_halfplanes, separation_rows, tangent_halfplanes
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.velocity_filter import FilteredInput, filter_velocity
 from cfot.optim.qp import FaultCount, QPError
-from cfot.optim.mpc import ConsensusTerm, FrameBox, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
+from cfot.optim.mpc import ConsensusTerm, FrameBox, HalfPlanes, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
+
+
+SEPARATION = 2  # the separation rows' place among an ASV's half-plane sets (after the static and the moving discs')
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,12 @@ class AsvController(FaultCount):
         self._applied: Plan | None = None
         self._structure: HorizonStructure | None = None  # built by prepare(), completed by open()
         self.last_filter: FilteredInput | None = None  # what the velocity filter did to the last command
+        # The separation rows of this step, whose other vessel each keeps off, the others' broadcast
+        # positions and the object's planned poses they were placed about (_carry_others).
+        self._separation = HalfPlanes.empty()
+        self._separation_whose = np.zeros(0, dtype=int)
+        self._others: list[np.ndarray] = []
+        self._others_frame: np.ndarray | None = None
         self.solver_faults = 0  # solves (or linearisations) that failed, each replaced by the shifted previous plan
         self.faults: list[str] = []  # what failed, since the process last took them (take_faults)
         self._fallback: Plan | None = None  # the plan a failed solve of this step is replaced by
@@ -167,8 +176,10 @@ class AsvController(FaultCount):
                 s.moving_reach,
                 penalty=s.slack,
             ),
-            separation_halfplanes(predicted_xy, others, s.separation_distance, penalty=s.slack),
         ]
+        self._separation, self._separation_whose = separation_rows(predicted_xy, others, s.separation_distance, penalty=s.slack)
+        self._others = [np.asarray(o, float) for o in others]
+        halfplanes.insert(SEPARATION, self._separation)
         H = self.horizon
         self._drift_force = self._drift_now = None
         if self.disturbance.active:  # the seed moved by the estimate (the affine term of the prediction)
@@ -221,6 +232,7 @@ class AsvController(FaultCount):
             boxes=[box],
         )
         self._qp.warm = warm
+        self._others_frame = np.asarray(word.object_states[1:, :3], float).copy()
         self._dual = self.admm.dual_decay * shifted(self._dual)
         self._penalty = 1.0
         self._word = word
@@ -238,9 +250,38 @@ class AsvController(FaultCount):
             self._penalty = penalty
             self._qp.set_consensus_weight(0, self.Q + self.rho * penalty)
         self._qp.set_box_centres([word.expected[:, :2]])
+        self._carry_others(word)
         self._fallback = self._prediction  # should the solve fail: this step's last plan
         self._prediction = self._solve(self._target(word))
         return AsvReply(self._prediction, self._dual.copy(), res)
+
+    def _carry_others(self, word: CoordinatorWord) -> None:
+        """Move the separation rows with the formation: the others' broadcast positions are kept
+        where the object's plan in ``word`` carries them, each in the object's frame as the opening
+        word had it.
+
+        The others broadcast their plans once a step, made against the last step's word; within
+        a step the coordinator's plan may swerve (a vessel's rows coming within reach), and this
+        ASV, told to swerve with it, was held off where the others would have been had the
+        object gone on: its separation rows took the slack, its plan stalled short of the word,
+        and the negotiation ran to its cap (harbour 100148 at step 24, 0.67 m of slack, 20
+        iterations). The others are told the same swerve, so each keeps its place about the
+        object: that is where to keep off them.
+        """
+        rows = self._separation
+        if rows.step.shape[0] == 0 or self._others_frame is None:
+            return
+        new = np.asarray(word.object_states[1:, :3], float)
+        if not (_finite(new) and new.shape == self._others_frame.shape):
+            return
+        shift = np.empty(rows.step.shape[0])
+        for j, other in enumerate(self._others):
+            mine = self._separation_whose == j
+            if mine.any():
+                moved = carried(other, self._others_frame, new)
+                steps = rows.step[mine]
+                shift[mine] = np.einsum("ij,ij->i", rows.normal[mine], moved[steps] - other[steps])
+        self._qp.move_halfplanes(SEPARATION, shift)
 
     def _solve(self, target: np.ndarray) -> Plan:
         """The QP's plan for ``target``; if the solver fails or its plan is not finite, the fallback plan (counted)."""

@@ -134,8 +134,19 @@ def separation_halfplanes(
     penalty: SlackPenalty = SlackPenalty(),
 ) -> HalfPlanes:
     """Keep predicted positions [H, 2] at least ``distance`` from each other vessel's broadcast positions [H, 2]."""
-    steps, normals, bounds = [], [], []
-    for other in others:
+    return separation_rows(predicted, others, distance, penalty)[0]
+
+
+def separation_rows(
+    predicted: np.ndarray,
+    others: list[np.ndarray],
+    distance: float,
+    penalty: SlackPenalty = SlackPenalty(),
+) -> tuple[HalfPlanes, np.ndarray]:
+    """``separation_halfplanes`` and, for each row, the index in ``others`` of the vessel it keeps off
+    (so that a row can follow that vessel when it is expected elsewhere: ``carried``)."""
+    steps, normals, bounds, whose = [], [], [], []
+    for j, other in enumerate(others):
         rel = predicted - other
         dist = np.hypot(rel[:, 0], rel[:, 1])
         near = np.nonzero(dist < 2.0 * distance + 1.0)[0]
@@ -145,7 +156,19 @@ def separation_halfplanes(
         steps.append(near)
         normals.append(n)
         bounds.append(np.einsum("ij,ij->i", n, other[near]) + distance)
-    return _rows(steps, normals, bounds, penalty)
+        whose.append(np.full(near.size, j))
+    return _rows(steps, normals, bounds, penalty), (np.concatenate(whose) if whose else np.zeros(0, dtype=int))
+
+
+def carried(positions: np.ndarray, old_poses: np.ndarray, new_poses: np.ndarray) -> np.ndarray:
+    """Positions [H, 2] as a vessel keeping its place about the object would have them when the
+    object's planned poses [H, 3] (north, east, yaw) go from ``old_poses`` to ``new_poses``: each
+    position kept in the object's frame of its step."""
+    c0, s0 = np.cos(old_poses[:, 2]), np.sin(old_poses[:, 2])
+    d = positions - old_poses[:, :2]
+    forward, starboard = c0 * d[:, 0] + s0 * d[:, 1], -s0 * d[:, 0] + c0 * d[:, 1]
+    c1, s1 = np.cos(new_poses[:, 2]), np.sin(new_poses[:, 2])
+    return new_poses[:, :2] + np.column_stack([c1 * forward - s1 * starboard, s1 * forward + c1 * starboard])
 
 
 def _rows(steps, normals, bounds, penalty) -> HalfPlanes:

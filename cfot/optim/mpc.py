@@ -137,7 +137,17 @@ class HorizonQP:
     consensus_maps: list[ConsensusMap]
     n_slack: int
     box_maps: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)  # (first row, axes, seed positions, half widths)
+    halfplane_rows: list[tuple[int, int, np.ndarray]] = field(default_factory=list)  # (first row, count, bounds as built) of each half-plane set
     warm: QPSolution | None = None
+
+    def move_halfplanes(self, index: int, shift: np.ndarray) -> None:
+        """Raise the bounds of half-plane set ``index`` by ``shift`` [r] from those it was built
+        with (the rows' normals stay): n' P(l) >= b + shift."""
+        start, count, base = self.halfplane_rows[index]
+        shift = np.asarray(shift, float)
+        if shift.shape != (count,):
+            raise ValueError(f"half-plane set {index} has {count} rows, got a shift of shape {shift.shape}")
+        self.l[start : start + count] = base + shift
 
     def set_box_centres(self, centres: list[np.ndarray]) -> None:
         """Move the formation boxes' centres [H, 2] (the rows stay, only their bounds move)."""
@@ -214,6 +224,7 @@ class HorizonStructure:
     groups: int
     first_box_group: int
     consensus_maps: list[ConsensusMap]
+    halfplane_rows: list[tuple[int, int]] = field(default_factory=list)  # (first row, count) of each half-plane set
 
 
 def build_horizon_qp(
@@ -297,8 +308,10 @@ def horizon_structure(
     n_rows = 6 * H
     penalties = [velocity_penalty]
 
+    halfplane_rows = []
     for g, hp in enumerate(halfplanes, start=1):
         r = hp.step.shape[0]
+        halfplane_rows.append((n_rows, r))
         if r:
             d = hp.normal.shape[1]
             A = np.einsum("ri,rik->rk", hp.normal, S[hp.step, :d, :])
@@ -316,7 +329,7 @@ def horizon_structure(
     return HorizonStructure(
         lin=lin, S=S, seed=seed, SQ=SQ, input_weight=R, P=P, q=q,
         rows_C=rows_C, rows_l=rows_l, rows_u=rows_u, n_rows=n_rows, groups=groups,
-        first_box_group=1 + len(halfplanes), consensus_maps=maps,
+        first_box_group=1 + len(halfplanes), consensus_maps=maps, halfplane_rows=halfplane_rows,
     )
 
 
@@ -363,6 +376,7 @@ def complete(
         box_maps.append((n_rows, axes, seed[:, :2].copy(), hw))
         n_rows += 4 * H
 
+    l = np.concatenate(rows_l)
     lb = np.concatenate([(np.asarray(input_lower, float) - lin.inputs).ravel(), np.zeros(st.groups)])
     ub = np.concatenate([(np.asarray(input_upper, float) - lin.inputs).ravel(), np.full(st.groups, INF)])
     return HorizonQP(
@@ -371,13 +385,14 @@ def complete(
         P=0.5 * (st.P + st.P.T),
         q0=q,
         C=np.vstack(rows_C),
-        l=np.concatenate(rows_l),
+        l=l,
         u=np.concatenate(rows_u),
         lb=lb,
         ub=ub,
         consensus_maps=list(st.consensus_maps),
         n_slack=st.groups,
         box_maps=box_maps,
+        halfplane_rows=[(start, count, l[start : start + count].copy()) for start, count in st.halfplane_rows],
     )
 
 
