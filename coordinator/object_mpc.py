@@ -236,24 +236,15 @@ class ObjectController:
             input_weight=self.R,
             input_lower=np.broadcast_to(self.force_lower, (H, 3)),
             input_upper=np.broadcast_to(self.force_upper, (H, 3)),
-            velocity_lower=self.velocity_lower,
-            velocity_upper=self.velocity_upper,
+            # Table 2's box, at its own price; the sway is held tighter, softly, by _sideslip_rows.
+            velocity_lower=np.asarray(lim.velocity_min, float),
+            velocity_upper=np.asarray(lim.velocity_max, float),
             velocity_penalty=s.velocity_slack,
             consensus=consensus,
             halfplanes=halfplanes,
         )
         self._qp.warm = warm
         self.lin = lin
-
-    @property
-    def velocity_lower(self) -> np.ndarray:
-        """The planned velocity box: Table 2's, with ``velocity_slack`` (the sway is held
-        tighter by ``_sideslip_rows``, softly)."""
-        return np.array(self.limits.velocity_min, float)
-
-    @property
-    def velocity_upper(self) -> np.ndarray:
-        return np.array(self.limits.velocity_max, float)
 
     def _sideslip_rows(self) -> HalfPlanes:
         """The object's planned sway held to ``sideslip_limit``, with the obstacles' slack.
