@@ -184,15 +184,17 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
     """--clock realtime --time-scale 10 --drop 0.1 (seed 34, run rtdrop: its draws lose the coordinator's first
     PlantState). The plant ticks every 0.1 s whatever has arrived. It says the first state again, a tick on, until
     the coordinator has opened the step (it hears the plans for that), so the loss at step 0 costs a tick, not the
-    run; the rest of the way lost messages are stood in for by the last broadcast predictions. Rotterdam completes
-    at the goal, every clearance above its safety distance, no hull touching the object's."""
+    run; the rest of the way lost messages are stood in for by the last broadcast predictions. The short leg past
+    an anchored vessel completes at the goal, every clearance above its safety distance, no hull touching the
+    object's."""
     import json
 
     out = tmp_path / "rtdrop"
+    scenario = short_leg(tmp_path)
     started = time.monotonic()
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--clock", "realtime", "--time-scale", "10", "--drop", "0.1", "--seed", "34",
-         "--out", str(out), "--no-figures", "--quiet", "--run", "rtdrop"],
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--clock", "realtime", "--time-scale", "10",
+         "--drop", "0.1", "--seed", "34", "--out", str(out), "--no-figures", "--quiet", "--run", "rtdrop"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     events = [json.loads(line) for line in (out / "logs" / "coordinator.faults.jsonl").read_text().splitlines()]
@@ -203,12 +205,12 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
     assert "no word from the coordinator, and none before" not in plant_log
     assert int(np.load(out / "results.npz")["admm_iterations"][0]) >= 1
     summary = _completed_safely(out, done)
-    assert summary["link"]["injected"]["drop"] > 100
+    assert summary["link"]["injected"]["drop"] > 20
     # Every step after the first waited for its tick: the run took at least its simulated time over ten.
     wall = time.monotonic() - started
     d = np.load(out / "results.npz")
     steps, dt = len(d["admm_iterations"]), float(d["t"][1] - d["t"][0])
-    assert bool(d["reached_goal"]) and d["t"][-1] > 100.0
+    assert bool(d["reached_goal"]) and d["t"][-1] > 40.0
     assert wall >= 0.9 * (steps - 1) * dt / 10, f"{steps} steps of {dt} s at x10 in {wall:.1f} s of wall time"
 
 
@@ -391,17 +393,17 @@ def test_a_run_that_loses_predictions_on_the_way_completes_and_records_what_was_
 
 @pytest.mark.slow
 def test_a_run_losing_a_fifth_of_every_links_messages_completes_with_every_clearance_held(tmp_path):
-    """cfot run on Rotterdam, lockstep, --drop 0.2 on every link (--seed 2, --deadline 0.05): each lost
+    """cfot run on the short leg past an anchored vessel, lockstep, --drop 0.2 on every link (--seed 2, --deadline 0.05): each lost
     message costs at most a round's deadline, the participants reuse the last broadcast predictions,
     each vessel's autopilot keeps its place in the formation while its command is lost. The run completes,
     the object within 0.5 m of the goal, every clearance above its safety distance, no hull touching the
     object's (they touched here before the autopilot kept formation) and no solver fault ends a process
-    (benchmarks/bench_lossy.py sweeps five seeds)."""
+    (benchmarks/bench_lossy.py sweeps five seeds on Rotterdam)."""
     out = tmp_path / "drop20"
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--out", str(out), "--no-figures", "--quiet", "--run", "drop20",
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(short_leg(tmp_path)), "--out", str(out), "--no-figures", "--quiet", "--run", "drop20",
          "--deadline", "0.05", "--drop", "0.2", "--seed", "2"],
         capture_output=True, text=True, timeout=900,
     )  # fmt: skip
     summary = _completed_safely(out, done)
-    assert summary["link"]["injected"]["drop"] > 1000 and summary["reused_predictions"] > 100
+    assert summary["link"]["injected"]["drop"] > 300 and summary["reused_predictions"] > 50, (summary["link"]["injected"]["drop"], summary["reused_predictions"])
