@@ -21,6 +21,20 @@ Two configurations:
 The last constraint is not in the paper: without it the allocation happily asks an
 ASV for more tow force than it has thrust, and the object MPC then plans on forces
 that cannot be delivered (NOTES, "What made the trial pass").
+
+Nor is the towline configuration's floor on the side tensions, ``taut_tension`` (0.1 N,
+span 0.7598 m), above D_H,min's 0.012 N. Below about 0.05 N the line is slack: 0.02 N
+moves its span by 2 cm, 0.012 N to 0.05 N spans 0.740-0.759 m, while 0.1 N to 12 N spans
+0.7598-0.770 m. With the floor at D_H,min and F_hat at the 0.755 m span (0.03 N), inside
+that slack band, the allocation let a line go slack from one sample to the next whenever
+the force turned, and its ASV's place jumped by 2-4 cm for a few hundredths of a newton:
+more than the formation tolerance, and a move no ASV can make within a sample (its next
+pose is fixed by its velocity), so the negotiation ran to its cap waiting for it
+(harbour 100047: 25 % of the steps; formation error 5.9 cm). The floor keeps each side
+line taut, its span within a 9 mm band over all its working tensions, and F_hat at the
+knee of the catenary (0.76 m, 0.145 N). A line at the floor is not slack by DNV-RP-H103's
+measure (tension below its own weight, 0.009 N), so the allocation never asks for a snap
+load. It costs the force box 0.1 N of sway and moment (5.35 -> 5.25).
 """
 
 from __future__ import annotations
@@ -47,7 +61,8 @@ class AllocationSettings:
     span_max: float = 0.77  # m, D_H,max (77 m full scale)
     angle_min: float = np.deg2rad(20.0)  # rad, theta_min
     angle_max: float = np.deg2rad(30.0)  # rad, theta_max
-    nominal_span: float = 0.755  # m, the side spans of the preferred (tau* = 0) configuration
+    nominal_span: float = 0.76  # m, the side spans of the preferred (tau* = 0) configuration: at the knee of the catenary, 0.145 N
+    taut_tension: float = 0.1  # N, the least tension a side line is given (towline): taut, its span within 1 cm over all its working tensions
     tow_limit: tuple[float, float] = (8.5, 8.5)  # N, surge and sway tow force an ASV may be asked for (1.5 N of its 10 N left for its own motion)
     surge_range: tuple[float, float] = (-3.0, 6.0)  # N, the object's surge force range: drag at 0.5 m/s is 2 N, accelerating at 0.02 m/s^2 4 N more
     moment_per_sway: float = 1.0  # m: the force box's moment half-range per N of sway half-range
@@ -223,12 +238,12 @@ class TowlineAllocation:
         self.settings = settings
         self.horizon = horizon
         s = settings
-        t_lo = float(catenary.tension(s.span_min))
+        t_lo = max(float(catenary.tension(s.span_min)), s.taut_tension)
         t_hi = min(float(catenary.tension(s.span_max)), s.tension_max)
         M = geometry.n_lines
         self.lower = np.array([t_lo] * 4 + [0.0])
         self.upper = np.array([t_hi] * 4 + [s.tension_max])
-        t_nom = float(catenary.tension(s.nominal_span))
+        t_nom = max(float(catenary.tension(s.nominal_span)), t_lo)
         self.f_hat = np.array([t_nom] * 4 + [0.0])
         lead = (geometry.lead_line(catenary), s.lead_tension_min) if s.lead_on_catenary else None
         self._terms = compiled(_towline_terms(geometry, catenary, lead).map(horizon))

@@ -3,6 +3,7 @@ bound, over the force box each configuration declares it can deliver."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -144,9 +145,13 @@ def test_towline_envelope_is_a_box_around_zero(towline_envelope):
 
 
 def test_towline_tension_bounds_follow_the_span_range():
-    """The side tensions are bounded by the catenary's tensions at D_H,min and D_H,max (so spans stay in range)."""
+    """The side tensions are bounded by the catenary's tensions at D_H,min and D_H,max (so spans stay in range),
+    and from below by the taut tension where that is more: 0.1 N, 0.7598 m, against 0.012 N at 0.74 m."""
     allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, SETTINGS, H)
-    np.testing.assert_allclose(allocation.lower[:4], MODEL_SCALE.tension(SETTINGS.span_min), rtol=1e-12)
+    assert SETTINGS.taut_tension > MODEL_SCALE.tension(SETTINGS.span_min)
+    np.testing.assert_allclose(allocation.lower[:4], SETTINGS.taut_tension, rtol=1e-12)
+    slack = TowlineAllocation(GEOMETRY, MODEL_SCALE, dataclasses.replace(SETTINGS, taut_tension=0.0), H)
+    np.testing.assert_allclose(slack.lower[:4], MODEL_SCALE.tension(SETTINGS.span_min), rtol=1e-12)
     np.testing.assert_allclose(allocation.upper[:4], min(MODEL_SCALE.tension(SETTINGS.span_max), SETTINGS.tension_max), rtol=1e-12)
     assert allocation.lower[4] == 0.0 and allocation.upper[4] == SETTINGS.tension_max
 
@@ -246,8 +251,26 @@ def test_towline_second_call_repeats_the_first(towline_cases):
     np.testing.assert_allclose(second.tension, first.tension, atol=1e-6)
 
 
+def test_the_towline_allocation_keeps_every_side_line_taut_and_its_asv_steady_over_the_whole_force_box():
+    """Over the force box's vertices and interior points, every side span lies in [span(taut tension), D_H,max]:
+    0.7598-0.7688 m, a 9 mm band, and each side ASV stays within 2 cm of its place at rest. With the floor at
+    D_H,min's 0.012 N instead, a line let go slack moved its span from 0.769 to 0.740 m and its ASV 3.7 cm, for
+    a few hundredths of a newton: more than the formation tolerance, and what an ASV cannot follow within a
+    sample (the negotiation then ran at its cap, harbour 100047 in 25 % of its steps)."""
+    allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, SETTINGS, H)
+    rest = allocation.allocate(np.zeros((H, 3))).offsets[0, :2]
+    lo, hi = allocation.envelope()
+    side = GEOMETRY.side_lines
+    for seed in (50, 51, 52, 53):
+        result = allocation.allocate(box_cases(lo, hi, seed))
+        assert result.residual < 1e-6
+        assert np.all(result.span[:, side] >= MODEL_SCALE.span(SETTINGS.taut_tension) - SPAN_TOL)
+        assert np.all(result.span[:, side] <= SETTINGS.span_max + SPAN_TOL)
+        assert np.abs(result.offsets[:, :2] - rest).max() < 0.02
+
+
 def test_towline_allocation_at_rest_is_the_preferred_configuration():
-    """At tau* = 0 the towline allocation keeps the preferred tensions F_hat (nominal 0.755 m spans): Gamma F_hat
+    """At tau* = 0 the towline allocation keeps the preferred tensions F_hat (nominal 0.76 m spans): Gamma F_hat
     = 0 by symmetry, so F_hat is already optimal."""
     allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, SETTINGS, H)
     result = allocation.allocate(np.zeros((H, 3)))
