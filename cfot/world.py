@@ -94,21 +94,32 @@ def rest_offsets(w: World) -> np.ndarray:
 
 
 def _rest_offsets(config: Config, g: TowGeometry) -> np.ndarray:
-    span = config.allocation.nominal_span
     if config.configuration == "constant":
         return g.constant_offsets()
     settings = allocation_settings(config)
+    span = settings.preferred_span
     lead = lead_offset_on_line(g, MODEL_SCALE, settings.lead_tension_min) if settings.lead_on_catenary else g.lead_offset()
     return np.array([g.side_offset_from_spans(span, span, 1), g.side_offset_from_spans(span, span, -1), lead])
 
 
 def allocation_settings(config: Config) -> AllocationSettings:
     """The allocation's settings as the run uses them: on the coupled plant, towline
-    configuration, ASV 3 is placed on its line's catenary (``lead_on_catenary``) whatever
-    the table says; on the ideal plant, which has no lines, as the table says (by default
-    at its fixed offset, the paper's)."""
+    configuration, whatever the table says, ASV 3 is placed on its line's catenary
+    (``lead_on_catenary``) and the side lines may go slack down to D_H,min's tension
+    (``taut_tension`` 0, preferred at ``slack_nominal_span``); on the ideal plant, which has
+    no lines, as the table says (by default ASV 3 at its fixed offset, the paper's, and the
+    side lines kept taut).
+
+    Why the two plants differ in the lines: on the ideal plant a span is only where the
+    formation puts an ASV, and a slack line's span moving 2 cm for 0.02 N moved ASVs where
+    they could not follow (``coordinator.allocation``). On the coupled plant the span is
+    the line's, and a taut line is a spring of 1210 N/m on the ASV's position error: kept
+    taut there, Rotterdam's towline run in a current from the north lost its side spans
+    (0.688-0.775 m) and its tensions peaked at 22.3 N (the line's limit is 20 N), where
+    slack lines keep 0.723-0.766 m and 7.5 N. Holding taut real lines needs the line in the ASV's model
+    (issue "The real towline")."""
     if config.plant == "coupled" and config.configuration == "towline":
-        return dataclasses.replace(config.allocation, lead_on_catenary=True)
+        return dataclasses.replace(config.allocation, lead_on_catenary=True, taut_tension=0.0)
     return config.allocation
 
 

@@ -34,7 +34,9 @@ pose is fixed by its velocity), so the negotiation ran to its cap waiting for it
 line taut, its span within a 9 mm band over all its working tensions, and F_hat at the
 knee of the catenary (0.76 m, 0.145 N). A line at the floor is not slack by DNV-RP-H103's
 measure (tension below its own weight, 0.009 N), so the allocation never asks for a snap
-load. It costs the force box 0.1 N of sway and moment (5.35 -> 5.25).
+load. It costs the force box 0.1 N of sway and moment (5.35 -> 5.25). The coupled plant's
+runs go without it (``cfot.world.allocation_settings``): there the span is a real line's,
+and a taut line is a spring of 1210 N/m on the ASV's position error.
 """
 
 from __future__ import annotations
@@ -62,7 +64,8 @@ class AllocationSettings:
     angle_min: float = np.deg2rad(20.0)  # rad, theta_min
     angle_max: float = np.deg2rad(30.0)  # rad, theta_max
     nominal_span: float = 0.76  # m, the side spans of the preferred (tau* = 0) configuration: at the knee of the catenary, 0.145 N
-    taut_tension: float = 0.1  # N, the least tension a side line is given (towline): taut, its span within 1 cm over all its working tensions
+    taut_tension: float = 0.1  # N, the least tension a side line is given (towline): taut, its span within 1 cm over all its working tensions; 0: down to D_H,min's (the coupled plant's runs: cfot.world.allocation_settings)
+    slack_nominal_span: float = 0.755  # m, the preferred side spans where the lines are not kept taut (taut_tension 0): 0.03 N, in the slack band
     tow_limit: tuple[float, float] = (8.5, 8.5)  # N, surge and sway tow force an ASV may be asked for (1.5 N of its 10 N left for its own motion)
     surge_range: tuple[float, float] = (-3.0, 6.0)  # N, the object's surge force range: drag at 0.5 m/s is 2 N, accelerating at 0.02 m/s^2 4 N more
     moment_per_sway: float = 1.0  # m: the force box's moment half-range per N of sway half-range
@@ -72,6 +75,12 @@ class AllocationSettings:
     equality_weight: float = 1e6  # penalty on |Gamma F - tau*|^2 (keeps every QP feasible)
     lead_on_catenary: bool = False  # towline: ASV 3 placed at its line's span for its tension, not at its fixed offset (the coupled plant's runs: cfot.world.allocation_settings)
     lead_tension_min: float = 0.02  # N: with lead_on_catenary, the tension whose span ASV 3 keeps when its line is given less (a slack line has no span of its own)
+
+
+    @property
+    def preferred_span(self) -> float:
+        """The side spans at tau* = 0: ``nominal_span`` with the lines kept taut, else ``slack_nominal_span``."""
+        return self.nominal_span if self.taut_tension > 0 else self.slack_nominal_span
 
 
 @dataclass
@@ -243,7 +252,7 @@ class TowlineAllocation:
         M = geometry.n_lines
         self.lower = np.array([t_lo] * 4 + [0.0])
         self.upper = np.array([t_hi] * 4 + [s.tension_max])
-        t_nom = max(float(catenary.tension(s.nominal_span)), t_lo)
+        t_nom = max(float(catenary.tension(s.preferred_span)), t_lo)
         self.f_hat = np.array([t_nom] * 4 + [0.0])
         lead = (geometry.lead_line(catenary), s.lead_tension_min) if s.lead_on_catenary else None
         self._terms = compiled(_towline_terms(geometry, catenary, lead).map(horizon))

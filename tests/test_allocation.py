@@ -320,3 +320,24 @@ def test_within_a_step_the_towline_allocation_is_a_function_of_tau():
         again = allocation.allocate(tau)
         np.testing.assert_array_equal(again.tension, first.tension)
         np.testing.assert_array_equal(again.offsets, first.offsets)
+
+
+@pytest.mark.parametrize("plant, taut", [("ideal", True), ("coupled", False)])
+def test_the_side_lines_are_kept_taut_on_the_ideal_plant_and_may_go_slack_on_the_coupled_one(plant, taut):
+    """cfot.world.allocation_settings: on the ideal plant (no lines: a span is only where an ASV is put) the side
+    tensions keep above taut_tension and the ASVs start at the knee's 0.76 m spans; on the coupled plant (a taut
+    real line is a spring of 1210 N/m on the ASV's position error) they may go down to D_H,min's and start at
+    the slack band's 0.755 m."""
+    from cfot.config import load_config
+    from cfot.world import allocation_settings, build_world, rest_offsets
+
+    config = load_config("rotterdam", "towline", plant)
+    settings = allocation_settings(config)
+    allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, settings, H)
+    if taut:
+        np.testing.assert_allclose(allocation.lower[:4], SETTINGS.taut_tension, rtol=1e-12)
+    else:
+        np.testing.assert_allclose(allocation.lower[:4], MODEL_SCALE.tension(SETTINGS.span_min), rtol=1e-12)
+    span = SETTINGS.nominal_span if taut else SETTINGS.slack_nominal_span
+    offsets = rest_offsets(build_world(config))
+    np.testing.assert_allclose(offsets[0], GEOMETRY.side_offset_from_spans(span, span, 1), atol=1e-12)
