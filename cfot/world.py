@@ -116,8 +116,8 @@ def allocation_settings(config: Config) -> AllocationSettings:
     the line's, and a taut line is a spring of 1210 N/m on the ASV's position error: kept
     taut there, Rotterdam's towline run in a current from the north lost its side spans
     (0.688-0.775 m) and its tensions peaked at 22.3 N (the line's limit is 20 N), where
-    slack lines keep 0.723-0.766 m and 7.5 N. Holding taut real lines needs the line in the ASV's model
-    (issue "The real towline")."""
+    slack lines keep 0.723-0.766 m and 7.5 N. Holding taut real lines needs the line in the
+    ASV's model (issue "The real towline")."""
     if config.plant == "coupled" and config.configuration == "towline":
         return dataclasses.replace(config.allocation, lead_on_catenary=True, taut_tension=0.0)
     return config.allocation

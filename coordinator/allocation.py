@@ -23,15 +23,15 @@ ASV for more tow force than it has thrust, and the object MPC then plans on forc
 that cannot be delivered (NOTES, "What made the trial pass").
 
 Nor is the towline configuration's floor on the side tensions, ``taut_tension`` (0.1 N,
-span 0.7598 m), above D_H,min's 0.012 N. Below about 0.05 N the line is slack: 0.02 N
-moves its span by 2 cm, 0.012 N to 0.05 N spans 0.740-0.759 m, while 0.1 N to 12 N spans
-0.7598-0.770 m. With the floor at D_H,min and F_hat at the 0.755 m span (0.03 N), inside
+span 0.7598 m), above D_H,min's 0.011 N. Below about 0.05 N the line is slack: 0.02 N
+moves its span by 2 cm, 0.011 N to 0.05 N spans 0.740-0.759 m, while 0.1 N to 12 N spans
+0.7598-0.770 m. With the floor at D_H,min and F_hat at the 0.755 m span (0.022 N), inside
 that slack band, the allocation let a line go slack from one sample to the next whenever
 the force turned, and its ASV's place jumped by 2-4 cm for a few hundredths of a newton:
 more than the formation tolerance, and a move no ASV can make within a sample (its next
 pose is fixed by its velocity), so the negotiation ran to its cap waiting for it
 (harbour 100047: 25 % of the steps; formation error 5.9 cm). The floor keeps each side
-line taut, its span within a 9 mm band over all its working tensions, and F_hat at the
+line taut, its span within a 1 cm band over all its working tensions, and F_hat at the
 knee of the catenary (0.76 m, 0.145 N). A line at the floor is not slack by DNV-RP-H103's
 measure (tension below its own weight, 0.009 N), so the allocation never asks for a snap
 load. It costs the force box 0.1 N of sway and moment (5.35 -> 5.25). The coupled plant's
@@ -65,7 +65,7 @@ class AllocationSettings:
     angle_max: float = np.deg2rad(30.0)  # rad, theta_max
     nominal_span: float = 0.76  # m, the side spans of the preferred (tau* = 0) configuration: at the knee of the catenary, 0.145 N
     taut_tension: float = 0.1  # N, the least tension a side line is given (towline): taut, its span within 1 cm over all its working tensions; 0: down to D_H,min's (the coupled plant's runs: cfot.world.allocation_settings)
-    slack_nominal_span: float = 0.755  # m, the preferred side spans where the lines are not kept taut (taut_tension 0): 0.03 N, in the slack band
+    slack_nominal_span: float = 0.755  # m, the preferred side spans where the lines are not kept taut (taut_tension 0): 0.022 N, in the slack band
     tow_limit: tuple[float, float] = (8.5, 8.5)  # N, surge and sway tow force an ASV may be asked for (1.5 N of its 10 N left for its own motion)
     surge_range: tuple[float, float] = (-3.0, 6.0)  # N, the object's surge force range: drag at 0.5 m/s is 2 N, accelerating at 0.02 m/s^2 4 N more
     moment_per_sway: float = 1.0  # m: the force box's moment half-range per N of sway half-range
@@ -75,7 +75,6 @@ class AllocationSettings:
     equality_weight: float = 1e6  # penalty on |Gamma F - tau*|^2 (keeps every QP feasible)
     lead_on_catenary: bool = False  # towline: ASV 3 placed at its line's span for its tension, not at its fixed offset (the coupled plant's runs: cfot.world.allocation_settings)
     lead_tension_min: float = 0.02  # N: with lead_on_catenary, the tension whose span ASV 3 keeps when its line is given less (a slack line has no span of its own)
-
 
     @property
     def preferred_span(self) -> float:

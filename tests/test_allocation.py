@@ -146,7 +146,7 @@ def test_towline_envelope_is_a_box_around_zero(towline_envelope):
 
 def test_towline_tension_bounds_follow_the_span_range():
     """The side tensions are bounded by the catenary's tensions at D_H,min and D_H,max (so spans stay in range),
-    and from below by the taut tension where that is more: 0.1 N, 0.7598 m, against 0.012 N at 0.74 m."""
+    and from below by the taut tension where that is more: 0.1 N, 0.7598 m, against 0.011 N at 0.74 m."""
     allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, SETTINGS, H)
     assert SETTINGS.taut_tension > MODEL_SCALE.tension(SETTINGS.span_min)
     np.testing.assert_allclose(allocation.lower[:4], SETTINGS.taut_tension, rtol=1e-12)
@@ -254,7 +254,7 @@ def test_towline_second_call_repeats_the_first(towline_cases):
 def test_the_towline_allocation_keeps_every_side_line_taut_and_its_asv_steady_over_the_whole_force_box():
     """Over the force box's vertices and interior points, every side span lies in [span(taut tension), D_H,max]:
     0.7598-0.7688 m, a 9 mm band, and each side ASV stays within 2 cm of its place at rest. With the floor at
-    D_H,min's 0.012 N instead, a line let go slack moved its span from 0.769 to 0.740 m and its ASV 3.7 cm, for
+    D_H,min's 0.011 N instead, a line let go slack moved its span from 0.769 to 0.740 m and its ASV 3.7 cm, for
     a few hundredths of a newton: more than the formation tolerance, and what an ASV cannot follow within a
     sample (the negotiation then ran at its cap, harbour 100047 in 25 % of its steps)."""
     allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, SETTINGS, H)

@@ -205,7 +205,7 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
     assert "no word from the coordinator, and none before" not in plant_log
     assert int(np.load(out / "results.npz")["admm_iterations"][0]) >= 1
     summary = _completed_safely(out, done)
-    assert summary["link"]["injected"]["drop"] > 20
+    assert summary["link"]["injected"]["drop"] > 100
     # Every step after the first waited for its tick: the run took at least its simulated time over ten.
     wall = time.monotonic() - started
     d = np.load(out / "results.npz")
