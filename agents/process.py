@@ -26,7 +26,7 @@ from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import agent_command_selector, sender_name, upstream_selector
 from cfot.protocol.messages import AsvCommand, CoordinatorPlan, PlantState
 from cfot.protocol.participant import Subscription
-from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.protocol.session import ConnectionSettings, Participant, participant_session, zenoh_config
 from cfot.solver_record import SolverFaults
 from cfot.stopping import StopRequests
 from cfot.wire import prediction_payload, words_of
@@ -93,9 +93,10 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     # The others' commands of the last step reach the plant and this agent at about the same
     # time; one that has not come within this grace is taken as lost (its sender is quiet).
     grace = 0.25 * options.round_timeout(dt)
+    name = sender_name("agent", index)
     with (
         StopRequests() as stop,
-        open_session(zenoh_config(connection, sender_name("agent", index))) as session,
+        participant_session(zenoh_config(connection, name), name) as session,
         Participant(session, options.run, "agent", index, faults=options.fault_plan(), silence=options.silence_after(dt), best_effort=connection.best_effort) as me,
         SolverFaults(me.sender, options.link_log) as record,
     ):

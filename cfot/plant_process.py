@@ -42,7 +42,7 @@ from cfot.protocol.messages import AsvCommand, ObjectCommand, PlantState
 from cfot.plant.autopilot import Autopilot
 from cfot.plant.simulator import saturated_thrust
 from cfot.plant.vessel import ASV_LIMITS
-from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.protocol.session import ConnectionSettings, Participant, participant_session, zenoh_config
 from cfot.record import JOURNAL, PROGRESS_PREFIX, Recorder
 from cfot.stopping import StopRequests
 from cfot.world import arrived, build_plant, build_world, initial_states, rest_offsets, step_limit
@@ -79,7 +79,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     reached, reason, code, held = False, "", 0, ""
     closing = False  # the run is over: what fails from here on is the session's close
     try:
-        with StopRequests() as stop, open_session(zenoh_config(connection, "plant")) as session, Participant(session, options.run, "plant", faults=options.fault_plan(), silence=options.silence_after(w.scenario.dt), best_effort=connection.best_effort) as me:
+        with StopRequests() as stop, participant_session(zenoh_config(connection, "plant"), "plant") as session, Participant(session, options.run, "plant", faults=options.fault_plan(), silence=options.silence_after(w.scenario.dt), best_effort=connection.best_effort) as me:
             stop.on_stop(me.interrupt)
             try:
                 reached, held = _run(w, options, me, recorder, obj, asvs)

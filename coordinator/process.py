@@ -24,7 +24,7 @@ from cfot.optim.mpc import Plan
 from cfot.protocol.errors import Interrupted, ReceiveTimeout
 from cfot.protocol.keys import plant_state_key, prediction_selector
 from cfot.protocol.messages import ObjectCommand
-from cfot.protocol.session import ConnectionSettings, Participant, open_session, zenoh_config
+from cfot.protocol.session import ConnectionSettings, Participant, participant_session, zenoh_config
 from cfot.record import residual_history
 from cfot.solver_record import SolverFaults
 from cfot.stopping import StopRequests
@@ -44,7 +44,7 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
     budget = 0.5 * scenario.dt / options.time_scale if options.clock == "realtime" else None
     with (
         StopRequests() as stop,
-        open_session(zenoh_config(connection, "coordinator")) as session,
+        participant_session(zenoh_config(connection, "coordinator"), "coordinator") as session,
         Participant(session, options.run, "coordinator", faults=options.fault_plan(), silence=options.silence_after(scenario.dt), best_effort=connection.best_effort) as me,
         SolverFaults(me.sender, options.link_log) as record,
     ):

@@ -13,15 +13,19 @@ declarations and liveliness travel on TCP (retransmitted) and the samples on UDP
 a lost packet stays lost (``BEST_EFFORT_LINKS``). ``--secure DIR`` then makes every link TLS, mutually
 authenticated with the certificates in DIR, under Zenoh's access control
 (``protocol.secure``). Open the session with ``with open_session(config) as
-session:`` so that it is always closed (an open session keeps Python from exiting).
+session:`` so that it is always closed (an open session keeps Python from exiting); a
+participant process opens it with ``with participant_session(config, who) as session:``,
+which does the same but reports a close that times out instead of raising it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -210,6 +214,28 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         ) from error
 
 
+@contextlib.contextmanager
+def participant_session(config: zenoh.Config, who: str) -> Iterator[zenoh.Session]:
+    """``open_session``'s session for the participant ``who``, closed when the block ends.
+
+    Closing waits for the transports to end and raises ``ZError("close operation timed
+    out")`` after about 10 s when they do not (seen here on a loaded 2-core machine, an
+    agent's session at the end of a completed run; with packet loss on a link, zenoh issue
+    eclipse-zenoh/zenoh#2675). By then the participant has sent all it had to send and the
+    process is about to exit, which ends the transports anyway: the timeout is logged as a
+    warning naming ``who``, not raised, so that it does not turn a finished run into a failed
+    process. An error of the block itself propagates as ever.
+    """
+    session = open_session(config)
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as error:
+            logging.getLogger(__name__).warning("%s: the zenoh session did not close cleanly: %s", who, error)
+
+
 def parse_connection(argv: Sequence[str] | None = None) -> ConnectionSettings:
     """Parse only the shared flags (a convenience for small tools and tests)."""
     parser = argparse.ArgumentParser(add_help=False)
@@ -230,6 +256,7 @@ __all__ = [
     "check_endpoint",
     "describe_config",
     "open_session",
+    "participant_session",
     "parse_connection",
     "zenoh_config",
 ]

@@ -19,8 +19,9 @@ def nothing_starts(monkeypatch):
     import cfot.observe
     import cfot.plant_process
 
-    for module in (cfot.agents.process, cfot.coordinator.process, cfot.plant_process, cfot.observe):
-        monkeypatch.setattr(module, "open_session", started)
+    for module in (cfot.agents.process, cfot.coordinator.process, cfot.plant_process):
+        monkeypatch.setattr(module, "participant_session", started)
+    monkeypatch.setattr(cfot.observe, "open_session", started)
     monkeypatch.setattr(cfot.launch, "launch", started)
     monkeypatch.setattr(cfot.launch, "router_main", started)
 

@@ -18,6 +18,7 @@ from cfot.protocol.session import (
     add_connection_arguments,
     describe_config,
     open_session,
+    participant_session,
     zenoh_config,
 )
 
@@ -169,3 +170,50 @@ def test_sessions_configured_from_flags_reach_each_other():
                 break
         assert received.is_set()
         del subscriber, publisher
+
+
+class _ClosingSession:
+    """Stands for a zenoh session whose close does what ``error`` says (None: closes)."""
+
+    def __init__(self, error: Exception | None) -> None:
+        self.error = error
+        self.closes = 0
+
+    def close(self) -> None:
+        self.closes += 1
+        if self.error is not None:
+            raise self.error
+
+
+def test_a_participant_session_that_times_out_closing_is_logged_not_raised(monkeypatch, caplog):
+    """zenoh raises ZError("close operation timed out") from close when its transports do not
+    end within ~10 s (eclipse-zenoh/zenoh#2675; an agent at the end of a completed run on a
+    loaded machine): the participant's process logs it, naming the participant, and goes on
+    to exit as its run says; a clean close is one close; an error of the block propagates."""
+    import cfot.protocol.session as session_module
+
+    stuck = _ClosingSession(zenoh.ZError("close operation timed out"))
+    monkeypatch.setattr(session_module, "open_session", lambda config: stuck)
+    with caplog.at_level("WARNING", logger="cfot.protocol.session"):
+        with participant_session(zenoh.Config(), "agent/3") as session:
+            assert session is stuck
+    assert stuck.closes == 1
+    assert "agent/3" in caplog.text and "close operation timed out" in caplog.text
+
+    clean = _ClosingSession(None)
+    monkeypatch.setattr(session_module, "open_session", lambda config: clean)
+    caplog.clear()
+    with pytest.raises(RuntimeError, match="the run's own error"):
+        with participant_session(zenoh.Config(), "plant"):
+            raise RuntimeError("the run's own error")
+    assert clean.closes == 1 and "did not close" not in caplog.text
+
+
+def test_a_participant_session_is_a_real_session_and_closes():
+    """Opened for real on loopback, the participant's session works and is closed at the end."""
+    port = free_tcp_port()
+    settings = ConnectionSettings(mode="peer", listen=(endpoint(port),), connect=(), multicast_scouting=False)
+    with participant_session(zenoh_config(settings, "coordinator"), "coordinator") as session:
+        assert str(session.zid())
+    with pytest.raises(zenoh.ZError):
+        session.declare_publisher("cfot/test/after-close")
