@@ -105,21 +105,24 @@ def _rest_offsets(config: Config, g: TowGeometry) -> np.ndarray:
 def allocation_settings(config: Config) -> AllocationSettings:
     """The allocation's settings as the run uses them: on the coupled plant, towline
     configuration, whatever the table says, ASV 3 is placed on its line's catenary
-    (``lead_on_catenary``) and the side lines may go slack down to D_H,min's tension
-    (``taut_tension`` 0, preferred at ``slack_nominal_span``); on the ideal plant, which has
-    no lines, as the table says (by default ASV 3 at its fixed offset, the paper's, and the
-    side lines kept taut).
+    (``lead_on_catenary``) and the side lines may go slack, down to ``slack_floor``
+    (0.0222 N, span 0.755 m) in place of ``taut_tension``; on the ideal plant, which has no
+    lines, as the table says (by default ASV 3 at its fixed offset, the paper's, and the
+    side lines kept taut). On both the preferred spans are the knee's, 0.76 m.
 
     Why the two plants differ in the lines: on the ideal plant a span is only where the
     formation puts an ASV, and a slack line's span moving 2 cm for 0.02 N moved ASVs where
     they could not follow (``coordinator.allocation``). On the coupled plant the span is
     the line's, and a taut line is a spring of 1210 N/m on the ASV's position error: kept
-    taut there, Rotterdam's towline run in a current from the north lost its side spans
-    (0.688-0.775 m) and its tensions peaked at 22.3 N (the line's limit is 20 N), where
-    slack lines keep 0.723-0.766 m and 7.5 N. Holding taut real lines needs the line in the
-    ASV's model (issue "The real towline")."""
+    taut there (0.1 N), Rotterdam's towline run in a current from the north lost its side
+    spans (0.688-0.775 m) and its tensions peaked at 22.3 N (the line's limit is 20 N). Down
+    to D_H,min's 0.011 N (0.740 m), the slack band's lower half, where 0.011 N moves a span
+    by 1.5 cm, was where the runs went wrong as the transport came to rest: a brake line's
+    ASV crossing it within a sample and its other line catching it, an ASV astern in 41 of
+    50 seeded harbours. Holding taut real lines needs the line in the ASV's model (issue
+    "The real towline")."""
     if config.plant == "coupled" and config.configuration == "towline":
-        return dataclasses.replace(config.allocation, lead_on_catenary=True, taut_tension=0.0)
+        return dataclasses.replace(config.allocation, lead_on_catenary=True, taut_tension=config.allocation.slack_floor)
     return config.allocation
 
 

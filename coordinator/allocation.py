@@ -64,7 +64,8 @@ class AllocationSettings:
     angle_min: float = np.deg2rad(20.0)  # rad, theta_min
     angle_max: float = np.deg2rad(30.0)  # rad, theta_max
     nominal_span: float = 0.76  # m, the side spans of the preferred (tau* = 0) configuration: at the knee of the catenary, 0.145 N
-    taut_tension: float = 0.1  # N, the least tension a side line is given (towline): taut, its span within 1 cm over all its working tensions; 0: down to D_H,min's (the coupled plant's runs: cfot.world.allocation_settings)
+    taut_tension: float = 0.1  # N, the least tension a side line is given (towline): taut, its span within 1 cm over all its working tensions; 0: down to D_H,min's. The coupled plant's runs give slack_floor instead (cfot.world.allocation_settings)
+    slack_floor: float = 0.0222  # N, the least side tension on the coupled plant (towline): span 0.755 m, slack but 5 mm short of the knee, above the slack band's lower half (0.740-0.755 m for 0.011-0.022 N)
     slack_nominal_span: float = 0.755  # m, the preferred side spans where the lines are not kept taut (taut_tension 0): 0.022 N, in the slack band
     tow_limit: tuple[float, float] = (8.5, 8.5)  # N, surge and sway tow force an ASV may be asked for (1.5 N of its 10 N left for its own motion)
     surge_range: tuple[float, float] = (-3.0, 6.0)  # N, the object's surge force range: drag at 0.5 m/s is 2 N, accelerating at 0.02 m/s^2 4 N more

@@ -322,22 +322,23 @@ def test_within_a_step_the_towline_allocation_is_a_function_of_tau():
         np.testing.assert_array_equal(again.offsets, first.offsets)
 
 
-@pytest.mark.parametrize("plant, taut", [("ideal", True), ("coupled", False)])
-def test_the_side_lines_are_kept_taut_on_the_ideal_plant_and_may_go_slack_on_the_coupled_one(plant, taut):
+@pytest.mark.parametrize("plant", ["ideal", "coupled"])
+def test_the_side_lines_are_kept_taut_on_the_ideal_plant_and_just_slack_at_least_on_the_coupled_one(plant):
     """cfot.world.allocation_settings: on the ideal plant (no lines: a span is only where an ASV is put) the side
-    tensions keep above taut_tension and the ASVs start at the knee's 0.76 m spans; on the coupled plant (a taut
-    real line is a spring of 1210 N/m on the ASV's position error) they may go down to D_H,min's and start at
-    the slack band's 0.755 m."""
+    tensions keep above taut_tension (0.1 N, taut); on the coupled plant (a taut real line is a spring of 1210 N/m
+    on the ASV's position error) above slack_floor (0.0222 N, span 0.755 m: slack, but not down to D_H,min's
+    0.011 N at 0.740 m, where 0.01 N moves a span by 1 cm); on both the ASVs start at the knee's 0.76 m spans."""
     from cfot.config import load_config
     from cfot.world import allocation_settings, build_world, rest_offsets
 
     config = load_config("rotterdam", "towline", plant)
     settings = allocation_settings(config)
     allocation = TowlineAllocation(GEOMETRY, MODEL_SCALE, settings, H)
-    if taut:
-        np.testing.assert_allclose(allocation.lower[:4], SETTINGS.taut_tension, rtol=1e-12)
-    else:
-        np.testing.assert_allclose(allocation.lower[:4], MODEL_SCALE.tension(SETTINGS.span_min), rtol=1e-12)
-    span = SETTINGS.nominal_span if taut else SETTINGS.slack_nominal_span
+    floor = SETTINGS.taut_tension if plant == "ideal" else SETTINGS.slack_floor
+    np.testing.assert_allclose(allocation.lower[:4], floor, rtol=1e-12)
+    if plant == "coupled":
+        assert 0.754 < MODEL_SCALE.span(floor) < 0.756 < SETTINGS.nominal_span
+        assert floor > MODEL_SCALE.tension(SETTINGS.span_min)
+    span = SETTINGS.nominal_span
     offsets = rest_offsets(build_world(config))
     np.testing.assert_allclose(offsets[0], GEOMETRY.side_offset_from_spans(span, span, 1), atol=1e-12)
