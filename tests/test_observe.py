@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -104,7 +105,15 @@ def observed(tmp_path_factory) -> dict:
             while not any(t.endswith("alive/plant") for t in tokens) and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert any(t.endswith("alive/plant") for t in tokens), "the plant's token never came through the door"
-            time.sleep(1.0)
+            # The monitor and the recorder join read-only, with no token to wait for; once the run's
+            # first state has come through the door they are attached (the monitor sees every
+            # message of the run, test below). Sent after a fixed second instead, the samples once
+            # reached the recorder and not the monitor, on a loaded machine.
+            first_state = threading.Event()
+            states = session.declare_subscriber(f"cfot/{RUN}/plant/state", lambda _sample: first_state.set())
+            assert first_state.wait(60), "the run's first state never came through the door"
+            states.undeclare()
+            time.sleep(0.5)
             for _, key, data in sent:
                 session.put(key, data)
             watcher.undeclare()
