@@ -117,10 +117,11 @@ def allocation_settings(config: Config) -> AllocationSettings:
     taut there (0.1 N), Rotterdam's towline run in a current from the north lost its side
     spans (0.688-0.775 m) and its tensions peaked at 22.3 N (the line's limit is 20 N). Down
     to D_H,min's 0.011 N (0.740 m), the slack band's lower half, where 0.011 N moves a span
-    by 1.5 cm, was where the runs went wrong as the transport came to rest: a brake line's
-    ASV crossing it within a sample and its other line catching it, an ASV astern in 41 of
-    50 seeded harbours. Holding taut real lines needs the line in the ASV's model (issue
-    "The real towline")."""
+    by 1.5 cm, was where runs went wrong as the transport came to rest: a brake line's ASV
+    crossing it within a sample and its other line catching it, the ASV astern. With the
+    floor, 15 of 50 seeded harbours reach the goal on this plant, against 9 (README, "Known
+    limits"). Holding taut real lines needs the line in the ASV's model (issue "The real
+    towline")."""
     if config.plant == "coupled" and config.configuration == "towline":
         return dataclasses.replace(config.allocation, lead_on_catenary=True, taut_tension=config.allocation.slack_floor)
     return config.allocation
