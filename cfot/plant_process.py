@@ -31,7 +31,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from cfot.config import Config, ProcessOptions
 from cfot.link_record import LinkReport, write_link_record
@@ -77,29 +76,23 @@ def main(config: Config, options: ProcessOptions, connection: ConnectionSettings
         journal = open(out / JOURNAL, "wb")  # every step, flushed: a crash loses at most the step in progress
     recorder = Recorder(w, obj, asvs, offsets, journal)
     reached, reason, code, held = False, "", 0, ""
-    closing = False  # the run is over: what fails from here on is the session's close
-    try:
-        with StopRequests() as stop, participant_session(zenoh_config(connection, "plant"), "plant") as session, Participant(session, options.run, "plant", faults=options.fault_plan(), silence=options.silence_after(w.scenario.dt), best_effort=connection.best_effort) as me:
-            stop.on_stop(me.interrupt)
-            try:
-                reached, held = _run(w, options, me, recorder, obj, asvs)
-                code = 0 if reached else 3
-            except Interrupted as err:
-                reason, code = str(err), stop.exit_code or 1
-                log.warning("stopping at step %d: %s", recorder.steps, reason)
-                _last_word(me, w, recorder, options)
-            except _Stop as err:
-                reason, code = str(err), err.code
-                log.error("stopping at step %d: %s", recorder.steps, reason)
-                _last_word(me, w, recorder, options)
-            finally:
-                write_link_record(me, options.link_log, log)
-            closing = True
-    except zenoh.ZError as err:
-        if not closing:
-            raise
-        # Seen once on lossy UDP links: zenoh's close timed out after the run had ended. The run is not lost for it.
-        log.warning("the zenoh session did not close in time (%s); the results are written all the same", err)
+    # A close of the session that times out after the run (seen on lossy UDP links) is logged by
+    # participant_session: the results are written all the same.
+    with StopRequests() as stop, participant_session(zenoh_config(connection, "plant"), "plant") as session, Participant(session, options.run, "plant", faults=options.fault_plan(), silence=options.silence_after(w.scenario.dt), best_effort=connection.best_effort) as me:
+        stop.on_stop(me.interrupt)
+        try:
+            reached, held = _run(w, options, me, recorder, obj, asvs)
+            code = 0 if reached else 3
+        except Interrupted as err:
+            reason, code = str(err), stop.exit_code or 1
+            log.warning("stopping at step %d: %s", recorder.steps, reason)
+            _last_word(me, w, recorder, options)
+        except _Stop as err:
+            reason, code = str(err), err.code
+            log.error("stopping at step %d: %s", recorder.steps, reason)
+            _last_word(me, w, recorder, options)
+        finally:
+            write_link_record(me, options.link_log, log)
     if out is not None:
         np.savez_compressed(out / "results.npz", **recorder.results(reached, w.run.damping, reason, gone=held))
         journal.close()
