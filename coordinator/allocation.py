@@ -35,8 +35,9 @@ line taut, its span within a 1 cm band over all its working tensions, and F_hat 
 knee of the catenary (0.76 m, 0.145 N). A line at the floor is not slack by DNV-RP-H103's
 measure (tension below its own weight, 0.009 N), so the allocation never asks for a snap
 load. It costs the force box 0.1 N of sway and moment (5.35 -> 5.25). The coupled plant's
-runs go without it (``cfot.world.allocation_settings``): there the span is a real line's,
-and a taut line is a spring of 1210 N/m on the ASV's position error.
+runs have a lower floor, ``slack_floor`` (0.0222 N, span 0.755 m, ``cfot.world.allocation_settings``):
+there the span is a real line's, and a taut line is a spring of 1210 N/m on the ASV's position
+error; the floor still keeps the lines out of the band's lower half (0.740-0.755 m).
 """
 
 from __future__ import annotations

@@ -327,7 +327,7 @@ def test_the_side_lines_are_kept_taut_on_the_ideal_plant_and_just_slack_at_least
     """cfot.world.allocation_settings: on the ideal plant (no lines: a span is only where an ASV is put) the side
     tensions keep above taut_tension (0.1 N, taut); on the coupled plant (a taut real line is a spring of 1210 N/m
     on the ASV's position error) above slack_floor (0.0222 N, span 0.755 m: slack, but not down to D_H,min's
-    0.011 N at 0.740 m, where 0.01 N moves a span by 1 cm); on both the ASVs start at the knee's 0.76 m spans."""
+    0.011 N at 0.740 m: from 0.011 to 0.022 N a span moves 1.5 cm); on both the ASVs start at the knee's 0.76 m spans."""
     from cfot.config import load_config
     from cfot.world import allocation_settings, build_world, rest_offsets
 
