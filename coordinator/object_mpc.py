@@ -19,7 +19,7 @@ from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import Encounter, moving_halfplanes, tangent_halfplanes
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
-from cfot.optim.velocity_filter import FilteredInput, filter_velocity
+from cfot.optim.velocity_filter import FilteredInput, VelocityRows, filter_velocity
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.reference import Reference
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
@@ -39,6 +39,7 @@ class ObjectSettings:
     clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
     velocity_margin: float = 0.01  # m/s kept inside the ASVs' sway limits at their formation points
     sideslip_limit: float = 0.05  # m/s of sway the object may plan (ObjectController._sideslip_rows)
+    turn_margin: float = 1.0  # an inside ASV's surge u - r o_y kept >= turn_margin |r o_y| (ObjectController._formation_velocity_rows)
     slack: SlackPenalty = field(default_factory=SlackPenalty)
     # Table 2's velocity box: its slack a hundred times dearer than a clearance's, so that a plan
     # breaks it only where nothing else gives (its rows' multipliers stay under 1e6 here).
@@ -134,6 +135,7 @@ class ObjectController:
         # The current on the object (and the lines' errors on the coupled plant), from each sample's prediction error.
         self.disturbance = DisturbanceEstimate(model.hull, disturbance)
         self._drift_now: np.ndarray | None = None  # [6] the disturbance estimate's change of the state over this sample
+        self._formation_rows: VelocityRows | None = None  # the ASVs' formation points one sample on, in their box
         model.prepare(settings.horizon, tracking=False)  # its compiled call, now rather than in the first step
 
     @property
@@ -169,11 +171,31 @@ class ObjectController:
         """The first force of a plan changed as little as possible so that the object's velocity
         one sample on, on the nonlinear model (and the disturbance estimate), stays in Table 2's
         box (``cfot.optim.velocity_filter``): the plan bounds its linearised prediction only,
-        and a plan that stops the object at u = 0 put it at u = -0.0006 m/s in the plant."""
+        and a plan that stops the object at u = 0 put it at u = -0.0006 m/s in the plant.
+
+        Once :meth:`prepare` has placed the ASVs, the velocities of their formation points
+        one sample on, nu_i = [u - r o_y, v + r o_x], are held in the ASVs' surge and sway
+        limits too (the rows of :meth:`_formation_velocity_rows`, the turn's margin included,
+        without ``velocity_margin``): an object that comes to rest while it still turns takes
+        the ASV on the inside of the turn astern with it. Measured on Rotterdam's coupled
+        plant in a current from the east: the object arrived at u = 0.0013 m/s turning at
+        -0.0028 rad/s, and ASV 2, 0.62 m to port, at -0.0005 m/s.
+        """
         return filter_velocity(
             self.model, state, force, self.force_lower, self.force_upper,
-            self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now,
+            self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now, rows=self._formation_rows,
         )
+
+    def _formation_velocity_bounds(self, offsets: np.ndarray) -> VelocityRows:
+        """The ASVs' surge and sway at body offsets [N, 2] as rows on the object's velocity, in Table 2's limits."""
+        lo = np.asarray(self.asv_limits.velocity_min, float)
+        hi = np.asarray(self.asv_limits.velocity_max, float)
+        normals, lower, upper = [], [], []
+        for ox, oy in np.asarray(offsets, float):
+            normals += [[1.0, 0.0, -(1.0 + self.settings.turn_margin) * oy], [0.0, 1.0, ox]]
+            lower += [lo[0], lo[1]]
+            upper += [hi[0], hi[1]]
+        return VelocityRows(np.array(normals), np.array(lower), np.array(upper))
 
     def observe(self, state: np.ndarray) -> None:
         """The object's measured state: the disturbance estimate learns from the last sample's prediction error."""
@@ -197,6 +219,7 @@ class ObjectController:
         predicted_xy: np.ndarray | None = None,
     ) -> None:
         """Build this step's QP about ``lin`` (from :meth:`linearise`). ``offsets`` [H, N, 2] place the ASVs for h_i."""
+        self._formation_rows = self._formation_velocity_bounds(offsets[0])
         H, s, lim = self.horizon, self.settings, self.limits
         asv_safety = self.asv_safety
         xy = lin.states[1:, :2] if predicted_xy is None else predicted_xy
@@ -274,10 +297,19 @@ class ObjectController:
         bound, the formation 2.7 cm off and the negotiation at its cap for 25 steps). Rows
         on the object's state: u - r o_y within [u_min, u_max - ``velocity_margin``], and
         v + r o_x within the sway limits less ``velocity_margin``, all at the velocity box's
-        price. The lower surge row has no margin: with u_min = 0 a margin would forbid the transport to
+        price. The lower surge row has no fixed margin: with u_min = 0 a margin would forbid the transport to
         stop (it crept on at the margin's speed past every point where its reference
-        waited, and stopped dead when the reference went on without it). The ASVs' own
-        velocity filter holds u >= 0 in the plant.
+        waited, and stopped dead when the reference went on without it). It has one in
+        proportion to the turn, u - (1 + ``turn_margin``) r o_y >= u_min, which vanishes
+        with r: the object stops turning before it stops, so that an error in its yaw rate
+        of up to ``turn_margin`` times the planned one leaves the inside ASV ahead (on the
+        outside ASV the row is implied by u >= 0). Without it, Rotterdam's coupled plant in
+        a current from the east or west planned the inside ASV's row at zero as the object
+        came to rest still turning at 0.002 rad/s; the lines turned it 30 % faster than its
+        model (0.0025 against 0.0019 rad/s), and that ASV arrived at -0.0005 m/s. At
+        ``turn_margin`` 0.5 it arrived at -0.0001 m/s, at 1.0 ahead. The ASVs' own velocity
+        filter holds u >= 0 in the plant, and the object's filter holds these rows (without
+        ``velocity_margin``) one sample on.
         """
         H = self.horizon
         lo = np.asarray(self.asv_limits.velocity_min)
@@ -289,8 +321,9 @@ class ObjectController:
             zero = np.zeros(H)
             one = np.ones(H)
             surge = np.stack([zero, zero, zero, one, zero, -oy], axis=1)
+            inside = np.stack([zero, zero, zero, one, zero, -(1.0 + self.settings.turn_margin) * oy], axis=1)
             sway = np.stack([zero, zero, zero, zero, one, ox], axis=1)
-            for normal, bound in ((surge, lo[0]), (-surge, -hi[0] + margin), (sway, lo[1] + margin), (-sway, -hi[1] + margin)):
+            for normal, bound in ((inside, lo[0]), (-surge, -hi[0] + margin), (sway, lo[1] + margin), (-sway, -hi[1] + margin)):
                 steps.append(np.arange(H))
                 normals.append(normal)
                 bounds.append(np.full(H, bound))

@@ -5,13 +5,15 @@ velocity filter on the nonlinear model before it is allocated."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from cfot.config import load_config
 from cfot.optim.avoidance import Encounter
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
-from cfot.coordinator.object_mpc import formation_poses
+from cfot.coordinator.object_mpc import ObjectController, formation_poses
 from cfot.world import build_coordinator, build_world, rest_offsets
 
 
@@ -87,3 +89,66 @@ def test_the_plan_keeps_every_asv_within_its_speed_on_the_outside_of_a_turn(worl
     u, r = plan.states[1:, 3], plan.states[1:, 5]
     fastest = max(float(np.max(u - r * offsets[0, i, 1])) for i in range(offsets.shape[1]))
     assert fastest <= ASV_LIMITS.velocity_max[0] + 1e-6, f"an ASV would need {fastest:.4f} m/s"
+
+
+def _coming_to_rest_while_turning(world, ctrl, speed: float = 0.02):
+    """Prepare ``ctrl`` for an object making way at ``speed`` and turning to port at 0.004 rad/s,
+    its reference at rest 1 cm ahead and turned 0.05 rad further to port: it has to stop
+    while it still turns, with ASV 2 (to port) on the inside of the turn. Returns the
+    state, the ASVs' offsets [H, N, 2] and the ASVs' targets."""
+    H = ctrl.horizon
+    state = np.array([0.0, 0.0, 0.0, speed, 0.0, -0.004])
+    lin = ctrl.linearise(state, np.zeros((H, 3)))
+    reference = np.zeros((H, 6))
+    reference[:, 0] = 0.01
+    reference[:, 2] = -0.05
+    offsets = np.broadcast_to(rest_offsets(world), (H, world.geometry.n_asv, 2))
+    none = np.zeros((0, H, 2))
+    ctrl.prepare(lin, reference, np.zeros((H, 3)), offsets, [], none, none, np.zeros(0))
+    return state, offsets, formation_poses(reference[:, :3], offsets)
+
+
+def _inside_surge(states: np.ndarray, offsets: np.ndarray, margin: float) -> float:
+    """The least u - (1 + margin) r o_y over the states [K, 6] and the ASVs at offsets [N, 2]."""
+    u, r = states[:, 3], states[:, 5]
+    return min(float(np.min(u - (1.0 + margin) * r * oy)) for oy in offsets[:, 1])
+
+
+def test_an_object_coming_to_rest_while_turning_plans_to_stop_turning_first(world, coordinator):
+    """The inside ASV's surge u - r o_y is planned at least ``turn_margin`` |r o_y| above
+    zero, so that the object stops turning before it stops, and an error in its yaw rate
+    does not take that ASV astern (Rotterdam's coupled plant in a current from the east:
+    the lines turned the object 30 % faster than planned as it came to rest, and ASV 2
+    arrived at -0.0005 m/s). Without the margin the same plan is at zero or below."""
+    ctrl = coordinator.controller
+    margin = ctrl.settings.turn_margin
+    assert margin > 0.0
+    state, offsets, targets = _coming_to_rest_while_turning(world, ctrl)
+    plan = ctrl.solve(targets)
+    assert _inside_surge(plan.states[1:], offsets[0], margin) >= -1e-6
+    assert np.abs(plan.states[-1, 3:]).max() < 0.005, f"the object should come to rest: {plan.states[-1, 3:]}"
+    bare = ObjectController(ctrl.model, ctrl.force_lower, ctrl.force_upper, replace(ctrl.settings, turn_margin=0.0))
+    _, _, targets = _coming_to_rest_while_turning(world, bare)
+    unguarded = bare.solve(targets)
+    assert _inside_surge(unguarded.states[1:], offsets[0], margin) < -1e-4, "the case should need the margin"
+
+
+def test_the_object_filter_keeps_the_inside_asv_ahead_one_sample_on(world, coordinator):
+    """A braking force that keeps the object's own surge in Table 2's box but would, on the
+    object's model, put the inside ASV's formation point within the turn's margin of going
+    astern is changed until it does not; a force that keeps it clear is passed unchanged."""
+    ctrl = coordinator.controller
+    margin = ctrl.settings.turn_margin
+    state, offsets, _ = _coming_to_rest_while_turning(world, ctrl, speed=0.016)
+    braking = np.array([ctrl.force_lower[0], 0.0, 0.0])
+    assert ctrl.model.step(state, braking)[3] > 0.0, "the object's own surge stays in its box"
+    assert _inside_surge(ctrl.model.step(state, braking)[None], offsets[0], margin) < 0.0
+    filtered = ctrl.filtered(state, braking)
+    assert filtered.corrected and filtered.feasible
+    assert _inside_surge(ctrl.model.step(state, filtered.tau)[None], offsets[0], margin) >= 0.0
+    assert np.all(filtered.tau >= ctrl.force_lower - 1e-9) and np.all(filtered.tau <= ctrl.force_upper + 1e-9)
+    coasting = np.zeros(3)
+    assert _inside_surge(ctrl.model.step(state, coasting)[None], offsets[0], margin) > 0.0
+    kept = ctrl.filtered(state, coasting)
+    assert not kept.corrected
+    np.testing.assert_array_equal(kept.tau, coasting)

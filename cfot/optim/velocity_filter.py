@@ -30,6 +30,15 @@ INSIDE = 1e-7  # m/s, rad/s: the filter aims this far inside the box, so roundin
 
 
 @dataclass(frozen=True)
+class VelocityRows:
+    """Bounds on linear combinations of the next velocity: lower <= normals @ nu <= upper."""
+
+    normals: np.ndarray  # [m, 3]
+    lower: np.ndarray  # [m]
+    upper: np.ndarray  # [m]
+
+
+@dataclass(frozen=True)
 class FilteredInput:
     tau: np.ndarray  # [3] the input to apply
     corrected: bool  # the MPC's input would have left the box and was changed
@@ -46,31 +55,38 @@ def filter_velocity(
     velocity_upper: np.ndarray,
     iterations: int = 4,
     drift: np.ndarray | None = None,
+    rows: VelocityRows | None = None,
 ) -> FilteredInput:
     """``tau`` [3] changed as little as possible so that the model's velocity one sample on stays in the box.
 
     ``drift`` [6], if given, is the disturbance estimate's change of the state over the
     sample (``cfot.optim.disturbance``): the model's next velocity is then g(x, tau) + drift's.
+    ``rows``, if given, are further bounds on that velocity, held with the box.
     """
     offset = np.zeros(3) if drift is None else np.asarray(drift, float)[3:]
+    A = np.eye(3)
     lo = np.asarray(velocity_lower, float) + INSIDE
     hi = np.asarray(velocity_upper, float) - INSIDE
+    if rows is not None:
+        A = np.vstack([A, rows.normals])
+        lo = np.concatenate([lo, rows.lower + INSIDE])
+        hi = np.concatenate([hi, rows.upper - INSIDE])
     t_lo, t_hi = np.asarray(tau_lower, float), np.asarray(tau_upper, float)
     tau0 = np.clip(np.asarray(tau, float), t_lo, t_hi)
     current = tau0
     if not np.all(np.isfinite(state)) or not np.all(np.isfinite(tau0)):
         return FilteredInput(current, False, False)
     nu = model.step(state, current)[3:] + offset
-    if np.all(nu >= lo - INSIDE) and np.all(nu <= hi + INSIDE):
+    if _inside(A @ nu, lo, hi):
         return FilteredInput(current, False, True)
     for _ in range(iterations):
         _, _, B = model.jacobians(state, current)
-        Bv = B[3:, :]
-        # variables d = tau' - tau0; rows Bv (tau0 + d - current) within [lo - nu, hi - nu]
+        Bv = A @ B[3:, :]
+        # variables d = tau' - tau0; rows A Bv (tau0 + d - current) within [lo - A nu, hi - A nu]
         shift = Bv @ (tau0 - current)
         qp = QP(
             P=np.eye(3), q=np.zeros(3), C=Bv,
-            l=lo - nu - shift, u=hi - nu - shift,
+            l=lo - A @ nu - shift, u=hi - A @ nu - shift,
             lb=t_lo - tau0, ub=t_hi - tau0,
         )
         try:
@@ -79,18 +95,22 @@ def filter_velocity(
             break
         current = tau0 + d
         nu = model.step(state, current)[3:] + offset
-        if np.all(nu >= lo - INSIDE) and np.all(nu <= hi + INSIDE):
+        if _inside(A @ nu, lo, hi):
             return FilteredInput(current, True, True)
     # No input in the thrust box holds the box: the one that comes closest (brake hardest).
-    best = _closest(model, state, tau0, t_lo, t_hi, lo, hi, offset)
+    best = _closest(model, state, tau0, t_lo, t_hi, A, lo, hi, offset)
     return FilteredInput(best, True, False)
 
 
-def _closest(model, state, tau0, t_lo, t_hi, lo, hi, offset) -> np.ndarray:
-    """The thrust-box input minimising the velocity's violation of the box, linearised at tau0."""
-    nu = model.step(state, tau0)[3:] + offset
+def _inside(values: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    return bool(np.all(values >= lo - INSIDE) and np.all(values <= hi + INSIDE))
+
+
+def _closest(model, state, tau0, t_lo, t_hi, A, lo, hi, offset) -> np.ndarray:
+    """The thrust-box input minimising the velocity's violation of its bounds, linearised at tau0."""
+    nu = A @ (model.step(state, tau0)[3:] + offset)
     _, _, B = model.jacobians(state, tau0)
-    Bv = B[3:, :]
+    Bv = A @ B[3:, :]
     target = np.clip(nu, lo, hi)
     # least squares |Bv d - (target - nu)| over the box, by a QP in d with a small proximal term
     qp = QP(P=Bv.T @ Bv + 1e-9 * np.eye(3), q=-Bv.T @ (target - nu), C=np.zeros((0, 3)), l=np.zeros(0), u=np.zeros(0), lb=t_lo - tau0, ub=t_hi - tau0)
