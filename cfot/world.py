@@ -183,7 +183,8 @@ def build_coordinator(w: World) -> Coordinator:
     config = w.config
     allocation = ALLOCATIONS[config.configuration](w.geometry, MODEL_SCALE, allocation_settings(config), config.object.horizon)
     lo, hi = allocation.envelope()
-    controller = ObjectController(w.object_model, lo, hi, config.object, config.admm, OBJECT_LIMITS, disturbance=disturbance_settings(config))
+    settings = config.object.on_plant(config.plant)
+    controller = ObjectController(w.object_model, lo, hi, settings, config.admm, OBJECT_LIMITS, disturbance=disturbance_settings(config))
     return Coordinator(controller, allocation, w.reference, w.encounters, w.moving_obstacles, config.admm, w.geometry.n_asv)
 
 

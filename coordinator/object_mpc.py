@@ -11,6 +11,8 @@ rho/2 |eta_i + u_i - h_i(eta*)|^2 with the formation map h_i linearised in yaw.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +25,10 @@ from cfot.optim.velocity_filter import FilteredInput, VelocityRows, filter_veloc
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.reference import Reference
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
+
+
+#: On which plants ObjectSettings.turn_margin applies.
+TURN_MARGIN_PLANTS = ("coupled", "both", "none")
 
 
 @dataclass(frozen=True)
@@ -40,15 +46,36 @@ class ObjectSettings:
     velocity_margin: float = 0.01  # m/s kept inside the ASVs' sway limits at their formation points
     sideslip_limit: float = 0.05  # m/s of sway the object may plan (ObjectController._sideslip_rows)
     turn_margin: float = 1.0  # an inside ASV's surge u - r o_y kept >= turn_margin |r o_y| (ObjectController._formation_velocity_rows)
+    turn_margin_plants: str = "coupled"  # on which plants it applies (0 on the others): one of TURN_MARGIN_PLANTS
     slack: SlackPenalty = field(default_factory=SlackPenalty)
     # Table 2's velocity box: its slack a hundred times dearer than a clearance's, so that a plan
     # breaks it only where nothing else gives (its rows' multipliers stay under 1e6 here).
     velocity_slack: SlackPenalty = field(default_factory=lambda: SlackPenalty(1e6, 1e6))
     sideslip_slack: SlackPenalty = field(default_factory=SlackPenalty)  # the sideslip limit's rows
 
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.turn_margin) and self.turn_margin >= 0.0):
+            raise ValueError(f"object.turn_margin must be a finite number >= 0, got {self.turn_margin!r}")
+        if self.turn_margin_plants not in TURN_MARGIN_PLANTS:
+            raise ValueError(f"object.turn_margin_plants must be one of {TURN_MARGIN_PLANTS}, got {self.turn_margin_plants!r}")
+
     def weights(self) -> np.ndarray:
         """The tracking weight of the state [north, east, yaw, u, v, r]."""
         return 1.0 / np.asarray(self.pose_scale + self.velocity_scale, float) ** 2
+
+    def on_plant(self, plant: str) -> "ObjectSettings":
+        """These settings as a run on ``plant`` ("ideal" or "coupled") uses them: ``turn_margin`` 0
+        where ``turn_margin_plants`` does not name it.
+
+        The margin covers the object's yaw rate differing from its model's. On the ideal
+        plant it does not (the object receives the allocated force, and its plant is the
+        controllers' model), so there the margin only costs room: harbour 100108 (a hairpin
+        turn beside a disc, towline configuration) stalled at rest against the disc's rows,
+        unable to turn without first making way towards it, where without the margin it
+        reached the goal."""
+        if self.turn_margin_plants in ("both", plant):
+            return self
+        return dataclasses.replace(self, turn_margin=0.0)
 
 
 class ReferenceClock:

@@ -13,7 +13,7 @@ import pytest
 from cfot.config import load_config
 from cfot.optim.avoidance import Encounter
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
-from cfot.coordinator.object_mpc import ObjectController, formation_poses
+from cfot.coordinator.object_mpc import ObjectController, ObjectSettings, formation_poses
 from cfot.world import build_coordinator, build_world, rest_offsets
 
 
@@ -25,6 +25,17 @@ def world():
 @pytest.fixture(scope="module")
 def coordinator(world):
     return build_coordinator(world)
+
+
+@pytest.fixture(scope="module")
+def coupled_world():
+    """Rotterdam, towline configuration, on the coupled plant: where the turn's margin applies."""
+    return build_world(load_config("rotterdam", "towline", "coupled"))
+
+
+@pytest.fixture(scope="module")
+def coupled_coordinator(coupled_world):
+    return build_coordinator(coupled_world)
 
 
 def test_a_force_that_would_take_the_object_astern_is_changed_to_stop_it_at_zero(coordinator):
@@ -114,32 +125,32 @@ def _inside_surge(states: np.ndarray, offsets: np.ndarray, margin: float) -> flo
     return min(float(np.min(u - (1.0 + margin) * r * oy)) for oy in offsets[:, 1])
 
 
-def test_an_object_coming_to_rest_while_turning_plans_to_stop_turning_first(world, coordinator):
+def test_an_object_coming_to_rest_while_turning_plans_to_stop_turning_first(coupled_world, coupled_coordinator):
     """The inside ASV's surge u - r o_y is planned at least ``turn_margin`` |r o_y| above
     zero, so that the object stops turning before it stops, and an error in its yaw rate
     does not take that ASV astern (Rotterdam's coupled plant in a current from the east:
     the lines turned the object 30 % faster than planned as it came to rest, and ASV 2
     arrived at -0.0005 m/s). Without the margin the same plan is at zero or below."""
-    ctrl = coordinator.controller
+    ctrl = coupled_coordinator.controller
     margin = ctrl.settings.turn_margin
     assert margin > 0.0
-    state, offsets, targets = _coming_to_rest_while_turning(world, ctrl)
+    state, offsets, targets = _coming_to_rest_while_turning(coupled_world, ctrl)
     plan = ctrl.solve(targets)
     assert _inside_surge(plan.states[1:], offsets[0], margin) >= -1e-6
     assert np.abs(plan.states[-1, 3:]).max() < 0.005, f"the object should come to rest: {plan.states[-1, 3:]}"
     bare = ObjectController(ctrl.model, ctrl.force_lower, ctrl.force_upper, replace(ctrl.settings, turn_margin=0.0))
-    _, _, targets = _coming_to_rest_while_turning(world, bare)
+    _, _, targets = _coming_to_rest_while_turning(coupled_world, bare)
     unguarded = bare.solve(targets)
     assert _inside_surge(unguarded.states[1:], offsets[0], margin) < -1e-4, "the case should need the margin"
 
 
-def test_the_object_filter_keeps_the_inside_asv_ahead_one_sample_on(world, coordinator):
+def test_the_object_filter_keeps_the_inside_asv_ahead_one_sample_on(coupled_world, coupled_coordinator):
     """A braking force that keeps the object's own surge in Table 2's box but would, on the
     object's model, put the inside ASV's formation point within the turn's margin of going
     astern is changed until it does not; a force that keeps it clear is passed unchanged."""
-    ctrl = coordinator.controller
+    ctrl = coupled_coordinator.controller
     margin = ctrl.settings.turn_margin
-    state, offsets, _ = _coming_to_rest_while_turning(world, ctrl, speed=0.016)
+    state, offsets, _ = _coming_to_rest_while_turning(coupled_world, ctrl, speed=0.016)
     braking = np.array([ctrl.force_lower[0], 0.0, 0.0])
     assert ctrl.model.step(state, braking)[3] > 0.0, "the object's own surge stays in its box"
     assert _inside_surge(ctrl.model.step(state, braking)[None], offsets[0], margin) < 0.0
@@ -152,3 +163,18 @@ def test_the_object_filter_keeps_the_inside_asv_ahead_one_sample_on(world, coord
     kept = ctrl.filtered(state, coasting)
     assert not kept.corrected
     np.testing.assert_array_equal(kept.tau, coasting)
+
+
+def test_the_turns_margin_applies_on_the_plants_it_names():
+    """By default on the coupled plant only: the ideal plant's object follows the controllers'
+    model, so it has no yaw error for the margin to cover. A scenario's [object] table can
+    name either plant, both or none; anything else is refused, naming the key."""
+    assert build_coordinator(build_world(load_config("rotterdam", "towline", "coupled"))).controller.settings.turn_margin == 1.0
+    assert build_coordinator(build_world(load_config("rotterdam", "towline", "ideal"))).controller.settings.turn_margin == 0.0
+    settings = ObjectSettings(turn_margin=0.7, turn_margin_plants="both")
+    assert settings.on_plant("ideal").turn_margin == 0.7 and settings.on_plant("coupled").turn_margin == 0.7
+    assert ObjectSettings(turn_margin_plants="none").on_plant("coupled").turn_margin == 0.0
+    with pytest.raises(ValueError, match="turn_margin_plants"):
+        ObjectSettings(turn_margin_plants="sometimes")
+    with pytest.raises(ValueError, match="turn_margin"):
+        ObjectSettings(turn_margin=-1.0)
