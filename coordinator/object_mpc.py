@@ -71,8 +71,8 @@ class ObjectSettings:
         plant it does not (the object receives the allocated force, and its plant is the
         controllers' model), so there the margin only costs room: harbour 100108 (a hairpin
         turn beside a disc, towline configuration) stalled at rest against the disc's rows,
-        unable to turn without first making way towards it, where without the margin it
-        reached the goal."""
+        unable (as far as its geometry shows) to turn without first making way towards it,
+        where without the margin it reached the goal."""
         if self.turn_margin_plants in ("both", plant):
             return self
         return dataclasses.replace(self, turn_margin=0.0)
@@ -103,6 +103,18 @@ class ReferenceClock:
             nearest = self.reference.closest_index(position, around=self.index, span=50)
             self.index = min(self.index + 1, nearest + self.lead, len(self.reference.t) - 1)
         return self.index
+
+
+def formation_velocity_normals(offsets: np.ndarray, turn_margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normals [..., 3] on the object's body velocity [u, v, r] for ASVs at body offsets [..., 2]:
+    the surge u - r o_y, the same with the turn's margin u - (1 + turn_margin) r o_y (the row
+    its lower bound is held on), and the sway v + r o_x."""
+    ox, oy = offsets[..., 0], offsets[..., 1]
+    one, zero = np.ones_like(ox), np.zeros_like(ox)
+    surge = np.stack([one, zero, -oy], axis=-1)
+    inside = np.stack([one, zero, -(1.0 + turn_margin) * oy], axis=-1)
+    sway = np.stack([zero, one, ox], axis=-1)
+    return surge, inside, sway
 
 
 def formation_poses(poses: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -214,15 +226,17 @@ class ObjectController:
         )
 
     def _formation_velocity_bounds(self, offsets: np.ndarray) -> VelocityRows:
-        """The ASVs' surge and sway at body offsets [N, 2] as rows on the object's velocity, in Table 2's limits."""
+        """The rows of :meth:`_formation_velocity_rows` for the ASVs at body offsets [N, 2], on the
+        object's velocity one sample on, in Table 2's limits (without ``velocity_margin``)."""
         lo = np.asarray(self.asv_limits.velocity_min, float)
         hi = np.asarray(self.asv_limits.velocity_max, float)
-        normals, lower, upper = [], [], []
-        for ox, oy in np.asarray(offsets, float):
-            normals += [[1.0, 0.0, -(1.0 + self.settings.turn_margin) * oy], [0.0, 1.0, ox]]
-            lower += [lo[0], lo[1]]
-            upper += [hi[0], hi[1]]
-        return VelocityRows(np.array(normals), np.array(lower), np.array(upper))
+        surge, inside, sway = formation_velocity_normals(np.asarray(offsets, float), self.settings.turn_margin)
+        n = len(surge)
+        return VelocityRows(
+            np.vstack([inside, surge, sway]),
+            np.concatenate([np.full(n, lo[0]), np.full(n, -np.inf), np.full(n, lo[1])]),
+            np.concatenate([np.full(n, np.inf), np.full(n, hi[0]), np.full(n, hi[1])]),
+        )
 
     def observe(self, state: np.ndarray) -> None:
         """The object's measured state: the disturbance estimate learns from the last sample's prediction error."""
@@ -343,13 +357,9 @@ class ObjectController:
         hi = np.asarray(self.asv_limits.velocity_max)
         margin = self.settings.velocity_margin
         steps, normals, bounds = [], [], []
+        on_state = lambda n: np.concatenate([np.zeros((H, 3)), n], axis=1)  # noqa: E731  [H, 3] on nu -> [H, 6] on the state
         for i in range(offsets.shape[1]):
-            ox, oy = offsets[:, i, 0], offsets[:, i, 1]
-            zero = np.zeros(H)
-            one = np.ones(H)
-            surge = np.stack([zero, zero, zero, one, zero, -oy], axis=1)
-            inside = np.stack([zero, zero, zero, one, zero, -(1.0 + self.settings.turn_margin) * oy], axis=1)
-            sway = np.stack([zero, zero, zero, zero, one, ox], axis=1)
+            surge, inside, sway = map(on_state, formation_velocity_normals(offsets[:, i], self.settings.turn_margin))
             for normal, bound in ((inside, lo[0]), (-surge, -hi[0] + margin), (sway, lo[1] + margin), (-sway, -hi[1] + margin)):
                 steps.append(np.arange(H))
                 normals.append(normal)
