@@ -25,6 +25,7 @@ broadcast predictions and (33) obstacles, the last three soft with penalised sla
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,6 +52,7 @@ class AsvSettings:
     pose_scale: tuple[float, float, float] = (0.01, 0.01, 0.005)  # m, m, rad: Bryson scales of the pose tracking
     velocity_scale: tuple[float, float, float] = (0.1, 0.1, 0.05)  # m/s, m/s, rad/s: velocity tracking
     input_scale: float = 1.0  # the input weight is input_scale / force_max^2 (relative to feed-forward)
+    input_rate_scale: float = 0.0  # the weight of the input's change per sample is input_rate_scale / force_max^2 (0: none)
     formation_tolerance: tuple[float, float] = (0.01, 0.01)  # m, eps_con (surge, sway axes of the object)
     separation_distance: float = 1.255 / 2  # m, d_ij,safe: centre to centre
     obstacle_reach: float = 25.0  # m: half-planes only where the prediction comes this close to a static disc
@@ -58,12 +60,20 @@ class AsvSettings:
     clearance_margin: float = 0.1  # m added to the safety distance in the plan, for the linearisation's error
     slack: SlackPenalty = field(default_factory=SlackPenalty)
 
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.input_rate_scale) and self.input_rate_scale >= 0):
+            raise ValueError(f"AsvSettings.input_rate_scale must be a finite number >= 0, got {self.input_rate_scale!r}")
+
     def weights(self) -> np.ndarray:
         """The tracking weight of the pose [north, east, yaw]."""
         return 1.0 / np.asarray(self.pose_scale, float) ** 2
 
     def velocity_weights(self) -> np.ndarray:
         return 1.0 / np.asarray(self.velocity_scale, float) ** 2
+
+    def rate_weights(self, force_max) -> np.ndarray | None:
+        """The weight [3] of the input's change per sample, or None where it has none."""
+        return self.input_rate_scale / np.asarray(force_max, float) ** 2 if self.input_rate_scale > 0 else None
 
 
 class AsvController(FaultCount):
@@ -88,6 +98,7 @@ class AsvController(FaultCount):
         self.R = settings.input_scale / np.asarray(limits.force_max, float) ** 2
         self.rho = np.asarray(admm.rho, float)
         self._inputs = np.zeros((H, 3))  # the last plan's inputs, the seed of the next step
+        self._last_tau = np.zeros(3)  # the input commanded last (the rate term's start)
         self._seed_states: np.ndarray | None = None  # [H, 6] the last plan's states x(0..H-1) of the next step
         self._seed_model: Linearisation | None = None  # its Jacobians give the feedback that holds the seed to them
         self._dual = np.zeros((H, 3))
@@ -201,6 +212,7 @@ class AsvController(FaultCount):
             consensus=[ConsensusTerm(eye, np.zeros((H, 3)), self.Q + self.rho)],
             halfplanes=halfplanes,
             box_penalties=[s.slack],
+            rate_weight=s.rate_weights(lim.force_max),
         )
         self._origin = state[:3].copy()
 
@@ -230,6 +242,7 @@ class AsvController(FaultCount):
             input_lower=tau_min,
             input_upper=tau_max,
             boxes=[box],
+            last_input=self._last_tau,
         )
         self._qp.warm = warm
         self._others_frame = np.asarray(word.object_states[1:, :3], float).copy()
@@ -357,6 +370,7 @@ class AsvController(FaultCount):
             self._fail("the velocity filter's input is not finite")
             tau = np.clip(np.nan_to_num(plan.first_input, nan=0.0), lo, hi)
         self._applied = None
+        self._last_tau = np.asarray(tau, float).copy()
         if applied and not elapsed:
             _, _, B = self.model.jacobians(state, tau)
             self.disturbance.remember(self.model.step(state, tau), B, state)

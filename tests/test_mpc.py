@@ -323,3 +323,26 @@ def test_a_consensus_weight_changed_in_place_equals_the_qp_built_with_it(lin):
     np.testing.assert_allclose(a.P, b.P, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(a.q, b.q, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(changed.solve([target]).inputs, built.solve([target]).inputs, atol=1e-9)
+
+
+def test_the_input_rate_term_is_the_least_squares_of_the_changes_from_the_last_input(lin):
+    """With a rate weight W and the input applied last, the QP's inputs solve the normal equations of the
+    tracking and input terms plus 1/2 sum_l |tau(l) - tau(l-1)|_W^2, tau(-1) the last input."""
+    ref = reference(lin)
+    W = np.array([2.0, 3.0, 5.0])
+    last = np.array([0.7, -0.4, 0.1])
+    plan = build(lin, ref, rate_weight=W, last_input=last).solve()
+    S, seed = prediction_matrices(lin)
+    Sf = S.reshape(6 * H, 3 * H)
+    Qf, Rf, Wf = np.tile(Q, H), np.tile(R, H), np.tile(W, H)
+    D = np.eye(3 * H) - np.eye(3 * H, k=-3)
+    change = D @ lin.inputs.ravel()
+    change[:3] -= last
+    normal = Sf.T @ (Qf[:, None] * Sf) + np.diag(Rf) + D.T @ (Wf[:, None] * D)
+    rhs = -(Sf.T @ (Qf * (seed - ref).ravel())) - Rf * lin.inputs.ravel() - D.T @ (Wf * change)
+    expected = lin.inputs + np.linalg.solve(normal, rhs).reshape(H, 3)
+    np.testing.assert_allclose(plan.inputs, expected, rtol=1e-8, atol=1e-8)
+    without = build(lin, ref).solve()
+    assert np.max(np.abs(plan.inputs - without.inputs)) > 1e-2  # the term acts
+    heavy = build(lin, ref, rate_weight=np.full(3, 1e8), last_input=last).solve()
+    np.testing.assert_allclose(heavy.inputs, np.tile(last, (H, 1)), atol=1e-3)  # held at the last input

@@ -5,6 +5,7 @@ delta = U - U_seed:  x(l) = x_seed(l) + S_l delta.  The decision vector is
 ``[delta (3H), slack (one per soft-constraint group)]`` and the cost is
 
     1/2 sum_l |x(l) - x_ref(l)|_Q^2 + 1/2 sum_l |tau(l-1) - tau_ff(l-1)|_R^2
+  + 1/2 sum_l |tau(l-1) - tau(l-2)|_W^2                         (input rate; tau(-1) applied last)
   + 1/2 sum_terms sum_l |G_l eta(l) + c_l - t_l|_rho^2          (ADMM consensus terms)
   + sum_groups (w1 s + 1/2 w2 s^2)                                (penalised slack)
 
@@ -225,6 +226,13 @@ class HorizonStructure:
     first_box_group: int
     consensus_maps: list[ConsensusMap]
     halfplane_rows: list[tuple[int, int]] = field(default_factory=list)  # (first row, count) of each half-plane set
+    rate_weight: np.ndarray | None = None  # [3H]: W of the input's change per step, tiled (None: no rate term)
+
+
+def _rate_matrix(H: int) -> np.ndarray:
+    """[3H, 3H]: D with (D U)(l) = tau(l) - tau(l-1), the first row's tau(-1) left out (it is a constant)."""
+    n = 3 * H
+    return np.eye(n) - np.eye(n, k=-3)
 
 
 def build_horizon_qp(
@@ -241,13 +249,15 @@ def build_horizon_qp(
     consensus: list[ConsensusTerm] = (),
     halfplanes: list[HalfPlanes] = (),
     boxes: list[FrameBox] = (),
+    rate_weight: np.ndarray | None = None,
+    last_input: np.ndarray | None = None,
 ) -> HorizonQP:
     """Assemble the condensed QP of one vessel over one horizon (see the module doc)."""
     structure = horizon_structure(
         lin, tracking_weight, input_weight, velocity_lower, velocity_upper, velocity_penalty,
-        consensus, halfplanes, [box.penalty for box in boxes],
+        consensus, halfplanes, [box.penalty for box in boxes], rate_weight,
     )
-    return complete(structure, reference_state, input_reference, input_lower, input_upper, boxes)
+    return complete(structure, reference_state, input_reference, input_lower, input_upper, boxes, last_input)
 
 
 def horizon_structure(
@@ -260,8 +270,13 @@ def horizon_structure(
     consensus: list[ConsensusTerm] = (),
     halfplanes: list[HalfPlanes] = (),
     box_penalties: list[SlackPenalty] = (),
+    rate_weight: np.ndarray | None = None,
 ) -> HorizonStructure:
-    """The Hessian, the velocity and half-plane rows, the consensus maps (``boxes`` come in :func:`complete`)."""
+    """The Hessian, the velocity and half-plane rows, the consensus maps (``boxes`` come in :func:`complete`).
+
+    ``rate_weight`` [3]: W of the input rate term, whose first step is measured from the
+    input applied last (given to :func:`complete`); None, no such term.
+    """
     H = lin.inputs.shape[0]
     n_u = 3 * H
     _check("tracking_weight", np.asarray(tracking_weight), (6,))
@@ -283,6 +298,14 @@ def horizon_structure(
     # Input: 1/2 |tau_seed + delta - tau_ff|_R^2.
     R = np.tile(np.asarray(input_weight, float), H)
     P[np.arange(n_u), np.arange(n_u)] += R
+
+    # Input rate: 1/2 |D (tau_seed + delta) - e tau_last|_W^2.
+    W = None
+    if rate_weight is not None:
+        _check("rate_weight", np.asarray(rate_weight), (3,))
+        W = np.tile(np.asarray(rate_weight, float), H)
+        D = _rate_matrix(H)
+        P[:n_u, :n_u] += D.T @ (D * W[:, None])
 
     # Consensus terms: fixed Hessian part now, the linear part per iteration.
     maps = []
@@ -329,7 +352,7 @@ def horizon_structure(
     return HorizonStructure(
         lin=lin, S=S, seed=seed, SQ=SQ, input_weight=R, P=P, q=q,
         rows_C=rows_C, rows_l=rows_l, rows_u=rows_u, n_rows=n_rows, groups=groups,
-        first_box_group=1 + len(halfplanes), consensus_maps=maps, halfplane_rows=halfplane_rows,
+        first_box_group=1 + len(halfplanes), consensus_maps=maps, halfplane_rows=halfplane_rows, rate_weight=W,
     )
 
 
@@ -340,8 +363,10 @@ def complete(
     input_lower: np.ndarray,
     input_upper: np.ndarray,
     boxes: list[FrameBox] = (),
+    last_input: np.ndarray | None = None,
 ) -> HorizonQP:
-    """The QP of ``structure`` with its references, input bounds and formation boxes."""
+    """The QP of ``structure`` with its references, input bounds and formation boxes;
+    ``last_input`` [3], the input applied last, for a structure with a rate term (zero if None)."""
     st, lin = structure, structure.lin
     H = lin.inputs.shape[0]
     n_u = 3 * H
@@ -357,6 +382,12 @@ def complete(
     e0[:, 2] = wrap_angle(e0[:, 2])
     q[:n_u] += st.SQ.T @ e0.ravel()
     q[:n_u] += st.input_weight * (lin.inputs - input_reference).ravel()
+    if st.rate_weight is not None:
+        D = _rate_matrix(H)
+        change = D @ lin.inputs.ravel()
+        if last_input is not None:
+            change[:3] -= np.asarray(last_input, float)
+        q[:n_u] += D.T @ (st.rate_weight * change)
 
     rows_C, rows_l, rows_u = list(st.rows_C), list(st.rows_l), list(st.rows_u)
     n_rows = st.n_rows
