@@ -34,7 +34,7 @@ from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import ObstacleForecast, carried, moving_halfplanes, separation_rows, tangent_halfplanes
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.exchange import AsvReply, CoordinatorWord
-from cfot.optim.velocity_filter import FilteredInput, filter_velocity
+from cfot.optim.velocity_filter import FilteredInput, easing_rows, filter_velocity
 from cfot.optim.qp import FaultCount, QPError
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HalfPlanes, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
@@ -87,8 +87,10 @@ class AsvController(FaultCount):
         admm: AdmmSettings = AdmmSettings(),
         limits: VesselLimits = ASV_LIMITS,
         disturbance: DisturbanceSettings = DisturbanceSettings(),
+        stop_easing: float = 0.0,
     ) -> None:
         self.index = index
+        self.stop_easing = float(stop_easing)  # the velocity filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
         self.model = model
         self.settings = settings
         self.admm = admm
@@ -360,10 +362,12 @@ class AsvController(FaultCount):
         hi = np.asarray(self.limits.force_max) - tow
         lo = np.minimum(lo, hi)
         # The plan bounds the linearised prediction's velocities; the filter holds the box
-        # on the nonlinear model one sample on (surge u >= 0 included, Table 2).
+        # on the nonlinear model one sample on (surge u >= 0 included, Table 2), and with
+        # stop_easing the surge at least that fraction of what it is now.
         state = self._qp.lin.states[0]
+        eased = easing_rows(np.array([[1.0, 0.0, 0.0]]), state[3:], self.stop_easing) if self.stop_easing > 0.0 else None
         self.last_filter = filter_velocity(
-            self.model, state, plan.first_input, lo, hi, self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now
+            self.model, state, plan.first_input, lo, hi, self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now, rows=eased
         )
         tau = self.last_filter.tau
         if not _finite(tau):  # the filter's model step failed: the plan's input, within the thrust limits

@@ -53,6 +53,8 @@ TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "refere
 
 #: On which plants the controllers estimate the current: RunSettings.current_estimate.
 CURRENT_ESTIMATES = ("ideal", "both", "none")
+#: On which plants the controllers ease their stops: RunSettings.stop_easing_plants.
+STOP_EASING_PLANTS = ("coupled", "both", "none")
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,8 @@ class RunSettings:
     max_duration: float = 4 * 3600.0  # s of model time a run may last at most: its records are kept in memory, its realtime run in wall time
     current_estimate: str = "ideal"  # on which plants the controllers estimate the current (cfot.optim.disturbance): "ideal", "both" or "none"
     current_gain: float = 0.1  # per sample: the estimate's filter gain L (DisturbanceSettings.gain)
+    stop_easing: float = 0.5  # each surge one sample on kept >= this times its value now, in the velocity filters (cfot.optim.velocity_filter.easing_rows)
+    stop_easing_plants: str = "coupled"  # on which plants the stops are eased: "coupled", "both" or "none"
 
     def __post_init__(self) -> None:
         if self.damping not in DAMPING_KINDS:
@@ -80,6 +84,10 @@ class RunSettings:
             raise ValueError(f"run.current_estimate must be one of {CURRENT_ESTIMATES}, got {self.current_estimate!r}")
         if not (math.isfinite(self.current_gain) and 0.0 <= self.current_gain <= 1.0):
             raise ValueError(f"run.current_gain must be within [0, 1], got {self.current_gain!r}")
+        if not (math.isfinite(self.stop_easing) and 0.0 <= self.stop_easing < 1.0):
+            raise ValueError(f"run.stop_easing must be within [0, 1), got {self.stop_easing!r}")
+        if self.stop_easing_plants not in STOP_EASING_PLANTS:
+            raise ValueError(f"run.stop_easing_plants must be one of {STOP_EASING_PLANTS}, got {self.stop_easing_plants!r}")
 
     def estimates_current(self, plant: str) -> bool:
         """Whether the controllers estimate the current on ``plant`` (one of PLANT_KINDS).
@@ -89,6 +97,17 @@ class RunSettings:
         out worse than without (README, "The coupled plant").
         """
         return self.current_estimate == "both" or self.current_estimate == plant
+
+    def stop_easing_on(self, plant: str) -> float:
+        """The controllers' stop easing on ``plant`` (0: a stop may take the speed to zero in one sample).
+
+        On the coupled plant only by default. There the velocity filters' one-sample model
+        misses what the lines do as their brake is released: with the filters cutting the
+        surge to zero in a sample, 32 of 50 campaign harbours ended with an ASV (and mostly
+        the object) astern by 0.1-4 mm/s where the transport came to rest. On the ideal
+        plant the filters' model is the plant, and a stop cut to zero stays at zero.
+        """
+        return self.stop_easing if self.stop_easing_plants in ("both", plant) else 0.0
 
 
 @dataclass(frozen=True)

@@ -184,7 +184,10 @@ def build_coordinator(w: World) -> Coordinator:
     allocation = ALLOCATIONS[config.configuration](w.geometry, MODEL_SCALE, allocation_settings(config), config.object.horizon)
     lo, hi = allocation.envelope()
     settings = config.object.on_plant(config.plant)
-    controller = ObjectController(w.object_model, lo, hi, settings, config.admm, OBJECT_LIMITS, disturbance=disturbance_settings(config))
+    controller = ObjectController(
+        w.object_model, lo, hi, settings, config.admm, OBJECT_LIMITS,
+        disturbance=disturbance_settings(config), stop_easing=config.run.stop_easing_on(config.plant),
+    )  # fmt: skip
     return Coordinator(controller, allocation, w.reference, w.encounters, w.moving_obstacles, config.admm, w.geometry.n_asv)
 
 
@@ -192,7 +195,10 @@ def build_agent(w: World, index: int) -> AsvController:
     """ASV ``index`` (0-based) of the formation."""
     if not 0 <= index < w.geometry.n_asv:
         raise ValueError(f"ASV index {index} is outside the formation of {w.geometry.n_asv}")
-    return AsvController(index, w.asv_model, w.config.asv, w.config.admm, ASV_LIMITS, disturbance_settings(w.config))
+    config = w.config
+    return AsvController(
+        index, w.asv_model, config.asv, config.admm, ASV_LIMITS, disturbance_settings(config), stop_easing=config.run.stop_easing_on(config.plant)
+    )
 
 
 def disturbance_settings(config: Config) -> DisturbanceSettings:

@@ -21,7 +21,7 @@ from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import Encounter, moving_halfplanes, tangent_halfplanes
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
-from cfot.optim.velocity_filter import FilteredInput, VelocityRows, filter_velocity
+from cfot.optim.velocity_filter import FilteredInput, VelocityRows, easing_rows, filter_velocity
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.reference import Reference
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
@@ -157,8 +157,10 @@ class ObjectController:
         limits: VesselLimits = OBJECT_LIMITS,
         asv_limits: VesselLimits = ASV_LIMITS,
         disturbance: DisturbanceSettings = DisturbanceSettings(),
+        stop_easing: float = 0.0,
     ) -> None:
         self.asv_limits = asv_limits
+        self.stop_easing = float(stop_easing)  # the filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
         self.asv_safety = asv_limits.safety_distance
         self.model = model
         self.settings = settings
@@ -175,6 +177,7 @@ class ObjectController:
         self.disturbance = DisturbanceEstimate(model.hull, disturbance)
         self._drift_now: np.ndarray | None = None  # [6] the disturbance estimate's change of the state over this sample
         self._formation_rows: VelocityRows | None = None  # the ASVs' formation points one sample on, in their box
+        self._surges = np.array([[1.0, 0.0, 0.0]])  # the object's surge and the formation points' (with the turn's margin) whose stop is eased
         model.prepare(settings.horizon, tracking=False)  # its compiled call, now rather than in the first step
 
     @property
@@ -219,10 +222,19 @@ class ObjectController:
         the ASV on the inside of the turn astern with it. Measured on Rotterdam's coupled
         plant in a current from the east: the object arrived at u = 0.0013 m/s turning at
         -0.0028 rad/s, and ASV 2, 0.62 m to port, at -0.0005 m/s.
+
+        With ``stop_easing`` (the coupled plant's, ``RunSettings.stop_easing_on``) the
+        object's surge and those formation points' surges are kept one sample on at least
+        that fraction of what they are now: a stop eases geometrically rather than ending
+        within a sample.
         """
+        rows = self._formation_rows
+        if self.stop_easing > 0.0:
+            eased = easing_rows(self._surges, np.asarray(state, float)[3:], self.stop_easing)
+            rows = eased if rows is None else rows + eased
         return filter_velocity(
             self.model, state, force, self.force_lower, self.force_upper,
-            self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now, rows=self._formation_rows,
+            self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now, rows=rows,
         )
 
     def _formation_velocity_bounds(self, offsets: np.ndarray) -> VelocityRows:
@@ -261,6 +273,8 @@ class ObjectController:
     ) -> None:
         """Build this step's QP about ``lin`` (from :meth:`linearise`). ``offsets`` [H, N, 2] place the ASVs for h_i."""
         self._formation_rows = self._formation_velocity_bounds(offsets[0])
+        _, inside, _ = formation_velocity_normals(np.asarray(offsets[0], float), self.settings.turn_margin)
+        self._surges = np.vstack([[1.0, 0.0, 0.0], inside])
         H, s, lim = self.horizon, self.settings, self.limits
         asv_safety = self.asv_safety
         xy = lin.states[1:, :2] if predicted_xy is None else predicted_xy

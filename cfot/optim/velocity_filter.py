@@ -37,6 +37,23 @@ class VelocityRows:
     lower: np.ndarray  # [m]
     upper: np.ndarray  # [m]
 
+    def __add__(self, other: "VelocityRows") -> "VelocityRows":
+        """Both sets of rows, held together."""
+        return VelocityRows(np.vstack([self.normals, other.normals]), np.concatenate([self.lower, other.lower]), np.concatenate([self.upper, other.upper]))
+
+
+def easing_rows(normals: np.ndarray, velocity: np.ndarray, easing: float) -> VelocityRows:
+    """A stop eased: each surge-like combination ``normals`` [m, 3] of the next velocity at least
+    ``easing`` times what it is in ``velocity`` [3] now (nothing asked of one that is not positive).
+
+    The speed then falls at most geometrically, by the factor ``easing`` per sample, never
+    to zero in one: a brake released within a sample is what the coupled plant's lines do
+    not deliver as the model does (README, "The coupled plant").
+    """
+    normals = np.atleast_2d(np.asarray(normals, float))
+    now = normals @ np.asarray(velocity, float)
+    return VelocityRows(normals, easing * np.maximum(now, 0.0), np.full(len(now), np.inf))
+
 
 @dataclass(frozen=True)
 class FilteredInput:
