@@ -90,7 +90,7 @@ class AsvController(FaultCount):
         stop_easing: float = 0.0,
     ) -> None:
         self.index = index
-        self.stop_easing = float(stop_easing)  # the velocity filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
+        self.stop_easing = _easing(stop_easing)  # the velocity filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
         self.model = model
         self.settings = settings
         self.admm = admm
@@ -100,7 +100,7 @@ class AsvController(FaultCount):
         self.R = settings.input_scale / np.asarray(limits.force_max, float) ** 2
         self.rho = np.asarray(admm.rho, float)
         self._inputs = np.zeros((H, 3))  # the last plan's inputs, the seed of the next step
-        self._last_tau = np.zeros(3)  # the input commanded last (the rate term's start)
+        self._last_tau: np.ndarray | None = np.zeros(3)  # the input applied last, from rest (the rate term's start; None: not known)
         self._seed_states: np.ndarray | None = None  # [H, 6] the last plan's states x(0..H-1) of the next step
         self._seed_model: Linearisation | None = None  # its Jacobians give the feedback that holds the seed to them
         self._dual = np.zeros((H, 3))
@@ -374,7 +374,8 @@ class AsvController(FaultCount):
             self._fail("the velocity filter's input is not finite")
             tau = np.clip(np.nan_to_num(plan.first_input, nan=0.0), lo, hi)
         self._applied = None
-        self._last_tau = np.asarray(tau, float).copy()
+        # Not applied, or replayed from a kept plan: the vessel's autopilot or an earlier command drove it.
+        self._last_tau = np.asarray(tau, float).copy() if applied and not elapsed else None
         if applied and not elapsed:
             _, _, B = self.model.jacobians(state, tau)
             self.disturbance.remember(self.model.step(state, tau), B, state)
@@ -397,6 +398,13 @@ class AsvController(FaultCount):
         nu_mid = 0.5 * (nu[:-1] + nu[1:])
         nu_dot = (nu[1:] - nu[:-1]) / dt
         return self.model.hull.steady_force(nu_mid, nu_dot), nu[1:]
+
+
+def _easing(value: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and 0.0 <= value < 1.0):
+        raise ValueError(f"stop_easing must be within [0, 1), got {value!r}")
+    return value
 
 
 def _finite(*arrays: np.ndarray) -> bool:

@@ -161,6 +161,8 @@ class ObjectController:
     ) -> None:
         self.asv_limits = asv_limits
         self.stop_easing = float(stop_easing)  # the filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
+        if not (math.isfinite(self.stop_easing) and 0.0 <= self.stop_easing < 1.0):
+            raise ValueError(f"stop_easing must be within [0, 1), got {stop_easing!r}")
         self.asv_safety = asv_limits.safety_distance
         self.model = model
         self.settings = settings

@@ -214,17 +214,17 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
     assert wall >= 0.9 * (steps - 1) * dt / 10, f"{steps} steps of {dt} s at x10 in {wall:.1f} s of wall time"
 
 
-def test_a_twentieth_of_a_sample_of_delay_on_every_link_costs_time_not_messages(tmp_path):
-    """Lockstep, --delay 0.05 (0.05 Ts on every link, more than the --deadline of 0.045 s): each wait adds its
-    link's measured latency to its deadline, so no message counts as lost, no prediction is stood in for, and the
-    run is the one-process run's, exactly (benchmarks/bench_lossy.py --delay 0.1 runs Rotterdam on five seeds)."""
+def test_a_tenth_of_a_sample_of_delay_on_every_link_costs_time_not_messages(tmp_path):
+    """Lockstep, --delay 0.1 (0.1 Ts on every link, more than the --deadline of 0.09 s): each wait adds its link's
+    measured latency to its deadline, so no message counts as lost, no prediction is stood in for, and the run
+    is the one-process run's, exactly (benchmarks/bench_lossy.py --delay 0.1 runs Rotterdam on five seeds)."""
     import json
 
     scenario = short_leg(tmp_path)
     alone = run(build(config_from_scenario(load_scenario(str(scenario)))))
     out = tmp_path / "delayed"
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--delay", "0.05", "--deadline", "0.045",
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--delay", "0.1", "--deadline", "0.09",
          "--out", str(out), "--no-figures", "--quiet", "--run", "delayed"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip

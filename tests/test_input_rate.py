@@ -61,6 +61,19 @@ def test_a_bad_rate_scale_is_refused_naming_it(value):
         AsvSettings(input_rate_scale=value)
 
 
+def test_a_command_not_applied_leaves_the_last_input_unknown():
+    """A command the process does not send (its vessel's autopilot drives it) is not the rate term's start."""
+    config = config_from_scenario(load_scenario("rotterdam"))
+    sim = build(dataclasses.replace(config, asv=AsvSettings(input_rate_scale=100.0)))
+    obj, asvs, _ = initial_states(sim)
+    words = negotiate(sim, open_step(sim, 0.0, obj, asvs, [None] * len(asvs)))
+    asv = sim.asvs[0]
+    tau, _ = asv.command(words[0])
+    np.testing.assert_array_equal(asv._last_tau, tau)
+    asv.command(words[0], applied=False)
+    assert asv._last_tau is None
+
+
 def test_a_scenario_sets_the_rate_scale_and_a_negative_one_is_refused():
     text = (ROOT / "plant" / "scenarios" / "rotterdam.toml").read_text()
     good = parse_scenario(tomllib.loads(text + "\n[asv]\ninput_rate_scale = 100.0\n"), "rate.toml")

@@ -346,3 +346,12 @@ def test_the_input_rate_term_is_the_least_squares_of_the_changes_from_the_last_i
     assert np.max(np.abs(plan.inputs - without.inputs)) > 1e-2  # the term acts
     heavy = build(lin, ref, rate_weight=np.full(3, 1e8), last_input=last).solve()
     np.testing.assert_allclose(heavy.inputs, np.tile(last, (H, 1)), atol=1e-3)  # held at the last input
+
+
+def test_an_unknown_last_input_measures_the_first_change_from_the_seed(lin):
+    """last_input None (not known: a restart, a command not applied) is the seed's first input."""
+    ref = reference(lin)
+    W = np.array([2.0, 3.0, 5.0])
+    unknown = build(lin, ref, rate_weight=W).solve()
+    seeded = build(lin, ref, rate_weight=W, last_input=lin.inputs[0]).solve()
+    np.testing.assert_allclose(unknown.inputs, seeded.inputs, atol=1e-10)

@@ -366,7 +366,8 @@ def complete(
     last_input: np.ndarray | None = None,
 ) -> HorizonQP:
     """The QP of ``structure`` with its references, input bounds and formation boxes;
-    ``last_input`` [3], the input applied last, for a structure with a rate term (zero if None)."""
+    ``last_input`` [3], the input applied last, for a structure with a rate term (None: not
+    known, and the first change is measured from the seed's first input instead)."""
     st, lin = structure, structure.lin
     H = lin.inputs.shape[0]
     n_u = 3 * H
@@ -385,8 +386,7 @@ def complete(
     if st.rate_weight is not None:
         D = _rate_matrix(H)
         change = D @ lin.inputs.ravel()
-        if last_input is not None:
-            change[:3] -= np.asarray(last_input, float)
+        change[:3] -= lin.inputs[0] if last_input is None else np.asarray(last_input, float)
         q[:n_u] += D.T @ (st.rate_weight * change)
 
     rows_C, rows_l, rows_u = list(st.rows_C), list(st.rows_l), list(st.rows_u)
