@@ -34,7 +34,7 @@ from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
 from cfot.optim.avoidance import ObstacleForecast, carried, moving_halfplanes, separation_rows, tangent_halfplanes
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.exchange import AsvReply, CoordinatorWord
-from cfot.optim.velocity_filter import FilteredInput, easing_rows, filter_velocity
+from cfot.optim.velocity_filter import FilteredInput, checked_easing, easing_rows, filter_velocity
 from cfot.optim.qp import FaultCount, QPError
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HalfPlanes, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
@@ -90,7 +90,7 @@ class AsvController(FaultCount):
         stop_easing: float = 0.0,
     ) -> None:
         self.index = index
-        self.stop_easing = _easing(stop_easing)  # the velocity filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
+        self.stop_easing = checked_easing(stop_easing)  # the velocity filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
         self.model = model
         self.settings = settings
         self.admm = admm
@@ -398,13 +398,6 @@ class AsvController(FaultCount):
         nu_mid = 0.5 * (nu[:-1] + nu[1:])
         nu_dot = (nu[1:] - nu[:-1]) / dt
         return self.model.hull.steady_force(nu_mid, nu_dot), nu[1:]
-
-
-def _easing(value: float) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and 0.0 <= value < 1.0):
-        raise ValueError(f"stop_easing must be within [0, 1), got {value!r}")
-    return value
 
 
 def _finite(*arrays: np.ndarray) -> bool:

@@ -26,6 +26,7 @@ from cfot.coordinator.allocation import AllocationSettings
 from cfot.coordinator.object_mpc import ObjectSettings
 from cfot.optim.admm import AdmmSettings
 from cfot.optim.passage import PassageSettings
+from cfot.optim.velocity_filter import checked_easing
 from cfot.plant.environment import EnvironmentSettings
 from cfot.plant.reference import ReferenceSettings
 from cfot.plant.scenario import Scenario, ScenarioError, load_scenario, override
@@ -84,8 +85,10 @@ class RunSettings:
             raise ValueError(f"run.current_estimate must be one of {CURRENT_ESTIMATES}, got {self.current_estimate!r}")
         if not (math.isfinite(self.current_gain) and 0.0 <= self.current_gain <= 1.0):
             raise ValueError(f"run.current_gain must be within [0, 1], got {self.current_gain!r}")
-        if not (math.isfinite(self.stop_easing) and 0.0 <= self.stop_easing < 1.0):
-            raise ValueError(f"run.stop_easing must be within [0, 1), got {self.stop_easing!r}")
+        try:
+            checked_easing(self.stop_easing)
+        except ValueError as err:
+            raise ValueError(f"run.{err}") from None
         if self.stop_easing_plants not in STOP_EASING_PLANTS:
             raise ValueError(f"run.stop_easing_plants must be one of {STOP_EASING_PLANTS}, got {self.stop_easing_plants!r}")
 
@@ -104,7 +107,8 @@ class RunSettings:
         On the coupled plant only by default. There the velocity filters' one-sample model
         misses what the lines do as their brake is released: with the filters cutting the
         surge to zero in a sample, 32 of 50 campaign harbours ended with an ASV (and mostly
-        the object) astern by 0.1-4 mm/s where the transport came to rest. On the ideal
+        the object) astern where the transport came to rest: of 12 run again, 7 only in the
+        last sample at the goal (by 0.1-2.4 mm/s), 5 where it stopped to give way. On the ideal
         plant the filters' model is the plant, and a stop cut to zero stays at zero.
         """
         return self.stop_easing if self.stop_easing_plants in ("both", plant) else 0.0

@@ -21,7 +21,7 @@ from cfot.optim.admm import AdmmSettings
 from cfot.optim.avoidance import Encounter, moving_halfplanes, tangent_halfplanes
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
-from cfot.optim.velocity_filter import FilteredInput, VelocityRows, easing_rows, filter_velocity
+from cfot.optim.velocity_filter import FilteredInput, VelocityRows, checked_easing, easing_rows, filter_velocity
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.reference import Reference
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
@@ -160,9 +160,7 @@ class ObjectController:
         stop_easing: float = 0.0,
     ) -> None:
         self.asv_limits = asv_limits
-        self.stop_easing = float(stop_easing)  # the filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
-        if not (math.isfinite(self.stop_easing) and 0.0 <= self.stop_easing < 1.0):
-            raise ValueError(f"stop_easing must be within [0, 1), got {stop_easing!r}")
+        self.stop_easing = checked_easing(stop_easing)  # the filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
         self.asv_safety = asv_limits.safety_distance
         self.model = model
         self.settings = settings
@@ -239,12 +237,11 @@ class ObjectController:
             self.limits.velocity_min, self.limits.velocity_max, drift=self._drift_now, rows=rows,
         )
 
-    def _formation_velocity_bounds(self, offsets: np.ndarray) -> VelocityRows:
-        """The rows of :meth:`_formation_velocity_rows` for the ASVs at body offsets [N, 2], on the
-        object's velocity one sample on, in Table 2's limits (without ``velocity_margin``)."""
+    def _formation_velocity_bounds(self, surge: np.ndarray, inside: np.ndarray, sway: np.ndarray) -> VelocityRows:
+        """The rows of :meth:`_formation_velocity_rows` for the ASVs' normals [N, 3] (``formation_velocity_normals``),
+        on the object's velocity one sample on, in Table 2's limits (without ``velocity_margin``)."""
         lo = np.asarray(self.asv_limits.velocity_min, float)
         hi = np.asarray(self.asv_limits.velocity_max, float)
-        surge, inside, sway = formation_velocity_normals(np.asarray(offsets, float), self.settings.turn_margin)
         n = len(surge)
         return VelocityRows(
             np.vstack([inside, surge, sway]),
@@ -274,9 +271,9 @@ class ObjectController:
         predicted_xy: np.ndarray | None = None,
     ) -> None:
         """Build this step's QP about ``lin`` (from :meth:`linearise`). ``offsets`` [H, N, 2] place the ASVs for h_i."""
-        self._formation_rows = self._formation_velocity_bounds(offsets[0])
-        _, inside, _ = formation_velocity_normals(np.asarray(offsets[0], float), self.settings.turn_margin)
-        self._surges = np.vstack([[1.0, 0.0, 0.0], inside])
+        normals = formation_velocity_normals(np.asarray(offsets[0], float), self.settings.turn_margin)
+        self._formation_rows = self._formation_velocity_bounds(*normals)
+        self._surges = np.vstack([[1.0, 0.0, 0.0], normals[1]])  # the object's and the inside rows' surges
         H, s, lim = self.horizon, self.settings, self.limits
         asv_safety = self.asv_safety
         xy = lin.states[1:, :2] if predicted_xy is None else predicted_xy

@@ -38,9 +38,12 @@ def test_the_rate_weight_takes_the_period_2_ringing_out_of_the_asv_loop():
     assert np.abs(rated).max() < 1.0
 
 
-def _first_command(asv_settings: AsvSettings) -> np.ndarray:
+def _first_command(asv_settings: AsvSettings, last: np.ndarray | None = None) -> np.ndarray:
+    """ASV 1's command in Rotterdam's first step (its last command ``last``, if given, instead of rest)."""
     config = config_from_scenario(load_scenario("rotterdam"))
     sim = build(dataclasses.replace(config, asv=asv_settings))
+    if last is not None:
+        sim.asvs[0]._last_tau = np.asarray(last, float)
     obj, asvs, _ = initial_states(sim)
     words = negotiate(sim, open_step(sim, 0.0, obj, asvs, [None] * len(asvs)))
     tau, _ = sim.asvs[0].command(words[0])
@@ -49,10 +52,14 @@ def _first_command(asv_settings: AsvSettings) -> np.ndarray:
 
 def test_the_rate_is_measured_from_the_last_command():
     """From rest (its last command zero) an ASV whose rate weight is overwhelming commands next to
-    nothing, where the same ASV without the weight commands a thrust."""
+    nothing, where the same ASV without the weight commands a thrust; told that its last command was
+    another input (its plan's seed is still zero), it holds that input instead."""
     plain = np.abs(_first_command(AsvSettings())).max()
     assert plain > 0.05
     assert np.abs(_first_command(AsvSettings(input_rate_scale=1e9))).max() < 0.05 * plain
+    last = np.array([0.6, -0.3, 0.05])
+    held = _first_command(AsvSettings(input_rate_scale=1e9), last)
+    assert np.abs(held - last).max() < 0.1 * np.abs(last).max()  # the negotiation's penalty, grown to meet the word, pulls it a little
 
 
 @pytest.mark.parametrize("value", [-1.0, float("inf"), float("nan")])

@@ -165,6 +165,22 @@ def test_the_object_filter_keeps_the_inside_asv_ahead_one_sample_on(coupled_worl
     np.testing.assert_array_equal(kept.tau, coasting)
 
 
+def test_with_the_stop_eased_the_object_filter_halves_at_most_its_own_and_the_inside_asvs_surge(coupled_world, coupled_coordinator):
+    """On the coupled plant (stop_easing 0.5) full braking is changed so that, one sample on, the object's
+    surge and the inside ASV's formation surge (with the turn's margin) are each at least half of what
+    they are now, not merely at or above zero."""
+    ctrl = coupled_coordinator.controller
+    margin, easing = ctrl.settings.turn_margin, ctrl.stop_easing
+    assert easing == 0.5
+    state, offsets, _ = _coming_to_rest_while_turning(coupled_world, ctrl, speed=0.016)
+    braking = np.array([ctrl.force_lower[0], 0.0, 0.0])
+    now_inside = _inside_surge(state[None], offsets[0], margin)
+    assert _inside_surge(ctrl.model.step(state, braking)[None], offsets[0], margin) < easing * now_inside
+    after = ctrl.model.step(state, ctrl.filtered(state, braking).tau)
+    assert after[3] >= easing * state[3] - 1e-6
+    assert _inside_surge(after[None], offsets[0], margin) >= easing * now_inside - 1e-6
+
+
 def test_the_turns_margin_applies_on_the_plants_it_names():
     """By default on the coupled plant only: the ideal plant's object follows the controllers'
     model, so it has no yaw error for the margin to cover. A scenario's [object] table can

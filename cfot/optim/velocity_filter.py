@@ -19,6 +19,7 @@ after the tow force can overcome damping and Coriolis at the bound, which Table 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,13 @@ class VelocityRows:
     def __add__(self, other: "VelocityRows") -> "VelocityRows":
         """Both sets of rows, held together."""
         return VelocityRows(np.vstack([self.normals, other.normals]), np.concatenate([self.lower, other.lower]), np.concatenate([self.upper, other.upper]))
+
+
+def checked_easing(value: float) -> float:
+    """``value`` as a stop's easing factor, refused unless it is within [0, 1) (1 would never let a speed fall)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and 0.0 <= value < 1.0):
+        raise ValueError(f"stop_easing must be a number within [0, 1), got {value!r}")
+    return float(value)
 
 
 def easing_rows(normals: np.ndarray, velocity: np.ndarray, easing: float) -> VelocityRows:
