@@ -164,6 +164,7 @@ class Recorder:
             out["held_reason"] = np.array(gone)
         passage = self.world.passage
         notes = [f"the route taken round {owners}" for owners in passage.rerouted]
+        notes += [f"a refuge for traffic through the start area at {passage.refuge}"] if passage.refuge else []
         notes += ([f"detours for {', '.join(passage.detours)}"] if passage.detours else []) + passage.give_way + passage.unresolved
         out["passage_notes"] = np.array("; ".join(notes))
         out["reused_predictions"] = np.array(self.reused).reshape(K, N)

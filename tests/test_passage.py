@@ -114,11 +114,99 @@ def test_a_vessel_met_head_on_is_passed_port_to_port():
     assert passage.unresolved == []
 
 
+def _gaps(passage, vessel) -> np.ndarray:
+    """[R, 1 + N]: each of the transport's points' distance beyond its safety distance from the vessel's edge."""
+    ref = passage.reference
+    pts = FOOTPRINT.points(ref.position, ref.yaw)
+    return np.hypot(*(pts - vessel.position(ref.t)[:, None, :]).transpose(2, 0, 1)) - vessel.radius - FOOTPRINT.safeties
+
+
+def test_a_vessel_through_the_start_is_escaped_to_where_the_next_one_passes_clear(monkeypatch):
+    # Two vessels cross the route from port: the first through the start area at about 80 s,
+    # the second 25 m on at about 110 s. Waiting at the start would be run over by the first;
+    # running on at full speed meets the second. The way out: on to the water between their
+    # tracks, and wait there.
+    first = MovingObstacle(start=(1.0, -24.0), end=(1.0, 40.0), speed=0.3, depart=0.0, radius=0.6)
+    second = MovingObstacle(start=(25.0, -33.0), end=(25.0, 40.0), speed=0.3, depart=0.0, radius=0.6)
+    passage = plan(STRAIGHT, movings=[first, second])
+    ref = passage.reference
+    assert passage.unresolved == [] and passage.give_way
+    assert np.all(_gaps(passage, first) >= 0.0) and np.all(_gaps(passage, second) >= 0.0)
+    waiting = ref.velocity[:, 0] < 1e-3
+    assert np.any(waiting & (ref.position[:, 0] > 10.0) & (ref.position[:, 0] < 25.0)), "it waits between the tracks"
+    # Without the way out the time law brakes at the start, and the first vessel runs it down.
+    from cfot.optim import passage as module
+
+    monkeypatch.setattr(module._Grid, "escape", lambda self, *args, **kwargs: None)
+    assert np.min(_gaps(plan(STRAIGHT, movings=[first, second]), first)) < -1.0
+
+
+def test_where_braking_keeps_the_clearances_the_transport_brakes(monkeypatch):
+    # Rotterdam gives way to the AGV crossing from starboard by braking into its margins at
+    # about 200 s, where nothing keeps them whole; the clearances are kept, so no way out is
+    # run for (running on, judged on the clearances alone, would cross closer ahead of the AGV).
+    config = load_config(Path(__file__).resolve().parents[1] / "plant" / "scenarios" / "rotterdam.toml", "towline")
+    with_escape = build_world(config).passage.reference
+    from cfot.optim import passage as module
+
+    monkeypatch.setattr(module._Grid, "escape", lambda self, *args, **kwargs: None)
+    without = build_world(config).passage.reference
+    np.testing.assert_array_equal(with_escape.position, without.position)
+    np.testing.assert_array_equal(with_escape.velocity, without.velocity)
+
+
+def test_a_slow_route_runs_above_its_speed_to_get_out_of_the_way():
+    # At the route's 0.15 m/s the transport cannot leave the first vessel's track before it
+    # comes (about 40 s); the way out runs at up to escape_speed, then slows back to 0.15 m/s
+    # within the reference's acceleration bounds.
+    first = MovingObstacle(start=(1.0, -12.0), end=(1.0, 40.0), speed=0.3, depart=0.0, radius=0.6)
+    second = MovingObstacle(start=(25.0, -33.0), end=(25.0, 40.0), speed=0.3, depart=0.0, radius=0.6)
+    speed, reference = 0.15, ReferenceSettings()
+    base = smoothed_path(STRAIGHT, speed, reference)
+
+    def planned(escape_speed):
+        settings = PassageSettings(escape_speed=escape_speed)
+        return plan_passage(base, speed, 1.0, np.zeros((0, 3)), [first, second], FOOTPRINT, reference, settings)
+
+    passage = planned(0.4)
+    u = passage.reference.velocity[:, 0]
+    assert speed + 0.1 < u.max() <= 0.4 + 1e-6 and u[-1] == 0.0
+    assert np.all(np.diff(u) <= reference.max_acceleration + 1e-6)
+    top = int(np.argmax(u))
+    back = top + int(np.argmax(u[top:] <= speed + 1e-3))  # back at the route's speed
+    assert back > top and np.all(np.diff(u[top : back + 1]) >= -reference.max_deceleration - 1e-4)
+    assert np.min(_gaps(passage, first)) > 1.0 and np.min(_gaps(passage, second)) > 1.0
+    slow = planned(0.0)  # no faster than the route: run down at the start
+    assert slow.reference.velocity[:, 0].max() <= speed + 1e-3 and np.min(_gaps(slow, first)) < -1.0
+
+
+@pytest.mark.parametrize("start, end", [((12.0, 0.5), (-30.0, 1.5)), ((11.0, -0.7), (-13.0, 4.4))])
+def test_a_vessel_coming_down_the_route_through_the_start_is_waited_for_in_a_refuge(start, end):
+    # Met head on within the transport's first metres (campaign harbour 100105's geometry):
+    # no time law on the route avoids it, and the route steps off its track first.
+    vessel = MovingObstacle(start=start, end=end, speed=0.24, depart=0.0, radius=0.7)
+    route = np.array([[0.0, 0.0], [60.0, 0.0]])
+
+    def planned(settings):
+        return plan_route(route, SPEED, 1.0, np.zeros((0, 3)), [vessel], FOOTPRINT, ReferenceSettings(), settings)
+
+    passage = planned(SETTINGS)
+    assert passage.refuge and passage.held_reason == ""
+    assert np.min(_gaps(passage, vessel)) > 1.0  # every point beyond its safety distance, by a metre
+    np.testing.assert_allclose(passage.reference.position[-1], route[-1], atol=1e-6)
+    without = planned(PassageSettings(refuge_ahead=()))
+    assert without.refuge == "" and np.min(_gaps(without, vessel)) < 0.0
+
+
 def test_settings_refuse_what_cannot_plan():
     with pytest.raises(ValueError, match="spacing"):
         PassageSettings(spacing=0.0)
     with pytest.raises(ValueError, match="margin"):
         PassageSettings(margin=-0.1)
+    with pytest.raises(ValueError, match="refuge_aside"):
+        PassageSettings(refuge_aside=(4.0, -1.0))
+    with pytest.raises(ValueError, match="escape_speed"):
+        PassageSettings(escape_speed=-0.1)
 
 
 @pytest.mark.slow

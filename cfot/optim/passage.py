@@ -30,7 +30,10 @@ Two parts, each the smallest change to the paper's reference that makes it safe:
    ``time_margin`` in time. Where they meet, the time law is rebuilt forwards: at each
    sub-step the largest of a few accelerations within the reference's bounds whose
    state can still brake to a stop and wait there untouched; so the transport slows
-   or stops short of a crossing vessel's track and goes on behind it. A vessel
+   or stops short of a crossing vessel's track and goes on behind it. Where waiting where
+   it stands would be run over (a vessel's track through that place), it runs on to the
+   nearest place along the path that the vessels pass clear of, and waits there
+   (``_Grid.escape``). A vessel
    crossing from starboard is given way to (COLREG rule 15): its track is closed from
    ``give_way_lead`` seconds before it arrives, so the transport never crosses ahead
    of it. No vessel's track is crossed just ahead of its bow while it sails, from either
@@ -49,6 +52,12 @@ Where the deviation cannot clear static discs (a cluster too tight to pass betwe
 disc near a corner, the start or the goal), ``plan_route`` takes the route itself round
 them: the shortest way through the free water on a grid, within ``reroute_reach`` of the
 route, cut to straight legs, smoothed and planned again.
+
+Traffic through the start area (a vessel whose track runs through where the transport
+starts, met before it can have gone ``refuge_reach``): ``plan_route`` tries a refuge, a
+waypoint a few metres on and to one side of the first leg, so that the vessel crosses the
+route ahead (the time law gives way to it there) instead of running down its start; the
+refuge with the fewest meetings left is kept.
 
 What the passage cannot resolve is reported (``Passage.unresolved``) and left to the
 MPCs' half-planes. The margins are the planner's, on top of the safety distances the
@@ -114,15 +123,23 @@ class PassageSettings:
     reroutes: int = 3  # times the route may be taken round a cluster that blocks it (``plan_route``)
     reroute_spare: float = 1.0  # m of water beyond the clearance that a re-routed leg keeps, for its corners
     reroute_reach: float = 25.0  # m off the route that a re-routed leg may go (the scenario knows no land: the route's water is the harbour's)
+    refuge_reach: float = 10.0  # m: a meeting left while the transport is within this of its start is traffic through the start area (``plan_route``'s refuge)
+    refuge_ahead: tuple[float, ...] = (4.0,)  # m along the first leg at which a refuge is tried
+    refuge_aside: tuple[float, ...] = (4.0, 6.0)  # m either side of the first leg
     iterations: int = 4  # of path and time law, for meetings resolved in space
+    escape_speed: float = 0.4  # m/s the time law may run at, above the route's speed, to get out of a vessel's way
 
     def __post_init__(self) -> None:
         for name in ("spacing", "ramp", "added_curvature", "reroute_reach"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PassageSettings.{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare", "bow_reach"):
+        for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare", "bow_reach", "refuge_reach", "escape_speed"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PassageSettings.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("refuge_ahead", "refuge_aside"):
+            values = getattr(self, name)
+            if not (isinstance(values, tuple) and all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in values)):
+                raise ValueError(f"PassageSettings.{name} must be a tuple of positive numbers (m), got {values!r}")
 
 
 @dataclass(frozen=True)
@@ -148,6 +165,9 @@ class Passage:
     blocked_at: float | None = None  # m along the base path of the first knot no deviation clears (held)
     blocked_by: list[str] = field(default_factory=list)  # the discs there
     rerouted: list[str] = field(default_factory=list)  # the clusters the route was taken round (``plan_route``)
+    refuge: str = ""  # where the route first steps off its track for vessels through the start area (``plan_route``)
+    meetings: int = 0  # reference samples at which some vessel is still too close (the lenient judge of ``unresolved``)
+    first_meeting: float | None = None  # m the transport has come along its reference when the first unresolved meeting begins
 
 
 # ---------------------------------------------------------------------------------
@@ -494,30 +514,65 @@ class _Traffic:
 
 
 def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, traffic: _Grid, ps: PassageSettings):
-    """Arc length and speed at t = k dt, giving way (what it could not keep clear of is judged after, by ``_meetings``)."""
+    """Arc length and speed at t = k dt, giving way (what it could not keep clear of is judged after, by ``_meetings``).
+
+    At each sub-step, the largest of a few accelerations whose state can still brake to
+    rest and wait there clear of every vessel. Where none can, the transport runs on at
+    full acceleration for the shortest time after which it can brake and wait clear with
+    the margins, if some run does that. Where none does and braking would be run over on
+    the vessels' clearances themselves (``_Grid.close``: a vessel whose track runs through
+    where it would wait), the shortest such run judged on those clearances, else also
+    above the route's speed, up to ``ps.escape_speed``, slowing back to the route's speed
+    at the reference's deceleration. Otherwise it brakes, as hard as the reference may:
+    the margins are eaten into, the clearances kept."""
     v_limit = speed_limit(path, speed, settings)
+    v_escape = speed_limit(path, max(ps.escape_speed, speed), settings)
     a_up, a_down = settings.max_acceleration, settings.max_deceleration
     h = dt / ps.substeps
     candidates = (a_up, 0.5 * a_up, 0.0, -0.5 * a_down, -a_down)
     s, v, t = 0.0, 0.0, 0.0
     samples_s, samples_u = [0.0], [0.0]
     total = path.length
+    escape_until = -math.inf  # running on at full acceleration, out of a vessel's way, until then
+    fast_until = -math.inf  # ... and above the route's speed
+    next_search = 0.0
+
+    def cap(at: float) -> float:
+        limit = float(np.interp(at, path.s, v_limit))
+        if t < fast_until:
+            limit = float(np.interp(at, path.s, v_escape))
+        elif v > limit + 1e-3 * a_up:  # after a run above the route's speed: back to it at the reference's deceleration
+            limit = min(float(np.interp(at, path.s, v_escape)), max(limit, v - a_down * h))
+        return limit + 1e-3 * a_up
+
     for k in range(1, int(traffic.limit / h) + 1):
         chosen = None
         for a in candidates:
             v1 = max(v + a * h, 0.0)
             s1 = s + 0.5 * (v + v1) * h
-            v1 = min(v1, float(np.interp(s1, path.s, v_limit)) + 1e-3 * a_up)
+            v1 = min(v1, cap(s1))
             s1 = min(s + 0.5 * (v + v1) * h, total)
             if traffic.safe(s1, v1, t + h, a_down):
                 chosen = (s1, v1)
                 break
-        if chosen is None and traffic.clear_going(s, v, t, path, v_limit, a_up):
+        if chosen is None and t >= escape_until and t >= next_search:
+            next_search = t + dt  # (a way out looked for at most once a sample)
+            run = traffic.escape(s, v, t, path, v_limit, a_up, a_down)
+            if run is None and not traffic.close().safe(s, v, t, a_down):
+                # Braking here is run over on the clearances themselves, not only within the margins.
+                run = traffic.close().escape(s, v, t, path, v_limit, a_up, a_down)
+                if run is None and ps.escape_speed > speed:
+                    run = traffic.close().escape(s, v, t, path, v_escape, a_up, a_down)
+                    if run is not None:
+                        fast_until = t + run
+            if run is not None:
+                escape_until = t + run
+        if chosen is None and (t < escape_until or traffic.clear_going(s, v, t, path, v_limit, a_up)):
             # Waiting here would be run over, going on at full speed is not: go (out of the vessel's way).
-            v1 = min(v + a_up * h, float(np.interp(s + v * h, path.s, v_limit)) + 1e-3 * a_up)
+            v1 = min(v + a_up * h, cap(s + v * h))
             chosen = (min(s + 0.5 * (v + v1) * h, total), v1)
         if chosen is None:  # nothing keeps clear: brake as hard as the reference may
-            v1 = min(max(v - a_down * h, 0.0), float(np.interp(s, path.s, v_limit)) + 1e-3 * a_up)
+            v1 = min(max(v - a_down * h, 0.0), cap(s))
             chosen = (min(s + 0.5 * (v + v1) * h, total), v1)
         s, v = chosen
         t += h
@@ -547,7 +602,11 @@ class _Grid:
     def __init__(self, traffic: _Traffic, vessels, limit: float) -> None:
         self.traffic = traffic
         self.limit = limit
+        self.vessels = list(vessels)
         self.blocks = []  # (vessel, s0, t0, blocked [S, T])
+        self._last: list[np.ndarray] | None = None  # per block, the latest blocked time at each s (``last_blocked``)
+        self._close: _Grid | None = None  # the same vessels judged on their clearances alone (``close``)
+        self._limits: dict = {}  # the speed limit last escaped with, as a list (``escape``)
         ps = traffic.settings
         path = traffic.path
         for i in vessels:
@@ -589,6 +648,18 @@ class _Grid:
     def blocked(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.blocking(s, t) >= 0
 
+    def last_blocked(self, s: np.ndarray) -> np.ndarray:
+        """[K]: the latest time at which some vessel is too close to the transport at arc length ``s`` [K] (-inf if never)."""
+        s = np.asarray(s, float)
+        out = np.full(s.shape, -np.inf)
+        if self._last is None:
+            self._last = [np.where(grid.any(axis=1), t0 + (grid.shape[1] - 1 - np.argmax(grid[:, ::-1], axis=1)) * self.dt, -np.inf) for _, _, t0, grid in self.blocks]
+        for (_, s0, _, grid), last in zip(self.blocks, self._last):
+            a = np.rint((s - s0) / self.ds).astype(int)
+            inside = (a >= 0) & (a < grid.shape[0])
+            out[inside] = np.maximum(out[inside], last[a[inside]])
+        return out
+
     def clear_going(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float) -> bool:
         """Whether from (s, v) at t the transport, speeding up as fast as the reference may, stays clear of every vessel until all have gone."""
         if not self.blocks:
@@ -602,6 +673,58 @@ class _Grid:
             vv = min(vv + a_up * self.dt, float(np.interp(position, path.s, v_limit)) + 1e-3)
             position = min(position + vv * self.dt, path.length)
         return not bool(np.any(self.blocked(ss, times)))
+
+    def close(self) -> _Grid:
+        """The same vessels judged on their clearances with half the moving margin, no time margin, no
+        bow reach and no give-way lead: the least the transport must keep, for a way out where the
+        margins leave none."""
+        if self._close is None:
+            ps = replace(self.traffic.settings, moving_margin=0.5 * self.traffic.settings.moving_margin, time_margin=0.0, give_way_lead=0.0, bow_reach=0.0)
+            self._close = _Grid(_Traffic(self.traffic.movings, self.traffic.path, self.traffic.footprint, ps), self.vessels, self.limit)
+        return self._close
+
+    def escape(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float, a_down: float, longest: float = 120.0) -> float | None:
+        """The shortest time (s, at most ``longest``) for which the transport at (s, v) at t, speeding
+        up as fast as the reference may, then braking to rest and waiting there, stays clear of every
+        vessel until all have gone; None if none does. Where waiting here would be run over (a vessel
+        whose track runs through the place the transport stands in), this is the way out: on to the
+        nearest place along the path that the vessels pass clear of."""
+        if not self.blocks:
+            return 0.0
+        end = max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
+        step = 0.5 * min(self.dt, self.ds / max(float(np.max(v_limit)), 1e-9))  # no cell skipped in s or t
+        times = np.arange(0.0, min(longest, end - t) + step, step)
+        go_s, go_v = np.empty(times.shape), np.empty(times.shape)
+        position, speed = s, v
+        key = id(v_limit)
+        if key not in self._limits:
+            self._limits = {key: (v_limit, v_limit.tolist())}  # (the array kept, so that its id is not reused)
+        limit, spacing, length = self._limits[key][1], float(path.s[1] - path.s[0]), float(path.length)  # the dense path's even spacing
+        for k in range(len(times)):
+            go_s[k], go_v[k] = position, speed
+            speed = min(speed + a_up * step, limit[min(int(position / spacing + 0.5), len(limit) - 1)] + 1e-3)
+            position = min(position + speed * step, length)
+        blocked_going = self.blocked(go_s, t + times)
+        # Where each run would come to rest and when: a run that rests where a vessel passes later is out.
+        rest_s = np.minimum(go_s + go_v**2 / (2.0 * a_down), path.length)
+        rest_t = t + times + go_v / a_down
+        hopeless = self.last_blocked(rest_s) >= rest_t + self.dt
+        for k in range(1, len(times)):
+            if blocked_going[k]:
+                return None  # running on meets a vessel before any stop does not
+            if hopeless[k]:
+                continue
+            stop_time = go_v[k] / a_down
+            tb = np.arange(0.0, stop_time + step, step)
+            tb[-1] = min(tb[-1], stop_time)
+            sb = np.minimum(go_s[k] + go_v[k] * tb - 0.5 * a_down * tb**2, path.length)
+            at = t + times[k] + tb
+            if end > at[-1]:
+                wait = np.arange(at[-1] + self.dt, end + self.dt, self.dt)
+                sb, at = np.concatenate([sb, np.full(wait.shape, sb[-1])]), np.concatenate([at, wait])
+            if not np.any(self.blocked(sb, at)):
+                return float(times[k])
+        return None
 
     def safe(self, s: float, v: float, t: float, a_down: float) -> bool:
         """Whether from (s, v) at t the transport can brake to rest and wait there, clear of every vessel."""
@@ -795,7 +918,12 @@ def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settin
     ]
     passage.reference = reference
     passage.held_reason = held
-    return passage, _meeting_count(reference, path, traffic)
+    passage.meetings = _meeting_count(reference, path, traffic)
+    met = _meetings(reference, path, traffic, range(len(movings)))
+    if met:
+        first = min(t0 for t0, _ in met.values())
+        passage.first_meeting = float(np.interp(first, reference.t, _arc_of(reference, path)))
+    return passage, passage.meetings
 
 
 def _meetings(reference: Reference, path: Path, traffic: _Traffic, vessels) -> dict[int, tuple[float, float]]:
@@ -943,10 +1071,43 @@ def plan_route(
     that keep it; the new route is smoothed and planned again (the deviation, the time law).
     Kept if it is no longer blocked, or blocked by other discs (which the next round takes
     the route round); at most ``reroutes`` times.
+
+    Where a vessel is still met within ``refuge_reach`` of the start, the route is planned
+    again through each refuge (``refuge_ahead`` m along the first leg, ``refuge_aside`` m to
+    either side) and the passage with the fewest meetings (then not held, then the
+    shortest) is kept, naming its refuge in ``Passage.refuge``.
     """
     movings = list(movings)
     waypoints = np.asarray(waypoints, float)
     statics = np.asarray(statics, float).reshape(-1, 3)
+    passage = _plan_route(waypoints, speed, dt, statics, movings, footprint, reference_settings, settings)
+    if passage.first_meeting is None or passage.first_meeting > settings.refuge_reach or not settings.refuge_ahead:
+        return passage
+    # Traffic through the start area: a vessel whose track runs through where the transport
+    # starts, met before it can have gone far. The route first steps off its track to a refuge
+    # beside the first leg, from which the vessel crosses the route ahead (given way to by the
+    # time law) rather than running down it.
+    first = waypoints[1] - waypoints[0]
+    leg = float(np.hypot(*first))
+    tangent = first / leg
+    normal = np.array([-tangent[1], tangent[0]])  # to starboard
+    best = (passage.meetings, bool(passage.held_reason), passage.reference.duration)
+    for side in (1.0, -1.0):
+        for ahead in settings.refuge_ahead:
+            for aside in settings.refuge_aside:
+                if ahead > leg - 1.0:
+                    continue
+                refuge = waypoints[0] + ahead * tangent + side * aside * normal
+                trial = _plan_route(np.vstack([waypoints[:1], refuge, waypoints[1:]]), speed, dt, statics, movings, footprint, reference_settings, settings)
+                score = (trial.meetings, bool(trial.held_reason), trial.reference.duration)
+                if score < best:
+                    trial.refuge = f"({refuge[0]:.1f}, {refuge[1]:.1f}), {ahead:g} m on and {aside:g} m to {'starboard' if side > 0 else 'port'} of the first leg"
+                    passage, best = trial, score
+    return passage
+
+
+def _plan_route(waypoints: np.ndarray, speed: float, dt: float, statics: np.ndarray, movings: list, footprint: Footprint, reference_settings: ReferenceSettings, settings: PassageSettings) -> Passage:
+    """``plan_route`` without the refuge."""
     base = smoothed_path(waypoints, speed, reference_settings)
     passage = plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings)
     rerouted: list[str] = []
