@@ -714,15 +714,7 @@ class _Grid:
                 return None  # running on meets a vessel before any stop does not
             if hopeless[k]:
                 continue
-            stop_time = go_v[k] / a_down
-            tb = np.arange(0.0, stop_time + step, step)
-            tb[-1] = min(tb[-1], stop_time)
-            sb = np.minimum(go_s[k] + go_v[k] * tb - 0.5 * a_down * tb**2, path.length)
-            at = t + times[k] + tb
-            if end > at[-1]:
-                wait = np.arange(at[-1] + self.dt, end + self.dt, self.dt)
-                sb, at = np.concatenate([sb, np.full(wait.shape, sb[-1])]), np.concatenate([at, wait])
-            if not np.any(self.blocked(sb, at)):
+            if self._rests_clear(go_s[k], go_v[k], t + times[k], a_down, step, end, length):
                 return float(times[k])
         return None
 
@@ -730,18 +722,23 @@ class _Grid:
         """Whether from (s, v) at t the transport can brake to rest and wait there, clear of every vessel."""
         if not self.blocks:
             return True
-        stop_time = v / a_down
         step = min(self.dt, self.ds / max(v, 1e-9))  # no cell skipped in s or t
+        end = max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
+        return self._rests_clear(s, v, t, a_down, step, end, float(self.traffic.path.length))
+
+    def _rests_clear(self, s: float, v: float, t: float, a_down: float, step: float, end: float, length: float) -> bool:
+        """Whether braking from (s, v) at t (sampled every ``step`` s) and then waiting at rest until
+        ``end``, on a path ``length`` m long, meets no blocked cell."""
+        stop_time = v / a_down
         tb = np.arange(0.0, stop_time + step, step)
         tb[-1] = min(tb[-1], stop_time)
-        sb = s + v * tb - 0.5 * a_down * tb**2
+        sb = np.minimum(s + v * tb - 0.5 * a_down * tb**2, length)
         times = t + tb
-        end = max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
         if end > times[-1]:
             wait = np.arange(times[-1] + self.dt, end + self.dt, self.dt)
             sb = np.concatenate([sb, np.full(wait.shape, sb[-1])])
             times = np.concatenate([times, wait])
-        return not bool(np.any(self.blocked(np.minimum(sb, self.traffic.path.length), times)))
+        return not bool(np.any(self.blocked(sb, times)))
 
 
 def _nominal_meetings(reference: Reference, path: Path, traffic: _Grid) -> bool:
@@ -912,36 +909,36 @@ def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settin
                 passage.give_way = _give_way_notes(timed, timed_reference(path, speed, dt, reference_settings).duration)
                 reference = timed
     traffic = lenient
+    times = _met_times(reference, path, traffic, range(len(movings)))
+    met = {i: (float(x.min()), float(x.max())) for i, x in times.items()}
     passage.unresolved = [
         f"moving_obstacles[{i}] comes within its clearance of the planned transport at {t0:.0f}-{t1:.0f} s; left to the MPCs"
-        for i, (t0, t1) in _meetings(reference, path, traffic, range(len(movings))).items()
+        for i, (t0, t1) in met.items()
     ]
     passage.reference = reference
     passage.held_reason = held
-    passage.meetings = _meeting_count(reference, path, traffic)
-    met = _meetings(reference, path, traffic, range(len(movings)))
+    passage.meetings = sum(len(x) for x in times.values())
     if met:
         first = min(t0 for t0, _ in met.values())
         passage.first_meeting = float(np.interp(first, reference.t, _arc_of(reference, path)))
     return passage, passage.meetings
 
 
+def _met_times(reference: Reference, path: Path, traffic: _Traffic, vessels) -> dict[int, np.ndarray]:
+    """The vessels (of ``vessels``) too close to the transport on ``reference``, each with the times (of
+    the samples checked) at which it is."""
+    s_t, t = _samples(reference, path, traffic.movings)
+    return {i: t[hit] for i in vessels if (hit := traffic.blocking_one(i, s_t, t)).any()}
+
+
 def _meetings(reference: Reference, path: Path, traffic: _Traffic, vessels) -> dict[int, tuple[float, float]]:
     """The vessels too close to the transport on ``reference``, each with the first and last time it is."""
-    s_t, t = _samples(reference, path, traffic.movings)
-    out = {}
-    for i in vessels:
-        hit = traffic.blocking_one(i, s_t, t)
-        if hit.any():
-            times = t[hit]
-            out[i] = (float(times.min()), float(times.max()))
-    return out
+    return {i: (float(x.min()), float(x.max())) for i, x in _met_times(reference, path, traffic, vessels).items()}
 
 
 def _meeting_count(reference: Reference, path: Path, traffic: _Traffic) -> int:
     """The reference samples at which the transport is too close to some vessel."""
-    s_t, t = _samples(reference, path, traffic.movings)
-    return sum(int(np.count_nonzero(traffic.blocking_one(i, s_t, t))) for i in range(len(traffic.movings)))
+    return sum(len(x) for x in _met_times(reference, path, traffic, range(len(traffic.movings))).values())
 
 
 def _add_along_rows(knots, deviation, reference: Reference, path: Path, traffic: _Traffic, met, half, settings: PassageSettings, extra: _Rows, sides: dict[int, float] = {}) -> bool:
