@@ -25,6 +25,7 @@ broadcast predictions and (33) obstacles, the last three soft with penalised sla
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -41,6 +42,9 @@ from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
 
 
+#: On which plants AsvSettings.input_rate_scale applies.
+INPUT_RATE_PLANTS = ("coupled", "both", "none")
+
 SEPARATION = 2  # the separation rows' place among an ASV's half-plane sets (after the static and the moving discs')
 
 
@@ -52,7 +56,8 @@ class AsvSettings:
     pose_scale: tuple[float, float, float] = (0.01, 0.01, 0.005)  # m, m, rad: Bryson scales of the pose tracking
     velocity_scale: tuple[float, float, float] = (0.1, 0.1, 0.05)  # m/s, m/s, rad/s: velocity tracking
     input_scale: float = 1.0  # the input weight is input_scale / force_max^2 (relative to feed-forward)
-    input_rate_scale: float = 0.0  # the weight of the input's change per sample is input_rate_scale / force_max^2 (0: none)
+    input_rate_scale: float = 10.0  # the weight of the input's change per sample is input_rate_scale / force_max^2 (0: none)
+    input_rate_plants: str = "coupled"  # on which plants it applies (0 on the others): one of INPUT_RATE_PLANTS
     formation_tolerance: tuple[float, float] = (0.01, 0.01)  # m, eps_con (surge, sway axes of the object)
     separation_distance: float = 1.255 / 2  # m, d_ij,safe: centre to centre
     obstacle_reach: float = 25.0  # m: half-planes only where the prediction comes this close to a static disc
@@ -63,6 +68,21 @@ class AsvSettings:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.input_rate_scale) and self.input_rate_scale >= 0):
             raise ValueError(f"AsvSettings.input_rate_scale must be a finite number >= 0, got {self.input_rate_scale!r}")
+        if self.input_rate_plants not in INPUT_RATE_PLANTS:
+            raise ValueError(f"AsvSettings.input_rate_plants must be one of {INPUT_RATE_PLANTS}, got {self.input_rate_plants!r}")
+
+    def on_plant(self, plant: str) -> "AsvSettings":
+        """These settings as a run on ``plant`` ("ideal" or "coupled") uses them: ``input_rate_scale``
+        0 where ``input_rate_plants`` does not name it.
+
+        The rate weight damps the ASV's thrust ringing against its towline on the coupled
+        plant (at W = 10 Rotterdam's side spans stay within [0.74, 0.77] m in every current,
+        where without it the span from the east fell to 0.7386 m). On the ideal plant the
+        line delivers the allocated force exactly, nothing rings, and the weight only slows
+        the negotiation."""
+        if self.input_rate_plants in ("both", plant):
+            return self
+        return dataclasses.replace(self, input_rate_scale=0.0)
 
     def weights(self) -> np.ndarray:
         """The tracking weight of the pose [north, east, yaw]."""

@@ -197,7 +197,7 @@ def build_agent(w: World, index: int) -> AsvController:
         raise ValueError(f"ASV index {index} is outside the formation of {w.geometry.n_asv}")
     config = w.config
     return AsvController(
-        index, w.asv_model, config.asv, config.admm, ASV_LIMITS, disturbance_settings(config), stop_easing=config.run.stop_easing_on(config.plant)
+        index, w.asv_model, config.asv.on_plant(config.plant), config.admm, ASV_LIMITS, disturbance_settings(config), stop_easing=config.run.stop_easing_on(config.plant)
     )
 
 

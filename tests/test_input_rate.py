@@ -1,5 +1,6 @@
-"""The ASV's input rate weight (``AsvSettings.input_rate_scale``, off by default): what it does to the
-loop's poles, that the controller measures it from its last command, and bad values refused."""
+"""The ASV's input rate weight (``AsvSettings.input_rate_scale``, on the coupled plant by default): what it
+does to the loop's poles, that the controller measures it from its last command, on which plants it
+applies, and bad values refused."""
 
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def test_the_rate_weight_takes_the_period_2_ringing_out_of_the_asv_loop():
     decaying by that factor each sample); with input_rate_scale 100 every pole has a real part above
     -0.25 and the loop stays stable."""
     poles = _poles_module().closed_loop_poles
-    plain = poles(AsvSettings())
+    plain = poles(AsvSettings(input_rate_scale=0.0))
     assert plain.real.min() < -0.6
     rated = poles(AsvSettings(input_rate_scale=100.0))
     assert rated.real.min() > -0.25
@@ -54,12 +55,29 @@ def test_the_rate_is_measured_from_the_last_command():
     """From rest (its last command zero) an ASV whose rate weight is overwhelming commands next to
     nothing, where the same ASV without the weight commands a thrust; told that its last command was
     another input (its plan's seed is still zero), it holds that input instead."""
-    plain = np.abs(_first_command(AsvSettings())).max()
+    plain = np.abs(_first_command(AsvSettings(input_rate_scale=0.0))).max()
     assert plain > 0.05
-    assert np.abs(_first_command(AsvSettings(input_rate_scale=1e9))).max() < 0.05 * plain
+    assert np.abs(_first_command(AsvSettings(input_rate_scale=1e9, input_rate_plants="both"))).max() < 0.05 * plain
     last = np.array([0.6, -0.3, 0.05])
-    held = _first_command(AsvSettings(input_rate_scale=1e9), last)
+    held = _first_command(AsvSettings(input_rate_scale=1e9, input_rate_plants="both"), last)
     assert np.abs(held - last).max() < 0.1 * np.abs(last).max()  # the negotiation's penalty, grown to meet the word, pulls it a little
+
+
+def test_the_weight_applies_on_the_plants_it_names():
+    """On by default on the coupled plant (where the ASV rings against its line), off on the ideal one."""
+    assert AsvSettings().on_plant("coupled").input_rate_scale == 10.0
+    assert AsvSettings().on_plant("ideal").input_rate_scale == 0.0
+    assert AsvSettings(input_rate_plants="both").on_plant("ideal").input_rate_scale == 10.0
+    assert AsvSettings(input_rate_plants="none").on_plant("coupled").input_rate_scale == 0.0
+    with pytest.raises(ValueError, match="input_rate_plants"):
+        AsvSettings(input_rate_plants="sometimes")
+
+
+def test_a_run_builds_its_asvs_with_the_plants_weight():
+    config = config_from_scenario(load_scenario("rotterdam"))
+    assert build(config).asvs[0].settings.input_rate_scale == 0.0
+    coupled = build(dataclasses.replace(config, plant="coupled"))
+    assert coupled.asvs[0].settings.input_rate_scale == 10.0
 
 
 @pytest.mark.parametrize("value", [-1.0, float("inf"), float("nan")])
@@ -71,7 +89,7 @@ def test_a_bad_rate_scale_is_refused_naming_it(value):
 def test_a_command_not_applied_leaves_the_last_input_unknown():
     """A command the process does not send (its vessel's autopilot drives it) is not the rate term's start."""
     config = config_from_scenario(load_scenario("rotterdam"))
-    sim = build(dataclasses.replace(config, asv=AsvSettings(input_rate_scale=100.0)))
+    sim = build(dataclasses.replace(config, asv=AsvSettings(input_rate_scale=100.0, input_rate_plants="both")))
     obj, asvs, _ = initial_states(sim)
     words = negotiate(sim, open_step(sim, 0.0, obj, asvs, [None] * len(asvs)))
     asv = sim.asvs[0]
