@@ -214,8 +214,8 @@ def test_a_realtime_run_losing_a_tenth_of_every_links_messages_and_its_first_sta
     assert wall >= 0.9 * (steps - 1) * dt / 10, f"{steps} steps of {dt} s at x10 in {wall:.1f} s of wall time"
 
 
-def test_a_tenth_of_a_sample_of_delay_on_every_link_costs_time_not_messages(tmp_path):
-    """Lockstep, --delay 0.1 (0.1 Ts on every link, more than the --deadline of 0.09 s): each wait adds its link's
+def test_a_twentieth_of_a_sample_of_delay_on_every_link_costs_time_not_messages(tmp_path):
+    """Lockstep, --delay 0.05 (0.05 Ts on every link, more than the --deadline of 0.04 s): each wait adds its link's
     measured latency to its deadline, so no message counts as lost, no prediction is stood in for, and the run
     is the one-process run's, exactly (benchmarks/bench_lossy.py --delay 0.1 runs Rotterdam on five seeds)."""
     import json
@@ -224,7 +224,7 @@ def test_a_tenth_of_a_sample_of_delay_on_every_link_costs_time_not_messages(tmp_
     alone = run(build(config_from_scenario(load_scenario(str(scenario)))))
     out = tmp_path / "delayed"
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--delay", "0.1", "--deadline", "0.09",
+        [sys.executable, "-m", "cfot.cli", "run", "--scenario", str(scenario), "--delay", "0.05", "--deadline", "0.04",
          "--out", str(out), "--no-figures", "--quiet", "--run", "delayed"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
@@ -266,17 +266,20 @@ def test_in_realtime_a_command_lost_in_the_first_step_costs_a_tick_not_a_deadlin
     assert waited < 15.0, f"the first step took {waited:.1f} s: a straggler was waited for a deadline (30 s)"
 
 
-def test_with_a_router_the_participants_join_it_as_clients(tmp_path, in_process):
-    """cfot run --router: a Zenoh router process, everyone else a client of it; same trajectories.
-    Joinable at --listen (the router listens there too) and recorded by a client of the router
-    that loses no message of any sender (issue 13)."""
+def test_with_a_router_the_participants_join_it_as_clients(tmp_path):
+    """cfot run --router: a Zenoh router process, everyone else a client of it; the one-process run's
+    trajectories (the short leg). Joinable at --listen (the router listens there too) and recorded by a
+    client of the router that loses no message of any sender (issue 13)."""
     from cfot.launch import free_ports
     from cfot.recording import MESSAGE_ENCODING, open_recording
 
+    scenario = short_leg(tmp_path)
+    in_process = run(build(config_from_scenario(load_scenario(str(scenario)))))
     out, mcap = tmp_path / "router", tmp_path / "router.mcap"
     door = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--router", "--out", str(out), "--no-figures", "--run", "rtr", "--listen", door, "--record", str(mcap)],
+        [sys.executable, "-m", "cfot.cli", "run", "--router", "--scenario", str(scenario), "--out", str(out), "--no-figures", "--run", "rtr",
+         "--listen", door, "--record", str(mcap)],
         capture_output=True,
         text=True,
         timeout=600,

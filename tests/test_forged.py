@@ -6,9 +6,10 @@ agent/2 with the next sequence number is taken, as the real one would be (only s
 tests/test_secure.py, keeps it out). What plain mode must not let a single message do is what
 the issue measured: lock a sender out for the rest of the run by a seq far ahead, end the run
 with a silent hang by a forged ``done``, or put the plant's state beyond the vessels' limits by
-a thrust no thruster gives. Each test joins a real ``cfot run`` (lockstep Rotterdam, peer to
+a thrust no thruster gives. Each test joins a real ``cfot run`` (lockstep, peer to
 peer on loopback) as one more peer, forges from the newest real messages, and checks the run's
-own record: its results, summary.json and the participants' logs.
+own record: its results, summary.json and the participants' logs. The run is the short leg
+past an anchored vessel (49 steps): the forgeries fit in it, and nothing here needs Rotterdam.
 """
 
 from __future__ import annotations
@@ -30,28 +31,37 @@ from cfot.plant.vessel import ASV_LIMITS
 from cfot.protocol.codec import decode
 from cfot.protocol.inbox import SEQ_SKEW
 from cfot.protocol.session import ConnectionSettings, zenoh_config
-from live_run import Monitor, cfot_run, deviation, endpoints, finished, forge
+from cfot.config import config_from_scenario
+from cfot.plant.scenario import load_scenario
+from cfot.simulation import build, run as simulate
+from live_run import Monitor, cfot_run, deviation, endpoints, finished, forge, short_leg
 
 pytestmark = pytest.mark.slow
 
 PARTICIPANTS = {"plant", "coordinator", "agent/1", "agent/2", "agent/3"}
 COMMAND_READERS = ("plant", "agent/1", "agent/3")  # who takes agent/2's commands (not agent/2 itself)
-RUN_S = 60.0  # s a whole attacked run may take (a plain one takes about 10 s here)
+RUN_S = 60.0  # s a whole attacked run may take (the short leg: 7-10 s here, attack included)
 STOP_S = 5.0  # s within which cfot run must end after a forged 'done'
 MAX_DEVIATION = 1e-6  # m from the plain run's positions
 
 
 @pytest.fixture(scope="module")
-def plain_run(rotterdam_in_process) -> dict[str, np.ndarray]:
+def leg(tmp_path_factory) -> Path:
+    """The short leg's scenario file, which every attacked run here runs."""
+    return short_leg(tmp_path_factory.mktemp("leg"))
+
+
+@pytest.fixture(scope="module")
+def plain_run(leg) -> dict[str, np.ndarray]:
     """The run unattacked: cfot simulate's, which a plain lockstep cfot run repeats (tests/test_launch.py)."""
-    return rotterdam_in_process
+    return simulate(build(config_from_scenario(load_scenario(str(leg)))))
 
 
 @contextlib.contextmanager
-def attacked(out: Path, run: str, *extra: str) -> Iterator[tuple[subprocess.Popen, zenoh.Session, Monitor]]:
-    """A plain ``cfot run`` (``extra`` its flags), and the attacker's session: a peer linked to
+def attacked(out: Path, run: str, leg: Path, *extra: str) -> Iterator[tuple[subprocess.Popen, zenoh.Session, Monitor]]:
+    """A plain ``cfot run`` of the scenario ``leg`` (``extra`` its flags), and the attacker's session: a peer linked to
     every participant, with a monitor of every sample. The run is killed if it is still going at the end."""
-    proc = cfot_run(out, run, *extra)
+    proc = cfot_run(out, run, "--scenario", str(leg), *extra)
     try:
         listen = endpoints(proc, PARTICIPANTS)
         config = zenoh_config(ConnectionSettings(mode="peer", connect=tuple(sorted(listen.values())), multicast_scouting=False))
@@ -104,15 +114,15 @@ def _at_step(monitor: Monitor, key: str, step: int) -> int:
 # when; what; the seq; whether the inboxes refuse it).
 SKEW_US = int(SEQ_SKEW * 1e6)
 FORGED_SEQS = (
-    (40, "10^18", lambda real: 10**18, True),
-    (80, "1 s beyond the clocks' skew", lambda real: _now_us() + SKEW_US + 1_000_000, True),
-    (120, "half the clocks' skew ahead", lambda real: _now_us() + SKEW_US // 2, False),
-    (160, "the clock's", lambda real: _now_us(), False),  # above any seq the real agent/2 has sent
-    (200, "the real one's + 1", lambda real: real + 1, False),
+    (12, "10^18", lambda real: 10**18, True),
+    (18, "1 s beyond the clocks' skew", lambda real: _now_us() + SKEW_US + 1_000_000, True),
+    (24, "half the clocks' skew ahead", lambda real: _now_us() + SKEW_US // 2, False),
+    (30, "the clock's", lambda real: _now_us(), False),  # above any seq the real agent/2 has sent
+    (36, "the real one's + 1", lambda real: real + 1, False),
 )
 
 
-def test_a_command_with_a_seq_far_ahead_is_refused_and_the_real_agent_2_keeps_working(plain_run, tmp_path):
+def test_a_command_with_a_seq_far_ahead_is_refused_and_the_real_agent_2_keeps_working(plain_run, leg, tmp_path):
     """Agent/2's newest command, copied with seq 10^18, then with a seq 1 s beyond the clocks'
     skew: every reader of agent/2's commands refuses each (seq_ahead), counts it and logs it.
     Then with seqs no receiver can tell from the real agent/2's (half the skew ahead of the
@@ -121,7 +131,7 @@ def test_a_command_with_a_seq_far_ahead_is_refused_and_the_real_agent_2_keeps_wo
     for its next command. Agent/2 is heard at every step, and the run is the plain run."""
     run, out = "forged-seq", tmp_path / "run"
     key, state = f"cfot/{run}/agent/2/command", f"cfot/{run}/plant/state"
-    with attacked(out, run, "--faults", _slowed(tmp_path, [s for s, *_ in FORGED_SEQS])) as (proc, session, monitor):
+    with attacked(out, run, leg, "--faults", _slowed(tmp_path, [s for s, *_ in FORGED_SEQS])) as (proc, session, monitor):
         for step, _, seq, _ in FORGED_SEQS:
             _at_step(monitor, state, step)
             real = monitor.last(key)
@@ -138,14 +148,14 @@ def test_a_command_with_a_seq_far_ahead_is_refused_and_the_real_agent_2_keeps_wo
     assert left <= MAX_DEVIATION, f"the run left the plain run's trajectories by {left:.3g} m"
 
 
-def test_a_forged_done_ends_cfot_run_at_once_naming_the_participants_that_ended_early(tmp_path):
+def test_a_forged_done_ends_cfot_run_at_once_naming_the_participants_that_ended_early(leg, tmp_path):
     """The plant's newest state, copied with ``done`` true: the agents take it and exit (the
     coordinator too, unless a newer real state has come before it reads), the plant runs on.
     cfot run must stop within a few seconds, fail, and name every participant that ended on
     the forged word (as their logs say), not hang or pass."""
     run, out = "forged-done", tmp_path / "run"
     state = f"cfot/{run}/plant/state"
-    with attacked(out, run) as (proc, session, monitor):
+    with attacked(out, run, leg) as (proc, session, monitor):
         monitor.wait_for(state, 30, timeout=RUN_S)
         # seq: the clock, above the plant's newest whichever state the monitor last saw
         session.put(state, forge(monitor.last(state), state, {"done": True}, seq=_now_us()))
@@ -170,21 +180,21 @@ def test_a_forged_done_ends_cfot_run_at_once_naming_the_participants_that_ended_
 # Agent/2's newest command, copied with a thrust no thruster of Table 2 gives, for the step the
 # plant is gathering: (that step; tau; tow).
 OVER_LIMITS = (
-    (40, [1e6, 0.0, 0.0], None),  # the issue's: 1e6 N made the plant's state infinite
-    (80, [0.0, -1e4, 0.0], None),
-    (120, [0.0, 0.0, 50.0], None),  # a yaw moment
-    (160, [-5.0, 0.0, 0.0], [12.0, 0.0, 0.0]),  # a tow force beyond, the sum within
+    (12, [1e6, 0.0, 0.0], None),  # the issue's: 1e6 N made the plant's state infinite
+    (18, [0.0, -1e4, 0.0], None),
+    (24, [0.0, 0.0, 50.0], None),  # a yaw moment
+    (30, [-5.0, 0.0, 0.0], [12.0, 0.0, 0.0]),  # a tow force beyond, the sum within
 )
 
 
-def test_a_command_over_the_thrust_limits_is_refused_on_receipt_and_the_plant_applies_only_what_the_thrusters_give(plain_run, tmp_path):
+def test_a_command_over_the_thrust_limits_is_refused_on_receipt_and_the_plant_applies_only_what_the_thrusters_give(plain_run, leg, tmp_path):
     """Each forged command is refused by the plant as it comes (over_limits), counted and
     logged; agent/2's real command of that step is applied. Every thrust applied is within
     Table 2's, and the run is the plain run. (That the plant saturates whatever it applies,
     even a thrust it did not refuse, is tests/test_plant_limits.py's, in process.)"""
     run, out = "forged-thrust", tmp_path / "run"
     key, state = f"cfot/{run}/agent/2/command", f"cfot/{run}/plant/state"
-    with attacked(out, run, "--faults", _slowed(tmp_path, [s for s, *_ in OVER_LIMITS])) as (proc, session, monitor):
+    with attacked(out, run, leg, "--faults", _slowed(tmp_path, [s for s, *_ in OVER_LIMITS])) as (proc, session, monitor):
         for step, tau, tow in OVER_LIMITS:
             step = _at_step(monitor, state, step)  # the plant gathers this step's commands now
             changes = {"tau": np.array(tau)} | ({"tow": np.array(tow)} if tow is not None else {})

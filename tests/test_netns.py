@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,6 +39,7 @@ NAMES = ["plant", "coordinator", "agent1", "agent2", "agent3"]
 PORT = 7447
 LOSS_PERCENT = 5  # of the packets each host receives, dropped by nftables
 CUT_AT = 100.0  # simulated s at which the plant's host is cut off
+CHANNEL = str(Path(__file__).parent / "scenarios" / "channel.toml")  # the UDP run's scenario: 180 steps, a disc beside the route
 CUT_S = 5.0  # s of wall time it stays cut off
 
 
@@ -160,7 +162,8 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
     """cfot run --links udp's participants on five hosts: the samples on Zenoh UDP links, best
     effort, with 5 % of every host's incoming packets dropped by nftables (lost for good: the
     predictions stood in for are real losses, none injected), and the plant's host cut off
-    entirely for 5 s at t = 100 s, then healed. Rotterdam completes at the goal with every
+    entirely for 5 s at t = 100 s, then healed. The channel (tests/scenarios/channel.toml, 180
+    steps) completes at the goal with every
     clearance held; every other participant logs the plant silent and then heard again (with
     the simulated and wall times), the plant logs each of them, and the link records carry
     the silences and the refusals by reason and key. The loss starts once everyone has joined:
@@ -170,7 +173,7 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
         pytest.skip("nftables' nft is not installed (apt-get install -y nftables; .ci/run does it as root)")
     spaces, addresses = hosts
     out, logs = tmp_path / "out", tmp_path / "logs"
-    options = ProcessOptions(run="netudp", deadline=0.05, out=str(out), link_log=str(logs))
+    options = ProcessOptions(run="netudp", scenario=CHANNEL, deadline=0.05, out=str(out), link_log=str(logs))
     argvs = _on_hosts(commands(options, 3, links="udp"), addresses)
     argvs["plant"] = argvs["plant"] + ["--progress"]
     assert all("--best-effort" in argv for argv in argvs.values())
@@ -235,7 +238,7 @@ def test_over_udp_links_with_real_loss_and_a_host_cut_off_for_5_s_the_run_comple
         assert records[f"agent{i}.link.json"]["inbox"][f"cfot/{options.run}/*/*"]["accepted"] > 1.5 * steps, f"agent/{i}"
 
     # Every clearance held, at the goal.
-    summary = summarise(dict(results), load_scenario("rotterdam").waypoints_array())
+    summary = summarise(dict(results), load_scenario(CHANNEL).waypoints_array())
     assert summary["reached_goal"], summary["final_distance_to_goal_m"]
     safety = summary["safety_distance_m"]
     for key, value in summary["clearance_m"].items():

@@ -10,12 +10,15 @@ import numpy as np
 import pytest
 
 from cfot.process_faults import ProcessFaultError, expect_flags, parse_faults
+from live_run import short_leg
 
 
 def cfot_run(tmp_path, name: str, *flags: str, timeout: float = 600) -> tuple[subprocess.CompletedProcess, object]:
+    """``cfot run`` with ``flags``, of the short leg past an anchored vessel (49 steps) unless they name a scenario."""
     out = tmp_path / name
+    scenario = [] if "--scenario" in flags else ["--scenario", str(short_leg(tmp_path))]
     done = subprocess.run(
-        [sys.executable, "-m", "cfot.cli", "run", "--out", str(out), "--no-figures", "--quiet", "--run", name, "--deadline", "0.2", *flags],
+        [sys.executable, "-m", "cfot.cli", "run", *scenario, "--out", str(out), "--no-figures", "--quiet", "--run", name, "--deadline", "0.2", *flags],
         capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
     return done, out
@@ -51,9 +54,9 @@ def test_process_faults_are_parsed_and_bad_ones_refused_in_one_line():
 
 @pytest.mark.slow
 def test_an_agent_killed_and_restarted_5_s_later_rejoins_and_the_run_completes(tmp_path):
-    """agent/2 SIGKILLed at 120 s: its vessel's autopilot follows its last plan, the others reuse its last
+    """agent/2 SIGKILLed at 20 s: its vessel's autopilot follows its last plan, the others reuse its last
     prediction; restarted 5 s later it rejoins from the plant's state and the latest plans."""
-    done, out = cfot_run(tmp_path, "kill-agent", "--kill", "agent/2@120:5")
+    done, out = cfot_run(tmp_path, "kill-agent", "--kill", "agent/2@20:5")
     assert "agent/2 killed" in done.stderr and "agent/2 restarted" in done.stderr
     assert_ridden_out(done, out)
     plant_log = (out / "logs" / "plant.log").read_text()
@@ -62,26 +65,26 @@ def test_an_agent_killed_and_restarted_5_s_later_rejoins_and_the_run_completes(t
 
 @pytest.mark.slow
 def test_a_coordinator_killed_and_restarted_5_s_later_resumes_the_negotiation(tmp_path):
-    done, out = cfot_run(tmp_path, "kill-coordinator", "--kill", "coordinator@120:5")
+    done, out = cfot_run(tmp_path, "kill-coordinator", "--kill", "coordinator@20:5")
     assert "coordinator restarted" in done.stderr
     assert_ridden_out(done, out)
 
 
 @pytest.mark.slow
 def test_an_agent_frozen_for_5_s_catches_up_and_the_run_completes(tmp_path):
-    done, out = cfot_run(tmp_path, "freeze-agent", "--freeze", "agent/1@120:5")
+    done, out = cfot_run(tmp_path, "freeze-agent", "--freeze", "agent/1@20:5")
     assert "agent/1 frozen" in done.stderr and "agent/1 thawed" in done.stderr
     assert_ridden_out(done, out)
 
 
 @pytest.mark.slow
-def test_the_plant_killed_at_100_s_leaves_its_steps_on_disk_and_cfot_run_says_so(tmp_path):
-    done, out = cfot_run(tmp_path, "kill-plant", "--kill", "plant@100")
+def test_the_plant_killed_at_20_s_leaves_its_steps_on_disk_and_cfot_run_says_so(tmp_path):
+    done, out = cfot_run(tmp_path, "kill-plant", "--kill", "plant@20")
     assert done.returncode == 3
-    assert "plant (pid" in done.stderr and "SIGKILL" in done.stderr and "--kill plant@100" in done.stderr
+    assert "plant (pid" in done.stderr and "SIGKILL" in done.stderr and "--kill plant@20" in done.stderr
     results = np.load(out / "results.npz")  # built from the journal
     steps = results["admm_iterations"].shape[0]
-    assert not results["complete"] and 100 <= steps < 320
+    assert not results["complete"] and 20 <= steps < 49
     assert np.all(np.isfinite(results["object_state"])) and results["object_state"].shape[0] == steps + 1
 
 

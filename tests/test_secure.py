@@ -34,7 +34,7 @@ from cfot.protocol.codec import decode, encode
 from cfot.protocol.messages import Heartbeat, Message, Role
 from cfot.protocol.secure import ROUTER, access_control, apply_secure, credentials
 from cfot.protocol.session import ConnectionSettings, zenoh_config
-from live_run import WAIT_S, Monitor, cfot_run, deviation, endpoints, finished, forge
+from live_run import WAIT_S, Monitor, cfot_run, deviation, endpoints, finished, forge, short_leg
 
 AGENTS = 3
 FORGE_PERIOD = 0.01  # s between two rounds of forged messages
@@ -187,14 +187,16 @@ def test_a_secure_directory_that_cannot_be_used_is_refused_in_one_line_before_an
 # ---------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def plain_run(tmp_path_factory) -> dict[str, np.ndarray]:
-    """Plain mode, as for a first run on one machine: no certificates anywhere."""
-    out = tmp_path_factory.mktemp("plain") / "run"
-    return finished(cfot_run(out, "plain"), out)
+def plain_run(rotterdam_in_process) -> dict[str, np.ndarray]:
+    """The run unattacked: cfot simulate's Rotterdam, which a plain lockstep cfot run repeats (tests/test_launch.py)."""
+    return rotterdam_in_process
 
 
-def test_plain_mode_needs_no_certificate(plain_run):
-    assert bool(plain_run["complete"]) and bool(plain_run["reached_goal"])
+def test_plain_mode_needs_no_certificate(tmp_path):
+    """Plain mode, as for a first run on one machine: no certificates anywhere (the short leg)."""
+    out = tmp_path / "run"
+    results = finished(cfot_run(out, "plain", "--scenario", str(short_leg(tmp_path))), out)
+    assert bool(results["complete"]) and bool(results["reached_goal"])
 
 
 def _session(directory: Path, name: str | None, connect: Sequence[str], listen: Sequence[str] = (), mode: str = "peer") -> zenoh.Config:
