@@ -186,12 +186,12 @@ class AsvController(FaultCount):
         else:
             weights = np.concatenate([self.Q, s.velocity_weights()])
             lin = self.model.linearise_tracking(state, self._seed_states, self._inputs, self._seed_model, weights, self.R)
-        if not _finite(lin.states, lin.inputs, lin.A, lin.B):
+        if not lin.usable():
             # The seed diverged: linearise along the last inputs played open loop, or along none.
-            self._fail("the tracking seed is not finite")
+            self._fail("the tracking seed diverged (not finite, or beyond SEED_BOUND)")
             self._inputs = np.nan_to_num(self._inputs, nan=0.0, posinf=0.0, neginf=0.0)
             lin = self.model.linearise(state, self._inputs)
-            if not _finite(lin.states, lin.inputs, lin.A, lin.B):
+            if not lin.usable():
                 self._inputs = np.zeros_like(self._inputs)
                 lin = self.model.linearise(state, self._inputs)
         predicted_xy = lin.states[1:, :2]

@@ -202,7 +202,7 @@ class ObjectController:
         moved by the disturbance estimate (the affine term of the prediction, ``disturbance.disturbed``)."""
         lin = self.model.linearise(np.asarray(state, float), seed_inputs)
         self._drift_now = None
-        if self.disturbance.active and np.isfinite(lin.states).all():
+        if self.disturbance.active and lin.usable():
             gains = tracking_gains(lin, self.Q, self.R)
             increments = self.disturbance.increments(lin.states[:-1], lin.B)
             lin = disturbed(lin, increments, gains)

@@ -72,6 +72,17 @@ class Linearisation:
     A: np.ndarray
     B: np.ndarray
 
+    def usable(self) -> bool:
+        """Whether a controller can build on it: every array finite and every state within
+        SEED_BOUND. A seed that diverged may still be finite (an ASV spinning after a run came
+        apart: 3e148 in ten samples), and a Riccati recursion along it is then singular."""
+        arrays = (self.states, self.inputs, self.A, self.B)
+        return all(bool(np.isfinite(a).all()) for a in arrays) and float(np.abs(self.states).max(initial=0.0)) <= SEED_BOUND
+
+
+#: m, m/s, rad, rad/s: beyond this a seed's state is not a vessel's motion but a divergence (Linearisation.usable).
+SEED_BOUND = 1e6
+
 
 @dataclass
 class DiscreteModel:

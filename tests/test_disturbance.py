@@ -141,3 +141,39 @@ def test_the_controllers_estimate_on_the_plants_the_run_says_and_a_bad_choice_is
     assert not RunSettings(current_estimate="none").estimates_current("ideal")
     with pytest.raises(ValueError, match="run.current_estimate must be one of"):
         RunSettings(current_estimate="coupled only")
+
+
+def test_an_asv_whose_seed_diverged_finite_counts_a_fault_and_plans_on(model, monkeypatch):
+    """A tracking seed that diverged may still be finite: in a run that had come apart (constant
+    configuration, coupled plant, the estimate on, the current from S) an ASV's seed reached 3e148
+    in ten samples, the estimate's Riccati recursion along it was singular and the run died of a
+    LinAlgError. Now such a seed counts as diverged (Linearisation.usable): the fault is counted,
+    the step is linearised along its inputs open loop (or none), and the plan is finite."""
+    from cfot.plant.discrete import Linearisation
+
+    H = 10
+    asv = AsvController(0, model, disturbance=DisturbanceSettings(gain=0.1))
+    word = CoordinatorWord(
+        expected=np.zeros((H, 3)),
+        tow=np.zeros((H, 3)),
+        object_states=np.tile([2.0, 0.0, 0.0, 0.0, 0.0, 0.0], (H + 1, 1)),
+        offset=np.tile([-2.0, 0.0], (H, 1)),
+    )
+    none = ObstacleForecast([], np.zeros((0, H, 2)), np.zeros((0, H, 2)), np.zeros(0))
+    asv.begin(np.zeros(6), word, [], none)
+    asv.conclude(word)
+    asv.command(word)
+    real = model.linearise_tracking
+
+    def diverged(*args, **kw):
+        lin = real(*args, **kw)
+        return Linearisation(states=lin.states * 1e150, inputs=lin.inputs, A=lin.A * 1e100, B=lin.B * 1e100)  # Jacobians along it too
+
+    monkeypatch.setattr(model, "linearise_tracking", diverged)
+    asv.disturbance.value = np.array([0.01, 0.0, 0.0])  # an estimate to roll out: its gains are computed along the seed
+    faults = asv.solver_faults
+    asv.begin(np.array([0.0, 0.0, 0.2, 0.1, 0.4, 0.2]), word, [], none)
+    asv.conclude(word)
+    tau, tow = asv.command(word)
+    assert asv.solver_faults == faults + 1 and "diverged" in asv.take_faults()[-1]
+    assert np.isfinite(tau).all() and np.isfinite(asv.prediction.states).all()
