@@ -39,11 +39,9 @@ from cfot.optim.velocity_filter import FilteredInput, checked_easing, easing_row
 from cfot.optim.qp import FaultCount, QPError
 from cfot.optim.mpc import ConsensusTerm, FrameBox, HalfPlanes, HorizonQP, HorizonStructure, Plan, SlackPenalty, advanced, complete, horizon_structure, shifted
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
+from cfot.plant.kinds import applies_on, check_plant_choice
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
 
-
-#: On which plants AsvSettings.input_rate_scale applies.
-INPUT_RATE_PLANTS = ("coupled", "both", "none")
 
 SEPARATION = 2  # the separation rows' place among an ASV's half-plane sets (after the static and the moving discs')
 
@@ -57,7 +55,7 @@ class AsvSettings:
     velocity_scale: tuple[float, float, float] = (0.1, 0.1, 0.05)  # m/s, m/s, rad/s: velocity tracking
     input_scale: float = 1.0  # the input weight is input_scale / force_max^2 (relative to feed-forward)
     input_rate_scale: float = 10.0  # the weight of the input's change per sample is input_rate_scale / force_max^2 (0: none)
-    input_rate_plants: str = "coupled"  # on which plants it applies (0 on the others): one of INPUT_RATE_PLANTS
+    input_rate_plants: str = "coupled"  # on which plants it applies (0 on the others): one of cfot.plant.kinds.PLANT_CHOICES
     formation_tolerance: tuple[float, float] = (0.01, 0.01)  # m, eps_con (surge, sway axes of the object)
     separation_distance: float = 1.255 / 2  # m, d_ij,safe: centre to centre
     obstacle_reach: float = 25.0  # m: half-planes only where the prediction comes this close to a static disc
@@ -68,8 +66,7 @@ class AsvSettings:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.input_rate_scale) and self.input_rate_scale >= 0):
             raise ValueError(f"AsvSettings.input_rate_scale must be a finite number >= 0, got {self.input_rate_scale!r}")
-        if self.input_rate_plants not in INPUT_RATE_PLANTS:
-            raise ValueError(f"AsvSettings.input_rate_plants must be one of {INPUT_RATE_PLANTS}, got {self.input_rate_plants!r}")
+        check_plant_choice("AsvSettings.input_rate_plants", self.input_rate_plants)
 
     def on_plant(self, plant: str) -> "AsvSettings":
         """These settings as a run on ``plant`` ("ideal" or "coupled") uses them: ``input_rate_scale``
@@ -80,7 +77,7 @@ class AsvSettings:
         where without it the span from the east fell to 0.7386 m). On the ideal plant the
         line delivers the allocated force exactly, nothing rings, and the weight only slows
         the negotiation."""
-        if self.input_rate_plants in ("both", plant):
+        if applies_on(self.input_rate_plants, plant):
             return self
         return dataclasses.replace(self, input_rate_scale=0.0)
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from cfot.config import CLOCKS, CONFIGURATIONS, LINKS, Config, load_config
 from cfot.plant.scenario import ScenarioError, builtin_scenarios
-from cfot.plant.simulator import PLANT_KINDS
+from cfot.plant.kinds import PLANT_KINDS
 from cfot.protocol.session import add_connection_arguments, add_secure_argument
 
 LOG_LEVELS = ("debug", "info", "warning", "error")

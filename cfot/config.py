@@ -30,7 +30,7 @@ from cfot.optim.velocity_filter import checked_easing
 from cfot.plant.environment import EnvironmentSettings
 from cfot.plant.reference import ReferenceSettings
 from cfot.plant.scenario import Scenario, ScenarioError, load_scenario, override
-from cfot.plant.simulator import PLANT_KINDS
+from cfot.plant.kinds import PLANT_KINDS, applies_on, check_plant_choice
 from cfot.plant.tension_loop import TensionLoopSettings
 from cfot.plant.vessel import DAMPING_KINDS
 from cfot.protocol.faults import Fault, FaultPlan, FaultRule, load_rules
@@ -52,10 +52,6 @@ LINKS: tuple[str, ...] = ("tcp", "udp")
 TABLES: tuple[str, ...] = ("run", "asv", "object", "admm", "allocation", "reference", "passage", "environment")
 
 
-#: On which plants the controllers estimate the current: RunSettings.current_estimate.
-CURRENT_ESTIMATES = ("ideal", "both", "none")
-#: On which plants the controllers ease their stops: RunSettings.stop_easing_plants.
-STOP_EASING_PLANTS = ("coupled", "both", "none")
 
 
 @dataclass(frozen=True)
@@ -70,10 +66,10 @@ class RunSettings:
     coupled_rtol: float = 1e-8  # the coupled plant's integrator (LSODA): relative tolerance on the joint state
     tension_loop: float = 320.0  # N s/m: the ASVs' onboard tension loop on a taut line's stretch rate (coupled plant; 0: off)
     max_duration: float = 4 * 3600.0  # s of model time a run may last at most: its records are kept in memory, its realtime run in wall time
-    current_estimate: str = "ideal"  # on which plants the controllers estimate the current (cfot.optim.disturbance): "ideal", "both" or "none"
+    current_estimate: str = "ideal"  # on which plants the controllers estimate the current (cfot.optim.disturbance): one of cfot.plant.kinds.PLANT_CHOICES
     current_gain: float = 0.1  # per sample: the estimate's filter gain L (DisturbanceSettings.gain)
     stop_easing: float = 0.5  # each surge one sample on kept >= this times its value now, in the velocity filters (cfot.optim.velocity_filter.easing_rows)
-    stop_easing_plants: str = "coupled"  # on which plants the stops are eased: "coupled", "both" or "none"
+    stop_easing_plants: str = "coupled"  # on which plants the stops are eased: one of cfot.plant.kinds.PLANT_CHOICES
 
     def __post_init__(self) -> None:
         if self.damping not in DAMPING_KINDS:
@@ -81,16 +77,14 @@ class RunSettings:
         if not (math.isfinite(self.coupled_rtol) and 0.0 < self.coupled_rtol < 1e-3):
             raise ValueError(f"run.coupled_rtol must be a relative tolerance within (0, 1e-3), got {self.coupled_rtol!r}")
         TensionLoopSettings(damping=self.tension_loop)  # ValueError naming damping
-        if self.current_estimate not in CURRENT_ESTIMATES:
-            raise ValueError(f"run.current_estimate must be one of {CURRENT_ESTIMATES}, got {self.current_estimate!r}")
+        check_plant_choice("run.current_estimate", self.current_estimate)
         if not (math.isfinite(self.current_gain) and 0.0 <= self.current_gain <= 1.0):
             raise ValueError(f"run.current_gain must be within [0, 1], got {self.current_gain!r}")
         try:
             checked_easing(self.stop_easing)
         except ValueError as err:
             raise ValueError(f"run.{err}") from None
-        if self.stop_easing_plants not in STOP_EASING_PLANTS:
-            raise ValueError(f"run.stop_easing_plants must be one of {STOP_EASING_PLANTS}, got {self.stop_easing_plants!r}")
+        check_plant_choice("run.stop_easing_plants", self.stop_easing_plants)
 
     def estimates_current(self, plant: str) -> bool:
         """Whether the controllers estimate the current on ``plant`` (one of PLANT_KINDS).
@@ -99,7 +93,7 @@ class RunSettings:
         disturbance does not model, were taken for currents of up to 0.38 m/s and the runs came
         out worse than without (README, "The coupled plant").
         """
-        return self.current_estimate == "both" or self.current_estimate == plant
+        return applies_on(self.current_estimate, plant)
 
     def stop_easing_on(self, plant: str) -> float:
         """The controllers' stop easing on ``plant`` (0: a stop may take the speed to zero in one sample).
@@ -111,7 +105,7 @@ class RunSettings:
         last sample at the goal (by 0.1-2.4 mm/s), 5 where it stopped to give way. On the ideal
         plant the filters' model is the plant, and a stop cut to zero stays at zero.
         """
-        return self.stop_easing if self.stop_easing_plants in ("both", plant) else 0.0
+        return self.stop_easing if applies_on(self.stop_easing_plants, plant) else 0.0
 
 
 @dataclass(frozen=True)

@@ -23,12 +23,11 @@ from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, dis
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
 from cfot.optim.velocity_filter import FilteredInput, VelocityRows, checked_easing, easing_rows, filter_velocity
 from cfot.plant.discrete import DiscreteModel, Linearisation, tracking_gains
+from cfot.plant.kinds import applies_on, check_plant_choice
 from cfot.plant.reference import Reference
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
 
 
-#: On which plants ObjectSettings.turn_margin applies.
-TURN_MARGIN_PLANTS = ("coupled", "both", "none")
 
 
 @dataclass(frozen=True)
@@ -46,7 +45,7 @@ class ObjectSettings:
     velocity_margin: float = 0.01  # m/s kept inside the ASVs' sway limits at their formation points
     sideslip_limit: float = 0.05  # m/s of sway the object may plan (ObjectController._sideslip_rows)
     turn_margin: float = 1.0  # an inside ASV's surge u - r o_y kept >= turn_margin |r o_y| (ObjectController._formation_velocity_rows)
-    turn_margin_plants: str = "coupled"  # on which plants it applies (0 on the others): one of TURN_MARGIN_PLANTS
+    turn_margin_plants: str = "coupled"  # on which plants it applies (0 on the others): one of cfot.plant.kinds.PLANT_CHOICES
     slack: SlackPenalty = field(default_factory=SlackPenalty)
     # Table 2's velocity box: its slack a hundred times dearer than a clearance's, so that a plan
     # breaks it only where nothing else gives (its rows' multipliers stay under 1e6 here).
@@ -56,8 +55,7 @@ class ObjectSettings:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.turn_margin) and self.turn_margin >= 0.0):
             raise ValueError(f"object.turn_margin must be a finite number >= 0, got {self.turn_margin!r}")
-        if self.turn_margin_plants not in TURN_MARGIN_PLANTS:
-            raise ValueError(f"object.turn_margin_plants must be one of {TURN_MARGIN_PLANTS}, got {self.turn_margin_plants!r}")
+        check_plant_choice("object.turn_margin_plants", self.turn_margin_plants)
 
     def weights(self) -> np.ndarray:
         """The tracking weight of the state [north, east, yaw, u, v, r]."""
@@ -73,7 +71,7 @@ class ObjectSettings:
         turn beside a disc, towline configuration) stalled at rest against the disc's rows,
         unable (as far as its geometry shows) to turn without first making way towards it,
         where without the margin it reached the goal."""
-        if self.turn_margin_plants in ("both", plant):
+        if applies_on(self.turn_margin_plants, plant):
             return self
         return dataclasses.replace(self, turn_margin=0.0)
 

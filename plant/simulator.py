@@ -43,7 +43,6 @@ from cfot.plant.snap_loads import SnapCounter
 from cfot.plant.tension_loop import TensionLoopSettings
 from cfot.plant.vessel import ASV_LIMITS, VesselLimits
 
-PLANT_KINDS = ("ideal", "coupled")
 
 
 @dataclass
@@ -60,7 +59,7 @@ class PlantStep:
 class Plant(Protocol):
     """The water over one sample: what ``cfot simulate`` and ``cfot plant`` integrate (IdealPlant, CoupledPlant)."""
 
-    kind: str  # one of PLANT_KINDS
+    kind: str  # one of cfot.plant.kinds.PLANT_KINDS
 
     def step(self, object_state: np.ndarray, asv_states: np.ndarray, object_force: np.ndarray, asv_tau: np.ndarray, asv_tow: np.ndarray) -> PlantStep:
         """The states one sample on, from the object's allocated force [3] and each ASV's own-motion input and tow force [N, 3]."""

@@ -13,7 +13,7 @@ import pytest
 from cfot import cli
 from cfot.config import CLOCKS, CONFIGURATIONS, TABLES, Config, ProcessOptions, load_config
 from cfot.plant.scenario import ScenarioError, load_scenario
-from cfot.plant.simulator import PLANT_KINDS
+from cfot.plant.kinds import PLANT_KINDS
 from cfot.plant.vessel import DAMPING_KINDS
 from cfot.world import ALLOCATIONS
 
@@ -116,3 +116,24 @@ def test_a_route_longer_than_a_run_can_hold_is_refused_naming_its_length(tmp_pat
         load_config(path)
     path.write_text(path.read_text() + "[run]\nmax_duration = 20000.0\n")
     assert load_config(path).run.max_duration == 20000.0  # a longer run, asked for
+
+
+def test_every_per_plant_setting_names_its_plants_the_same_way():
+    """The four settings that hold on some plants only (the current estimate, the turn margin,
+    the stop easing, the ASVs' input rate) each take any of PLANT_CHOICES, apply where it names,
+    and refuse anything else naming themselves."""
+    import dataclasses
+
+    from cfot.agents.controller import AsvSettings
+    from cfot.config import RunSettings
+    from cfot.coordinator.object_mpc import ObjectSettings
+    from cfot.plant.kinds import PLANT_CHOICES, applies_on
+
+    assert [applies_on(c, p) for c in PLANT_CHOICES for p in PLANT_KINDS] == [True, False, False, True, True, True, False, False]
+    for cls, field in ((RunSettings, "current_estimate"), (ObjectSettings, "turn_margin_plants"), (RunSettings, "stop_easing_plants"), (AsvSettings, "input_rate_plants")):
+        for choice in PLANT_CHOICES:
+            assert getattr(cls(**{field: choice}), field) == choice
+        with pytest.raises(ValueError, match=field):
+            cls(**{field: "sometimes"})
+    assert RunSettings(current_estimate="coupled").estimates_current("coupled") and not RunSettings(current_estimate="coupled").estimates_current("ideal")
+    assert dataclasses.replace(AsvSettings(), input_rate_plants="ideal").on_plant("coupled").input_rate_scale == 0.0
