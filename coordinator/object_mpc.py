@@ -28,8 +28,6 @@ from cfot.plant.reference import Reference
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS, VesselLimits
 
 
-
-
 @dataclass(frozen=True)
 class ObjectSettings:
     """Weights of the object's MPC (model scale)."""
