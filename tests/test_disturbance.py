@@ -92,17 +92,22 @@ def test_the_force_map_is_the_currents_force(model):
     assert np.abs(force_map(STILL, x)[:, :2] @ V - force).max() > 1e-4  # at nu itself it is first order only
 
 
-def held(model: DiscreteModel, plant, steps: int, settings: DisturbanceSettings) -> np.ndarray:
-    """An ASV told to hold its place at the origin, heading north, object at rest ahead: its states [steps+1, 6]."""
-    H = 10
-    asv = AsvController(0, model, disturbance=settings)
+def _hold_here(H: int = 10) -> tuple[CoordinatorWord, ObstacleForecast]:
+    """The word to an ASV at the origin to hold its place there, heading north, the object at rest 2 m
+    ahead; and no obstacles."""
     word = CoordinatorWord(
         expected=np.zeros((H, 3)),
         tow=np.zeros((H, 3)),
         object_states=np.tile([2.0, 0.0, 0.0, 0.0, 0.0, 0.0], (H + 1, 1)),
         offset=np.tile([-2.0, 0.0], (H, 1)),
     )
-    none = ObstacleForecast([], np.zeros((0, H, 2)), np.zeros((0, H, 2)), np.zeros(0))
+    return word, ObstacleForecast([], np.zeros((0, H, 2)), np.zeros((0, H, 2)), np.zeros(0))
+
+
+def held(model: DiscreteModel, plant, steps: int, settings: DisturbanceSettings) -> np.ndarray:
+    """An ASV told to hold its place at the origin, heading north, object at rest ahead: its states [steps+1, 6]."""
+    asv = AsvController(0, model, disturbance=settings)
+    word, none = _hold_here()
     x = np.zeros(6)
     states = [x]
     for _ in range(steps):
@@ -151,15 +156,8 @@ def test_an_asv_whose_seed_diverged_finite_counts_a_fault_and_plans_on(model, mo
     the step is linearised along its inputs open loop (or none), and the plan is finite."""
     from cfot.plant.discrete import Linearisation
 
-    H = 10
     asv = AsvController(0, model, disturbance=DisturbanceSettings(gain=0.1))
-    word = CoordinatorWord(
-        expected=np.zeros((H, 3)),
-        tow=np.zeros((H, 3)),
-        object_states=np.tile([2.0, 0.0, 0.0, 0.0, 0.0, 0.0], (H + 1, 1)),
-        offset=np.tile([-2.0, 0.0], (H, 1)),
-    )
-    none = ObstacleForecast([], np.zeros((0, H, 2)), np.zeros((0, H, 2)), np.zeros(0))
+    word, none = _hold_here()
     asv.begin(np.zeros(6), word, [], none)
     asv.conclude(word)
     asv.command(word)
