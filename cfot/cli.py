@@ -493,32 +493,35 @@ def _observer_config(args: argparse.Namespace):
 def _monitor(args: argparse.Namespace) -> int:
     if args.foxglove is not None:
         return _foxglove_monitor(args)
-    from cfot.observe import monitor_main
+    from cfot.observe import ScenarioFit, monitor_main
     from cfot.protocol.errors import SessionError
     from cfot.summary import planned_path
     from cfot.world import build_world
 
     config = _config(args)
     zconfig = _observer_config(args)
-    path = planned_path({"reference": build_world(config).reference.position})
+    world = build_world(config)
+    path = planned_path({"reference": world.reference.position})
     try:
-        return monitor_main(zconfig, args.run, path, args.duration, args.json, args.refresh)
+        return monitor_main(zconfig, args.run, path, args.duration, args.json, args.refresh, ScenarioFit("monitor", config.scenario, world.geometry.n_asv))
     except SessionError as err:
         print(f"cfot: monitor: {err}", file=sys.stderr)
         return 1
 
 
 def _record(args: argparse.Namespace) -> int:
-    from cfot.observe import record_main
+    from cfot.observe import ScenarioFit, record_main
     from cfot.protocol.errors import SessionError
     from cfot.recording import settings_of
+    from cfot.world import tow_geometry
 
     config = _config(args)
     path = _recording_file(args.file, "FILE")
     zconfig = _observer_config(args)
     settings = settings_of(config, _recording_settings(args))
     try:
-        return record_main(zconfig, args.run, path, Path(config.scenario.source).read_text(), settings, args.duration)
+        fit = ScenarioFit("record", config.scenario, tow_geometry(config).n_asv)
+        return record_main(zconfig, args.run, path, Path(config.scenario.source).read_text(), settings, args.duration, fit)
     except SessionError as err:
         print(f"cfot: record: {err}", file=sys.stderr)
         return 1

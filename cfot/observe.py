@@ -16,9 +16,11 @@ import time
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from cfot.protocol import zconfig
+from cfot.protocol.messages import PlantState
 from cfot.protocol.session import ConnectionSettings, open_session, zenoh_config
 from cfot.stopping import StopRequests
 from cfot.tap import Tap
@@ -28,6 +30,7 @@ CONNECT_RETRY_MS = 30_000  # ms a client retries the endpoint it connects to bef
 POLL = 0.1  # s between two looks at the run's end
 DRAIN = 0.5  # s given, once the run has ended, to what is still on its way
 MONITOR_ID = "monitor/1"  # the certificate a monitor or a recorder presents in secure mode
+MISFIT_M = 1e-3  # m between a moving vessel on the wire and where the observer's scenario has it, beyond which they are two harbours
 
 
 def observer_config(connection: ConnectionSettings, identity: str = MONITOR_ID) -> zenoh.Config:
@@ -43,6 +46,49 @@ def observer_config(connection: ConnectionSettings, identity: str = MONITOR_ID) 
         zconfig.write(config, "connect/exit_on_failure", True, "connect/exit_on_failure")
         zconfig.write(config, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}, "connect/retry")
     return config
+
+
+def scenario_misfit(scenario, n_asv: int, state) -> str | None:
+    """Where the plant's state ``state`` (a PlantState payload) does not fit ``scenario`` with
+    ``n_asv`` ASVs, or None: the ASVs and moving vessels on the wire against the formation and
+    the scenario, and each vessel where the scenario puts it at the state's time."""
+    asvs, vessels = len(state.asv_states), len(state.obstacle_positions)
+    if asvs != n_asv:
+        return f"ASVs on the wire: {asvs}, in the formation: {n_asv}"
+    if vessels != len(scenario.moving_obstacles):
+        return f"moving vessels on the wire: {vessels}, in the scenario: {len(scenario.moving_obstacles)}"
+    for i, o in enumerate(scenario.moving_obstacles):
+        there = np.asarray(o.position(np.array([state.time])), float).reshape(-1, 2)[0]
+        off = float(np.hypot(*(np.asarray(state.obstacle_positions[i], float) - there)))
+        if off > MISFIT_M:
+            return f"moving_obstacles[{i}] is {off:.2f} m from where the scenario has it at t = {state.time:g} s"
+    return None
+
+
+class ScenarioFit:
+    """A sink that checks the run's first state against the scenario the observer was told, and
+    says once, on standard error, where they differ. The scenario is not on the wire: a monitor
+    or a recorder told another one (Rotterdam, by default) measures or records the wrong harbour."""
+
+    def __init__(self, who: str, scenario, n_asv: int) -> None:
+        self.who, self.scenario, self.n_asv = who, scenario, n_asv
+        self.misfit: str | None = None
+        self._checked = False
+
+    def message(self, key: str, data: bytes, receive_ns: int, message=None, refusal=None, detail: str = "") -> None:
+        if self._checked or message is None or not isinstance(message.payload, PlantState):
+            return
+        self._checked = True
+        self.misfit = scenario_misfit(self.scenario, self.n_asv, message.payload)
+        if self.misfit:
+            print(
+                f"cfot {self.who}: the run does not fit the scenario {self.scenario.name!r} it was given ({self.misfit}): "
+                "what it shows and records belongs to another harbour; give --scenario the run's own",
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
+
+    def liveliness(self, key: str, alive: bool, receive_ns: int) -> None:
+        pass
 
 
 def _watch(stop: StopRequests, traffic: Traffic, duration: float | None, tick=None) -> str:
@@ -62,11 +108,12 @@ def _watch(stop: StopRequests, traffic: Traffic, duration: float | None, tick=No
     return stop.reason
 
 
-def monitor_main(config: zenoh.Config, run: str, path, duration: float | None, as_json: bool, refresh: float = 4.0) -> int:
-    """Watch ``run``: a live view on the terminal, or (``as_json``) the figures as JSON on standard output at the end."""
+def monitor_main(config: zenoh.Config, run: str, path, duration: float | None, as_json: bool, refresh: float = 4.0, fit: ScenarioFit | None = None) -> int:
+    """Watch ``run``: a live view on the terminal, or (``as_json``) the figures as JSON on standard output at the end.
+    ``fit``: the check of the run against the scenario the monitor was told."""
     traffic = Traffic(run, path)
     with StopRequests() as stop, open_session(config) as session:
-        tap = Tap(session, run, [traffic])
+        tap = Tap(session, run, [traffic] + ([fit] if fit is not None else []))
         try:
             if as_json:
                 why = _watch(stop, traffic, duration)
@@ -95,8 +142,11 @@ def monitor_main(config: zenoh.Config, run: str, path, duration: float | None, a
     return 0
 
 
-def record_main(config: zenoh.Config, run: str, out: Path, scenario_text: str, settings: Mapping[str, str], duration: float | None) -> int:
-    """Record ``run`` into ``out`` (MCAP) until a signal, the duration or the run's end."""
+def record_main(
+    config: zenoh.Config, run: str, out: Path, scenario_text: str, settings: Mapping[str, str], duration: float | None, fit: ScenarioFit | None = None
+) -> int:
+    """Record ``run`` into ``out`` (MCAP) until a signal, the duration or the run's end. ``fit``: the
+    check of the run against the scenario the recorder was told (whose text it records)."""
     from cfot.recording import McapSink
 
     traffic = Traffic(run)
@@ -104,7 +154,7 @@ def record_main(config: zenoh.Config, run: str, out: Path, scenario_text: str, s
         sink = McapSink(stream, run, scenario_text, settings)
         try:
             with StopRequests() as stop, open_session(config) as session:
-                tap = Tap(session, run, [traffic, sink])
+                tap = Tap(session, run, [traffic, sink] + ([fit] if fit is not None else []))
                 print(f"cfot record: recording run {run!r} into {out}", file=sys.stderr, flush=True)
                 try:
                     why = _watch(stop, traffic, duration)

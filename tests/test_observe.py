@@ -128,6 +128,7 @@ def observed(tmp_path_factory) -> dict:
     assert proc.returncode == 0, stderr[-3000:]
     assert monitor.returncode == 0, monitor_err[-3000:]
     assert recorder.returncode == 0 and "the run ended" in recorder_err, recorder_err[-3000:]
+    assert "does not fit" not in recorder_err + monitor_err  # told the run's own scenario
     published = {}
     for path in (out / "logs").glob("*.link.json"):
         published |= json.loads(path.read_text())["published"]
@@ -292,3 +293,28 @@ def test_a_recording_cut_short_replays_the_steps_it_holds(observed, tmp_path):
     assert 0 < k < len(run["admm_iterations"]) and not bool(replayed["complete"])
     assert np.array_equal(replayed["object_state"], run["object_state"][: k + 1])
     assert np.array_equal(replayed["asv_tau"], run["asv_tau"][:, :k])
+
+
+def test_an_observer_told_another_scenario_says_so_once(tmp_path, capsys):
+    """The scenario is not on the wire: a monitor or recorder told another one (Rotterdam, by
+    default) would show and record the wrong harbour. The first plant state says where the run
+    does not fit: its moving vessels, counted and placed at the state's time."""
+    from cfot.observe import ScenarioFit, scenario_misfit
+    from cfot.plant.scenario import load_scenario
+    from cfot.protocol.messages import Message, PlantState
+
+    rotterdam, leg = load_scenario("rotterdam"), load_scenario(str(short_leg(tmp_path)))
+    t = 40.0
+    vessels = np.array([o.position(np.array([t]))[0] for o in rotterdam.moving_obstacles]).reshape(-1, 2)
+    state = PlantState(time=t, object_state=np.zeros(6), asv_states=np.zeros((3, 6)), obstacle_positions=vessels, done=False)
+    assert scenario_misfit(rotterdam, 3, state) is None
+    assert scenario_misfit(leg, 3, state) == f"moving vessels on the wire: {len(vessels)}, in the scenario: 0"
+    assert scenario_misfit(rotterdam, 4, state) == "ASVs on the wire: 3, in the formation: 4"
+    moved = PlantState(time=t, object_state=np.zeros(6), asv_states=np.zeros((3, 6)), obstacle_positions=vessels + [0.0, 2.0], done=False)
+    assert scenario_misfit(rotterdam, 3, moved).startswith("moving_obstacles[0] is 2.00 m from where the scenario has it at t = 40 s")
+    fit = ScenarioFit("record", leg, 3)
+    message = Message.create(state, run="r", sender="plant", step=40, seq=1)
+    fit.message("cfot/r/plant/state", b"", 0, message)
+    fit.message("cfot/r/plant/state", b"", 0, message)
+    said = capsys.readouterr().err
+    assert said.count("does not fit the scenario 'short_leg'") == 1 and "give --scenario" in said
