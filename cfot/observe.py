@@ -48,10 +48,16 @@ def observer_config(connection: ConnectionSettings, identity: str = MONITOR_ID) 
     return config
 
 
-def scenario_misfit(scenario, n_asv: int, state) -> str | None:
-    """Where the plant's state ``state`` (a PlantState payload) does not fit ``scenario`` with
-    ``n_asv`` ASVs, or None: the ASVs and moving vessels on the wire against the formation and
-    the scenario, and each vessel where the scenario puts it at the state's time."""
+def scenario_misfit(scenario, n_asv: int, state, step: int | None = None) -> str | None:
+    """Where the plant's state ``state`` (a PlantState payload, of ``step``) does not fit
+    ``scenario`` with ``n_asv`` ASVs, or None: the ASVs and moving vessels on the wire against
+    the formation and the scenario, each vessel where the scenario puts it at the state's
+    time, and at step 0 the object on the scenario's first waypoint."""
+    if step == 0:
+        start = np.asarray(scenario.waypoints[0], float)
+        off = float(np.hypot(*(np.asarray(state.object_state[:2], float) - start)))
+        if off > MISFIT_M:
+            return f"the object starts {off:.2f} m from the scenario's first waypoint"
     asvs, vessels = len(state.asv_states), len(state.obstacle_positions)
     if asvs != n_asv:
         return f"ASVs on the wire: {asvs}, in the formation: {n_asv}"
@@ -66,7 +72,7 @@ def scenario_misfit(scenario, n_asv: int, state) -> str | None:
 
 
 class ScenarioFit:
-    """A sink that checks the run's first state against the scenario the observer was told, and
+    """A sink that checks the first state it sees against the scenario the observer was told, and
     says once, on standard error, where they differ. The scenario is not on the wire: a monitor
     or a recorder told another one (Rotterdam, by default) measures or records the wrong harbour."""
 
@@ -79,7 +85,7 @@ class ScenarioFit:
         if self._checked or message is None or not isinstance(message.payload, PlantState):
             return
         self._checked = True
-        self.misfit = scenario_misfit(self.scenario, self.n_asv, message.payload)
+        self.misfit = scenario_misfit(self.scenario, self.n_asv, message.payload, message.header.step)
         if self.misfit:
             print(
                 f"cfot {self.who}: the run does not fit the scenario {self.scenario.name!r} it was given ({self.misfit}): "

@@ -298,7 +298,8 @@ def test_a_recording_cut_short_replays_the_steps_it_holds(observed, tmp_path):
 def test_an_observer_told_another_scenario_says_so_once(tmp_path, capsys):
     """The scenario is not on the wire: a monitor or recorder told another one (Rotterdam, by
     default) would show and record the wrong harbour. The first plant state says where the run
-    does not fit: its moving vessels, counted and placed at the state's time."""
+    does not fit: its moving vessels, counted and placed at the state's time, and at step 0 the
+    object on the first waypoint."""
     from cfot.observe import ScenarioFit, scenario_misfit
     from cfot.plant.scenario import load_scenario
     from cfot.protocol.messages import Message, PlantState
@@ -312,6 +313,11 @@ def test_an_observer_told_another_scenario_says_so_once(tmp_path, capsys):
     assert scenario_misfit(rotterdam, 4, state) == "ASVs on the wire: 3, in the formation: 4"
     moved = PlantState(time=t, object_state=np.zeros(6), asv_states=np.zeros((3, 6)), obstacle_positions=vessels + [0.0, 2.0], done=False)
     assert scenario_misfit(rotterdam, 3, moved).startswith("moving_obstacles[0] is 2.00 m from where the scenario has it at t = 40 s")
+    first = PlantState(time=0.0, object_state=np.array([*leg.waypoints[0], 0, 0, 0, 0]), asv_states=np.zeros((3, 6)), obstacle_positions=np.zeros((0, 2)), done=False)
+    assert scenario_misfit(leg, 3, first, step=0) is None
+    moved_start = PlantState(time=0.0, object_state=np.array([1.0, 0.5, 0, 0, 0, 0]), asv_states=np.zeros((3, 6)), obstacle_positions=np.zeros((0, 2)), done=False)
+    assert scenario_misfit(leg, 3, moved_start, step=0) == "the object starts 1.12 m from the scenario's first waypoint"
+    assert scenario_misfit(leg, 3, moved_start, step=3) is None  # under way, where it is says nothing
     fit = ScenarioFit("record", leg, 3)
     message = Message.create(state, run="r", sender="plant", step=40, seq=1)
     fit.message("cfot/r/plant/state", b"", 0, message)
