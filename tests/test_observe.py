@@ -1,6 +1,6 @@
 """Watching, recording and replaying a live run from outside (issue 13, items 1, 2, 3 and 5).
 
-One ``cfot run --listen ... --record FILE`` (lockstep, peer to peer on loopback)
+One Rotterdam ``cfot run --listen ... --record FILE`` (lockstep, peer to peer on loopback)
 with a ``cfot monitor --json`` attached through the door it prints, and a session of the
 test's own behind the same door that sends known malformed samples during the run. The
 claims are checked against the run's own record: what each participant says it
@@ -30,13 +30,14 @@ from cfot.protocol.codec import decode, to_wire
 from cfot.protocol.json_schema import json_view, schema_name
 from cfot.protocol.messages import Kind
 from cfot.protocol.samples import sample_messages
-from live_run import SHORT_LEG, cfot_run, short_leg
+from cfot.plant.scenario import BUILTIN_DIR
+from live_run import cfot_run, short_leg
 
 pytestmark = pytest.mark.slow
 
 CLI = [sys.executable, "-m", "cfot.cli"]
 RUN = "observed"
-RUN_S = 120.0  # s the observed run may take (the short leg, about 5 s here)
+RUN_S = 120.0  # s the observed run may take (about 16 s here)
 PARTICIPANTS = {"plant", "coordinator", "agent/1", "agent/2", "agent/3"}
 
 
@@ -90,7 +91,9 @@ def observed(tmp_path_factory) -> dict:
     base = tmp_path_factory.mktemp("observed")
     out, mcap = base / "run", base / "run.mcap"
     endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
-    scenario = ["--scenario", str(short_leg(base))]  # the observers are told it: it is not on the wire
+    # Rotterdam, not the short leg: a run of 5 s filled one chunk of the recording with its start, and
+    # the recording cut in half (below) then held no step 0. The observers are told the scenario: it is not on the wire.
+    scenario = ["--scenario", "rotterdam"]
     monitor = subprocess.Popen([*CLI, "monitor", *scenario, "--connect", endpoint, "--run", RUN, "--json", "--duration", str(RUN_S)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     recorder = subprocess.Popen([*CLI, "record", str(base / "standalone.mcap"), *scenario, "--connect", endpoint, "--run", RUN, "--duration", str(RUN_S)],
@@ -162,7 +165,7 @@ def test_the_monitor_reports_the_negotiation_of_every_step_as_the_run_recorded_i
     assert np.allclose(steps["step_ms"], 1e3 * results["step_seconds"])
     assert steps["reused_predictions"] == results["reused_predictions"].sum(axis=1).astype(int).tolist()
     assert all(r is not None and r >= 0 for r in steps["primal_residual"] + steps["dual_residual"])
-    assert max(steps["tracking_error_m"]) < 0.1  # m off the planned path: the short leg is tracked closely
+    assert max(steps["tracking_error_m"]) < 0.1  # m off the planned path: Rotterdam is tracked closely
     assert steps["summary"]["iterations_median"] == float(np.median(results["admm_iterations"]))
 
 
@@ -208,7 +211,7 @@ def test_the_recording_opens_with_the_mcap_library_one_channel_per_key_and_every
         counts[channel.topic] += 1
     names = {s.name for s in summary.schemas.values()}
     assert {f"cfot.{kind}" for kind in ("PlantState", "AsvPrediction", "CoordinatorPlan", "AsvCommand", "ObjectCommand")} <= names
-    assert metadata["cfot.scenario"]["toml"] == SHORT_LEG
+    assert metadata["cfot.scenario"]["toml"] == (BUILTIN_DIR / "rotterdam.toml").read_text()
     settings = {name: json.loads(text) for name, text in metadata["cfot.settings"].items()}
     assert settings["run"] == RUN and settings["configuration"] == "constant" and settings["plant"] == "ideal"
     assert settings["table.admm"]["max_iterations"] == 20
