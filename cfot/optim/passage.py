@@ -648,6 +648,10 @@ class _Grid:
     def blocked(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.blocking(s, t) >= 0
 
+    def _end(self) -> float:
+        """When the last vessel's block of the grid ends (there are blocks)."""
+        return max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
+
     def last_blocked(self, s: np.ndarray) -> np.ndarray:
         """[K]: the latest time at which some vessel is too close to the transport at arc length ``s`` [K] (-inf if never)."""
         s = np.asarray(s, float)
@@ -664,7 +668,7 @@ class _Grid:
         """Whether from (s, v) at t the transport, speeding up as fast as the reference may, stays clear of every vessel until all have gone."""
         if not self.blocks:
             return True
-        end = max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
+        end = self._end()
         times = np.arange(t, end + self.dt, self.dt)
         ss, vv = np.empty(times.shape), v
         position = s
@@ -691,7 +695,7 @@ class _Grid:
         nearest place along the path that the vessels pass clear of."""
         if not self.blocks:
             return 0.0
-        end = max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
+        end = self._end()
         step = 0.5 * min(self.dt, self.ds / max(float(np.max(v_limit)), 1e-9))  # no cell skipped in s or t
         times = np.arange(0.0, min(longest, end - t) + step, step)
         go_s, go_v = np.empty(times.shape), np.empty(times.shape)
@@ -723,7 +727,7 @@ class _Grid:
         if not self.blocks:
             return True
         step = min(self.dt, self.ds / max(v, 1e-9))  # no cell skipped in s or t
-        end = max(t0 + grid.shape[1] * self.dt for _, _, t0, grid in self.blocks)
+        end = self._end()
         return self._rests_clear(s, v, t, a_down, step, end, float(self.traffic.path.length))
 
     def _rests_clear(self, s: float, v: float, t: float, a_down: float, step: float, end: float, length: float) -> bool:
@@ -910,7 +914,7 @@ def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settin
                 reference = timed
     traffic = lenient
     times = _met_times(reference, path, traffic, range(len(movings)))
-    met = {i: (float(x.min()), float(x.max())) for i, x in times.items()}
+    met = _spans(times)
     passage.unresolved = [
         f"moving_obstacles[{i}] comes within its clearance of the planned transport at {t0:.0f}-{t1:.0f} s; left to the MPCs"
         for i, (t0, t1) in met.items()
@@ -933,7 +937,12 @@ def _met_times(reference: Reference, path: Path, traffic: _Traffic, vessels) -> 
 
 def _meetings(reference: Reference, path: Path, traffic: _Traffic, vessels) -> dict[int, tuple[float, float]]:
     """The vessels too close to the transport on ``reference``, each with the first and last time it is."""
-    return {i: (float(x.min()), float(x.max())) for i, x in _met_times(reference, path, traffic, vessels).items()}
+    return _spans(_met_times(reference, path, traffic, vessels))
+
+
+def _spans(times: dict[int, np.ndarray]) -> dict[int, tuple[float, float]]:
+    """Each vessel's first and last time of ``times`` (``_met_times``)."""
+    return {i: (float(x.min()), float(x.max())) for i, x in times.items()}
 
 
 def _meeting_count(reference: Reference, path: Path, traffic: _Traffic) -> int:
