@@ -15,7 +15,7 @@ from cfot.optim.passage import Footprint, PassageSettings, plan_passage, plan_ro
 from cfot.outcome import Limits, judge
 from cfot.plant.formation import TowGeometry
 from cfot.plant.reference import ReferenceSettings, make_reference, smoothed_path
-from cfot.plant.scenario import MovingObstacle, Scenario, StaticObstacle
+from cfot.plant.scenario import MovingObstacle, Scenario, StaticObstacle, load_scenario
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
 from cfot.simulation import build, run
 from cfot.world import build_world, footprint
@@ -196,6 +196,26 @@ def test_a_vessel_coming_down_the_route_through_the_start_is_waited_for_in_a_ref
     np.testing.assert_allclose(passage.reference.position[-1], route[-1], atol=1e-6)
     without = planned(PassageSettings(refuge_ahead=()))
     assert without.refuge == "" and np.min(_gaps(without, vessel)) < 0.0
+
+
+def test_a_vessel_met_head_on_in_a_gate_too_narrow_to_pass_beside_it_is_waited_for_before_the_gate():
+    # The gate has 6.8 m of water (the transport needs 5.4 m), the vessel is in it when the
+    # transport would arrive: stepping aside of it there leaves no way (campaign harbours
+    # 3133700009 and 3133700030 were held so), waiting before the gate for it does.
+    scenario = load_scenario(str(Path(__file__).parent / "scenarios" / "narrows_head_on.toml"))
+    vessel = scenario.moving_obstacles[0]
+    statics = scenario.static_array()
+    passage = plan(STRAIGHT, statics, [vessel])
+    assert passage.held_reason == "" and passage.meetings == 0 and passage.unresolved == []
+    assert any("by its timing alone" in note and "no passage near" in note for note in passage.give_way), passage.give_way
+    assert np.min(_gaps(passage, vessel)) > 0.0
+    path = passage.reference.path
+    assert min(clearance(path, disc) for disc in statics) >= FOOTPRINT.half_width + SETTINGS.margin - 0.02
+    # It waits short of the gate (x = 30 m) while the vessel is within its clearance of the gate.
+    gate_x = 30.0
+    in_gate = np.abs(vessel.position(passage.reference.t)[:, 0] - gate_x) < vessel.radius + FOOTPRINT.half_width
+    assert in_gate.any() and np.all(passage.reference.position[in_gate, 0] < gate_x - FOOTPRINT.half_width)
+    np.testing.assert_allclose(passage.reference.position[-1], STRAIGHT[-1], atol=1e-6)
 
 
 def test_settings_refuse_what_cannot_plan():

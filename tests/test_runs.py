@@ -24,8 +24,9 @@ pytestmark = pytest.mark.slow
 HERE = Path(__file__).parent / "scenarios"
 TOL = 1e-6  # numerical slack on limits that the plant's states meet to rounding
 #: Rotterdam, and harbours of other kinds (tests/scenarios), in both configurations: an
-#: obstacle on the route, inside a bend, a crossing vessel, a head-on one, a gate, a hairpin.
-HARBOURS = ("rotterdam",) + tuple(str(HERE / f"{name}.toml") for name in ("channel", "crossing", "gate", "hairpin", "on_route", "inside_bend", "head_on"))
+#: obstacle on the route, inside a bend, a crossing vessel, a head-on one, a gate, a hairpin,
+#: a head-on one in a gate (waited for before it).
+HARBOURS = ("rotterdam",) + tuple(str(HERE / f"{name}.toml") for name in ("channel", "crossing", "gate", "hairpin", "on_route", "inside_bend", "head_on", "narrows_head_on"))
 CASES = [(name, configuration) for name in HARBOURS for configuration in ("constant", "towline")]
 
 

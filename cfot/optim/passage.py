@@ -46,7 +46,11 @@ Two parts, each the smallest change to the paper's reference that makes it safe:
    will be just ahead of its bow; then the timing is checked again. Where that leaves a
    meeting (an overtaking vessel drifting across the route, or sailing on past a corner
    the route turns at), each side is tried for each such vessel, whole, and the passage
-   with the fewest meetings kept.
+   with the fewest meetings kept. Where stepping aside of a vessel (or of where it waits)
+   leaves no way past the static discs, a vessel met in a narrows, each side is tried,
+   and the passage that gives way to it by its timing alone, waiting before the narrows
+   from t = 0 until it is through (COLREG rule 9: a narrow channel is not entered to meet
+   a vessel there), is kept if it passes with no more meetings than the hold.
 
 Where the deviation cannot clear static discs (a cluster too tight to pass between, a
 disc near a corner, the start or the goal), ``plan_route`` takes the route itself round
@@ -599,10 +603,11 @@ class _Grid:
     ds = 0.1  # m
     dt = 0.5  # s
 
-    def __init__(self, traffic: _Traffic, vessels, limit: float) -> None:
+    def __init__(self, traffic: _Traffic, vessels, limit: float, waiting: frozenset[int] = frozenset()) -> None:
         self.traffic = traffic
         self.limit = limit
         self.vessels = list(vessels)
+        self.waiting = waiting  # vessels judged from t = 0, where they wait too (not only while they sail)
         self.blocks = []  # (vessel, s0, t0, blocked [S, T])
         self._last: list[np.ndarray] | None = None  # per block, the latest blocked time at each s (``last_blocked``)
         self._close: _Grid | None = None  # the same vessels judged on their clearances alone (``close``)
@@ -619,7 +624,7 @@ class _Grid:
                 continue
             s_near = path.s[::20][near]
             s0, s1 = max(float(s_near.min()) - 1.0, 0.0), min(float(s_near.max()) + 1.0, path.length)
-            t0 = max(o.depart - ps.time_margin - ps.give_way_lead - 1.0, 0.0)
+            t0 = 0.0 if i in waiting else max(o.depart - ps.time_margin - ps.give_way_lead - 1.0, 0.0)
             t1 = o.arrival + ps.time_margin + 1.0
             S = np.arange(s0, s1 + self.ds, self.ds)
             T = np.arange(t0, t1 + self.dt, self.dt)
@@ -684,7 +689,7 @@ class _Grid:
         margins leave none."""
         if self._close is None:
             ps = replace(self.traffic.settings, moving_margin=0.5 * self.traffic.settings.moving_margin, time_margin=0.0, give_way_lead=0.0, bow_reach=0.0)
-            self._close = _Grid(_Traffic(self.traffic.movings, self.traffic.path, self.traffic.footprint, ps), self.vessels, self.limit)
+            self._close = _Grid(_Traffic(self.traffic.movings, self.traffic.path, self.traffic.footprint, ps), self.vessels, self.limit, self.waiting)
         return self._close
 
     def escape(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float, a_down: float, longest: float = 120.0) -> float | None:
@@ -820,8 +825,11 @@ def plan_passage(
     """
     movings = list(movings)
     passage, meetings = _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, {})
+    if passage.held_reason:
+        passage = _held_by_traffic(passage, base, speed, dt, statics, movings, footprint, reference_settings, settings)
+        meetings = passage.meetings
     along = [i for i in range(len(movings)) if _Traffic(movings, base, footprint, settings).along_track(i)]
-    if meetings == 0 or not along:
+    if (meetings == 0 and not passage.held_reason) or not along:
         return passage
     best = (meetings, bool(passage.held_reason))
     for i in along:
@@ -830,22 +838,40 @@ def plan_passage(
             trial, count = _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, sides)
             if (count, bool(trial.held_reason)) < best:
                 passage, best = trial, (count, bool(trial.held_reason))
-            if best[0] == 0:
+            if best == (0, False):
                 return passage
     return passage
 
 
-def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, sides: dict[int, float]) -> tuple[Passage, int]:
+def _held_by_traffic(held: Passage, base, speed, dt, statics, movings, footprint, reference_settings, settings) -> Passage:
+    """Where stepping aside of the vessels (and of where they wait) leaves no way past the static
+    discs, the passage that gives way to them by its timing alone: waiting before the narrows
+    until they have passed (a narrow channel is not entered to meet a vessel there, COLREG rule 9),
+    if it then passes, meeting no more of them than the held one; otherwise ``held``."""
+    vessels = frozenset(int(k.split("[", 1)[1].split("]", 1)[0]) for k in held.detours + held.blocked_by if k.startswith("moving_obstacles["))
+    if not vessels:
+        return held
+    trial, _ = _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, {}, timed=vessels)
+    if trial.held_reason or trial.meetings > held.meetings:
+        return held
+    trial.give_way = trial.give_way + [f"passes {', '.join(f'moving_obstacles[{i}]' for i in sorted(vessels))} by its timing alone: "
+                                       f"stepping aside of it left no way past ({held.held_reason})"]
+    return trial
+
+
+def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, sides: dict[int, float], timed: frozenset[int] = frozenset()) -> tuple[Passage, int]:
     """``plan_passage`` with the sides given in ``sides`` (vessel: +1 to starboard of it, -1 to port) for vessels met
-    along the route; with the number of reference samples at which some vessel is still met (judged leniently)."""
+    along the route, and the vessels in ``timed`` given way to by the timing alone (no step aside of them, nor of
+    where they wait: the time law waits for them from t = 0); with the number of reference samples at which some
+    vessel is still met (judged leniently)."""
     knots = _Knots.of(base, settings.spacing)
     fixed = 2
     nominal = timed_reference(base, speed, dt, reference_settings)
-    every_disc = _discs(statics, movings)
+    every_disc = [d for d in _discs(statics, movings) if not (d.waiting and d.vessel in timed)]
     discs = [d for d in every_disc if _waiting_relevant(d, movings, nominal, footprint.half_width)]
     half = footprint.half_width
     base_traffic = _Traffic(movings, base, footprint, settings)
-    along = [i for i in range(len(movings)) if base_traffic.along_track(i)]
+    along = [i for i in range(len(movings)) if i not in timed and base_traffic.along_track(i)]
     crossing = [i for i in range(len(movings)) if i not in along]
     extra = _Rows()  # half-planes against vessels met along the route, from where they are when the transport is there
     passage = Passage(reference=nominal)
@@ -881,7 +907,7 @@ def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settin
             passage.blocked_at, passage.blocked_by = None, []
         passage.detours = sorted({rows.owner[r] for r in range(len(rows)) if abs(deviation[rows.knot[r]]).max() > 1e-3})
         traffic = _Traffic(movings, path, footprint, settings)
-        grid = _Grid(traffic, crossing, limit=4 * 3600.0)
+        grid = _Grid(traffic, crossing, limit=4 * 3600.0, waiting=timed)
         reference = timed_reference(path, speed, dt, reference_settings)
         passage.give_way = []
         if _nominal_meetings(reference, path, grid):
@@ -906,7 +932,7 @@ def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settin
         # goal, or the water too narrow): the time law waits for it too, where that leaves less unresolved.
         left = sorted(_meetings(reference, path, traffic, along))
         if left:
-            grid = _Grid(traffic, crossing + left, limit=4 * 3600.0)
+            grid = _Grid(traffic, crossing + left, limit=4 * 3600.0, waiting=timed)
             s_t, u = _time_law(path, speed, dt, reference_settings, grid, settings)
             timed = reference_along(path, s_t, u, dt)
             if _meeting_count(timed, path, lenient) < _meeting_count(reference, path, lenient):
