@@ -268,6 +268,33 @@ def test_a_cluster_across_the_route_is_gone_round(where):
     np.testing.assert_allclose(passage.reference.position[-1], route[-1], atol=1e-9)
 
 
+BY_THE_START = (3.6, -2.1, 1.37)  # 2.80 m of water at the start (2.51 m of safety distance), none a knot on (campaign harbour 246800032)
+
+
+def test_a_disc_by_the_start_that_no_deviation_clears_is_gone_round_from_the_start():
+    passage = route_plan([[0.0, 0.0], [40.0, 0.0]], [BY_THE_START])
+    assert passage.held_reason == "" and passage.rerouted == ["static_obstacles[0]"]
+    assert clearance(passage.reference.path, BY_THE_START) >= FOOTPRINT.half_width + SETTINGS.margin - 0.02
+    np.testing.assert_allclose(passage.reference.position[-1], [40.0, 0.0], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_a_start_with_no_clear_knot_ahead_is_held_where_it_starts_and_the_run_ends_held():
+    # Not gone round (no reroutes): the hold is within the goal tolerance of the start, where
+    # the transport stands clear, not a metre on inside the disc's safety distance (the run
+    # had gone on to its step limit, judged failed).
+    scenario = Scenario(name="by_the_start", dt=1.0, speed=0.4, waypoints=((0.0, 0.0), (40.0, 0.0)),
+                        static_obstacles=(StaticObstacle(position=BY_THE_START[:2], radius=BY_THE_START[2]),),
+                        tables={"passage": {"reroutes": 0}})
+    config = config_from_scenario(scenario)
+    passage = build_world(config).passage
+    assert passage.held_reason.startswith("no passage near (0.5, 0.0) by static_obstacles[0]")
+    assert np.hypot(*passage.reference.position[-1]) <= config.run.goal_tolerance
+    results = run(build(config))
+    verdict = judge(results, scenario.waypoints_array()[-1], Limits.of(config))
+    assert verdict.outcome == "held" and verdict.violations == ("not_arrived",), verdict
+
+
 def test_a_wall_beyond_the_reroute_reach_still_holds():
     """A wall of discs 100 m long across the route with a gap narrower than the transport: no way round
     within reroute_reach of the route, so the passage holds before it, naming the gate's discs."""

@@ -1074,7 +1074,7 @@ def _stop_knot(knots: _Knots, deviation: np.ndarray, discs: list[Disc], footprin
         if ok:
             back = math.ceil(1.0 / settings.spacing)
             return max(j - back, 2)
-    return 2
+    return 1  # none ahead is clear: held where it starts (a knot on, within the goal tolerance of it)
 
 
 
@@ -1237,7 +1237,15 @@ def _free_way(entry: np.ndarray, exit_: np.ndarray, statics: np.ndarray, cluster
     nx, ny = int(math.ceil((hi[0] - lo[0]) / cell)) + 1, int(math.ceil((hi[1] - lo[1]) / cell)) + 1
     gx, gy = np.meshgrid(lo[0] + cell * np.arange(nx), lo[1] + cell * np.arange(ny), indexing="ij")
     centres = np.column_stack([gx.ravel(), gy.ravel()])
-    free = (_clearance_field(centres, statics) >= need) & (cKDTree(route).query(centres, distance_upper_bound=reach)[0] <= reach)
+    clear = _clearance_field(centres, statics)
+    free = clear >= need
+    for end in (entry, exit_):
+        # An end with less than ``need`` of water (a disc by the start or the goal): the cells
+        # about it that have at least its water, so that the way can climb out of it.
+        own = float(_clearance_field(end[None], statics)[0])
+        if own < need:
+            free |= (clear >= own) & (np.hypot(*(centres - end).T) <= need - own + 2.0 * cell)
+    free &= cKDTree(route).query(centres, distance_upper_bound=reach)[0] <= reach
 
     def cell_of(p: np.ndarray) -> int:
         i, j = int(round((p[0] - lo[0]) / cell)), int(round((p[1] - lo[1]) / cell))
