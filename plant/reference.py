@@ -186,12 +186,15 @@ def _geometry(w: np.ndarray, speed: float, settings: ReferenceSettings):
     return np.concatenate(points), np.unwrap(np.concatenate(headings)), np.concatenate(curvatures)
 
 
-def _speed_profile(s: np.ndarray, curvature: np.ndarray, speed: float, settings: ReferenceSettings) -> np.ndarray:
-    """v(s) [P]: the largest speed within the speed, yaw-rate and acceleration bounds."""
+def _speed_profile(s: np.ndarray, curvature: np.ndarray, speed: float, settings: ReferenceSettings, cap: np.ndarray | None = None) -> np.ndarray:
+    """v(s) [P]: the largest speed within the speed, yaw-rate and acceleration bounds (and ``cap`` [P], if given)."""
     window = 2  # samples each side: the bound already holds where the curvature steps
     padded = np.pad(np.abs(curvature), window, mode="edge")
     envelope = np.lib.stride_tricks.sliding_window_view(padded, 2 * window + 1).max(axis=1)
-    limit = np.minimum(speed, settings.max_yaw_rate / np.maximum(envelope, 1e-300)) ** 2
+    limit = np.minimum(speed, settings.max_yaw_rate / np.maximum(envelope, 1e-300))
+    if cap is not None:
+        limit = np.minimum(limit, cap)
+    limit = limit**2
     limit[0] = limit[-1] = 0.0
     a, b = settings.max_acceleration, settings.max_deceleration
     forward = np.minimum(limit, 2 * a * s + np.minimum.accumulate(limit - 2 * a * s))
@@ -208,6 +211,7 @@ class Path:
     position: np.ndarray  # [P, 2] m, NED
     heading: np.ndarray  # [P] rad, unwrapped
     curvature: np.ndarray  # [P] 1/m, signed (positive turning to starboard)
+    speed_cap: np.ndarray | None = None  # [P] m/s, a speed bound of the path's own (narrow water), or none
 
     @property
     def length(self) -> float:
@@ -237,7 +241,7 @@ def smoothed_path(waypoints: np.ndarray, speed: float, settings: ReferenceSettin
 
 def speed_limit(path: Path, speed: float, settings: ReferenceSettings = ReferenceSettings()) -> np.ndarray:
     """Decision 3: v(s) [P], the largest speed within the speed, yaw-rate and acceleration bounds."""
-    return _speed_profile(path.s, path.curvature, speed, settings)
+    return _speed_profile(path.s, path.curvature, speed, settings, path.speed_cap)
 
 
 def timed_reference(path: Path, speed: float, dt: float, settings: ReferenceSettings = ReferenceSettings()) -> Reference:

@@ -70,6 +70,24 @@ def test_two_discs_too_close_to_pass_between_are_passed_on_one_side():
         assert clearance(passage.reference.path, disc) >= need - 0.02
 
 
+def test_the_reference_keeps_to_the_narrows_speed_where_the_water_is_narrow_and_only_there():
+    # A gate with 5.6 m of water (the transport needs 5.02 m plus 0.4 m of margin), on a fast route.
+    speed = 0.6
+    gate = np.array([(40.0, 4.2, 1.4), (40.0, -4.2, 1.4)])
+    base = smoothed_path(STRAIGHT, speed, ReferenceSettings())
+    passage = plan_passage(base, speed, 1.0, gate, [], FOOTPRINT)
+    ref = passage.reference
+    edges = np.hypot(*(ref.position[:, None, :] - gate[None, :, :2]).transpose(2, 0, 1)) - gate[None, :, 2]  # [K, 2]: to starboard, to port
+    narrow = edges.sum(axis=1) - 2.0 * (FOOTPRINT.half_width + SETTINGS.margin) < SETTINGS.narrows_spare
+    assert narrow.any() and np.all(ref.velocity[narrow, 0] <= SETTINGS.narrows_speed + 1e-6)
+    assert ref.velocity[:, 0].max() > speed - 1e-3  # at the route's speed elsewhere
+    free = plan_passage(base, speed, 1.0, gate, [], FOOTPRINT, settings=PassageSettings(narrows_speed=speed))
+    assert free.reference.duration < ref.duration
+    # One of the two discs alone, passed as close: open water on the other side, no cap.
+    alone = plan_passage(base, speed, 1.0, gate[:1], [], FOOTPRINT)
+    assert alone.reference.velocity[:, 0].max() > speed - 1e-3 and alone.reference.duration < ref.duration
+
+
 def test_a_wall_with_a_gate_too_narrow_is_held_short_of_it():
     gate = [(40.0, 3.0, 1.0), (40.0, -3.0, 1.0)]  # 4 m between edges
     walls = [(40.0, 3.0 + 2.0 * k, 1.0) for k in range(1, 30)] + [(40.0, -3.0 - 2.0 * k, 1.0) for k in range(1, 30)]
@@ -227,6 +245,8 @@ def test_settings_refuse_what_cannot_plan():
         PassageSettings(refuge_aside=(4.0, -1.0))
     with pytest.raises(ValueError, match="escape_speed"):
         PassageSettings(escape_speed=-0.1)
+    with pytest.raises(ValueError, match="narrows_speed"):
+        PassageSettings(narrows_speed=0.0)
 
 
 @pytest.mark.slow

@@ -132,12 +132,14 @@ class PassageSettings:
     refuge_aside: tuple[float, ...] = (4.0, 6.0)  # m either side of the first leg
     iterations: int = 4  # of path and time law, for meetings resolved in space
     escape_speed: float = 0.4  # m/s the time law may run at, above the route's speed, to get out of a vessel's way
+    narrows_spare: float = 1.0  # m of water across the path, beyond the transport's width and the margin on both sides, under which it is in narrow water
+    narrows_speed: float = 0.4  # m/s the reference keeps to in narrow water (a safe speed, COLREG rule 6: tracking there has no room to spare)
 
     def __post_init__(self) -> None:
-        for name in ("spacing", "ramp", "added_curvature", "reroute_reach"):
+        for name in ("spacing", "ramp", "added_curvature", "reroute_reach", "narrows_speed"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PassageSettings.{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare", "bow_reach", "refuge_reach", "escape_speed"):
+        for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare", "bow_reach", "refuge_reach", "escape_speed", "narrows_spare"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PassageSettings.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("refuge_ahead", "refuge_aside"):
@@ -369,6 +371,26 @@ def _knot_curvature(knots: _Knots) -> np.ndarray:
     """The base path's signed curvature at the knots (positive turning to starboard)."""
     heading = np.unwrap(np.arctan2(knots.tangent[:, 1], knots.tangent[:, 0]))
     return np.gradient(heading, knots.s)
+
+
+def _in_narrows(path: Path, statics: np.ndarray, half: float, settings: PassageSettings) -> Path:
+    """``path`` with its speed capped at ``narrows_speed`` in narrow water: where the water
+    between the nearest static discs' edges to port and to starboard of its centre leaves
+    less than ``narrows_spare`` beyond the transport's width and the margin on both sides
+    (a gate, a channel; one disc passed close on open water is not narrow)."""
+    statics = np.asarray(statics, float).reshape(-1, 3)
+    if len(statics) < 2:
+        return path
+    rel = statics[None, :, :2] - path.position[:, None, :]  # [P, S, 2]
+    edge = np.hypot(rel[..., 0], rel[..., 1]) - statics[None, :, 2]
+    tangent = np.column_stack([np.cos(path.heading), np.sin(path.heading)])
+    starboard = (tangent[:, None, 0] * rel[..., 1] - tangent[:, None, 1] * rel[..., 0]) > 0.0
+    port_edge = np.where(starboard, np.inf, edge).min(axis=1)
+    starboard_edge = np.where(starboard, edge, np.inf).min(axis=1)
+    narrow = port_edge + starboard_edge - 2.0 * (half + settings.margin) < settings.narrows_spare
+    if not narrow.any():
+        return path
+    return replace(path, speed_cap=np.where(narrow, settings.narrows_speed, np.inf))
 
 
 def _deformed_path(knots: _Knots, deviation: np.ndarray, base: Path, resolution: float) -> Path:
@@ -906,6 +928,7 @@ def _plan_passage(base, speed, dt, statics, movings, footprint, reference_settin
             path = _deformed_path(knots, deviation, base, reference_settings.resolution)
             passage.blocked_at, passage.blocked_by = None, []
         passage.detours = sorted({rows.owner[r] for r in range(len(rows)) if abs(deviation[rows.knot[r]]).max() > 1e-3})
+        path = _in_narrows(path, statics, half, settings)
         traffic = _Traffic(movings, path, footprint, settings)
         grid = _Grid(traffic, crossing, limit=4 * 3600.0, waiting=timed)
         reference = timed_reference(path, speed, dt, reference_settings)
