@@ -288,6 +288,20 @@ def test_a_cluster_across_the_route_is_gone_round(where):
     np.testing.assert_allclose(passage.reference.position[-1], route[-1], atol=1e-9)
 
 
+def test_a_vessel_come_to_rest_across_the_route_with_discs_either_side_is_gone_round():
+    # It arrives (at 72 s) long before the transport gets there and stays: a disc for good,
+    # gone round with the static ones (campaign harbour 808000037; it was held short of it).
+    route = np.array([[0.0, 0.0], [60.0, 0.0]])
+    statics = [(54.0, -3.0, 1.2), (54.0, 3.0, 1.2)]
+    vessel = MovingObstacle(start=(34.0, -30.0), end=(54.0, 0.0), speed=0.5, depart=0.0, radius=1.2)
+    passage = plan_route(route, SPEED, 1.0, np.array(statics), [vessel], FOOTPRINT, ReferenceSettings(), SETTINGS)
+    assert passage.held_reason == "" and any("moving_obstacles[0] (where it stays)" in r for r in passage.rerouted), passage.rerouted
+    for disc in statics + [(54.0, 0.0, 1.2)]:
+        assert clearance(passage.reference.position, disc) >= FOOTPRINT.half_width + SETTINGS.margin - 0.05
+    assert passage.meetings == 0 and np.min(_gaps(passage, vessel)) > 0.0
+    np.testing.assert_allclose(passage.reference.position[-1], route[-1], atol=1e-9)
+
+
 BY_THE_START = (3.6, -2.1, 1.37)  # 2.80 m of water at the start (2.51 m of safety distance), none a knot on (campaign harbour 246800032)
 
 

@@ -1169,10 +1169,13 @@ def _plan_route(waypoints: np.ndarray, speed: float, dt: float, statics: np.ndar
     for _ in range(settings.reroutes):
         if not passage.held_reason or passage.blocked_at is None or not passage.blocked_by:
             break
-        if not all(k.startswith("static_obstacles[") for k in passage.blocked_by):
-            break  # a vessel's waiting or resting place: it will not stay there
+        if any(k.endswith("(where it waits)") for k in passage.blocked_by):
+            break  # a vessel's waiting place: it will not stay there
+        # A vessel's resting place is there for good once it has arrived: gone round as a static disc.
+        resting = [movings[int(k.split("[", 1)[1].split("]", 1)[0])] for k in passage.blocked_by if k.endswith("(where it stays)")]
+        around = np.vstack([statics] + [[[*o.end, o.radius]] for o in resting]) if resting else statics
         clearance = footprint.half_width + settings.margin
-        new = _round_the_block(waypoints, base, passage.blocked_at, statics, clearance, settings.reroute_spare, settings.reroute_reach)
+        new = _round_the_block(waypoints, base, passage.blocked_at, around, clearance, settings.reroute_spare, settings.reroute_reach)
         if new is None:
             break
         base2 = smoothed_path(new, speed, reference_settings)
