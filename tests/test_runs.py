@@ -77,13 +77,17 @@ def test_the_transport_gives_way_to_the_agv(outcome):
     agv = sim.config.scenario.moving_obstacles[0]
     course = (np.asarray(agv.end) - np.asarray(agv.start)) / np.hypot(*(np.asarray(agv.end) - np.asarray(agv.start)))
     legs = np.diff(waypoints(sim), axis=0)
-    if np.max(-(legs / np.hypot(*legs.T)[:, None]) @ course) > np.cos(np.radians(30.0)):
-        pytest.skip("a vessel met head on is passed port to port (rule 14; test_harbours.py), not given way to astern")
     track = r["moving_obstacles"][0]
     moving = (r["t"] >= agv.depart) & (r["t"] < agv.arrival)
     rel = r["object_state"][:, :2] - track
     d = np.hypot(*rel.T)
     k = int(np.argmin(np.where(moving, d, np.inf)))
+    if np.max(-(legs / np.hypot(*legs.T)[:, None]) @ course) > np.cos(np.radians(30.0)):
+        if "by its timing alone" not in str(r["passage_notes"]):
+            pytest.skip("a vessel met head on is passed port to port (rule 14; test_harbours.py), not given way to astern")
+        # Met in a narrows (narrows_head_on): waited for, at rest short of it, as it comes by.
+        assert abs(float(r["object_state"][k, 3])) < 0.02, f"the object was not waiting at the closest approach (surge {r['object_state'][k, 3]:.3f} m/s)"
+        return
     heading = (np.asarray(agv.end) - np.asarray(agv.start)) / np.hypot(*(np.asarray(agv.end) - np.asarray(agv.start)))
     assert d[k] < 6.0, "the transport never met the AGV"
     assert rel[k] @ heading < 0.0, "the object passed ahead of the AGV"

@@ -865,12 +865,17 @@ def plan_passage(
     return passage
 
 
+def _vessel_of(key: str) -> int:
+    """The moving obstacle's index in a disc's or a row's name: ``moving_obstacles[i]...``."""
+    return int(key.split("[", 1)[1].split("]", 1)[0])
+
+
 def _held_by_traffic(held: Passage, base, speed, dt, statics, movings, footprint, reference_settings, settings) -> Passage:
     """Where stepping aside of the vessels (and of where they wait) leaves no way past the static
     discs, the passage that gives way to them by its timing alone: waiting before the narrows
     until they have passed (a narrow channel is not entered to meet a vessel there, COLREG rule 9),
     if it then passes, meeting no more of them than the held one; otherwise ``held``."""
-    vessels = frozenset(int(k.split("[", 1)[1].split("]", 1)[0]) for k in held.detours + held.blocked_by if k.startswith("moving_obstacles["))
+    vessels = frozenset(_vessel_of(k) for k in held.detours + held.blocked_by if k.startswith("moving_obstacles["))
     if not vessels:
         return held
     trial, _ = _plan_passage(base, speed, dt, statics, movings, footprint, reference_settings, settings, {}, timed=vessels)
@@ -1172,7 +1177,7 @@ def _plan_route(waypoints: np.ndarray, speed: float, dt: float, statics: np.ndar
         if any(k.endswith("(where it waits)") for k in passage.blocked_by):
             break  # a vessel's waiting place: it will not stay there
         # A vessel's resting place is there for good once it has arrived: gone round as a static disc.
-        resting = [movings[int(k.split("[", 1)[1].split("]", 1)[0])] for k in passage.blocked_by if k.endswith("(where it stays)")]
+        resting = [movings[_vessel_of(k)] for k in passage.blocked_by if k.endswith("(where it stays)")]
         around = np.vstack([statics] + [[[*o.end, o.radius]] for o in resting]) if resting else statics
         clearance = footprint.half_width + settings.margin
         new = _round_the_block(waypoints, base, passage.blocked_at, around, clearance, settings.reroute_spare, settings.reroute_reach)
