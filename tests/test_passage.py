@@ -152,10 +152,12 @@ def test_a_vessel_through_the_start_is_escaped_to_where_the_next_one_passes_clea
     assert np.all(_gaps(passage, first) >= 0.0) and np.all(_gaps(passage, second) >= 0.0)
     waiting = ref.velocity[:, 0] < 1e-3
     assert np.any(waiting & (ref.position[:, 0] > 10.0) & (ref.position[:, 0] < 25.0)), "it waits between the tracks"
-    # Without the way out the time law brakes at the start, and the first vessel runs it down.
+    # Without the way out (nor running on when trapped) the time law brakes at the start, and
+    # the first vessel runs it down.
     from cfot.optim import passage as module
 
     monkeypatch.setattr(module._Grid, "escape", lambda self, *args, **kwargs: None)
+    monkeypatch.setattr(module._Grid, "worst_going", lambda self, *args, **kwargs: -np.inf)
     assert np.min(_gaps(plan(STRAIGHT, movings=[first, second]), first)) < -1.0
 
 
@@ -194,8 +196,31 @@ def test_a_slow_route_runs_above_its_speed_to_get_out_of_the_way():
     back = top + int(np.argmax(u[top:] <= speed + 1e-3))  # back at the route's speed
     assert back > top and np.all(np.diff(u[top : back + 1]) >= -reference.max_deceleration - 1e-4)
     assert np.min(_gaps(passage, first)) > 1.0 and np.min(_gaps(passage, second)) > 1.0
-    slow = planned(0.0)  # no faster than the route: run down at the start
-    assert slow.reference.velocity[:, 0].max() <= speed + 1e-3 and np.min(_gaps(slow, first)) < -1.0
+    slow = planned(0.0)  # no faster than the route: trapped, it runs on and only just clears the first
+    assert slow.reference.velocity[:, 0].max() <= speed + 1e-3 and np.min(_gaps(slow, first)) < 1.0
+
+
+def test_trapped_on_the_track_of_a_vessel_from_astern_the_transport_runs_on_rather_than_waits(monkeypatch):
+    # Campaign harbour 100122: a vessel from astern overtakes along the first leg through the
+    # start (0.15 m off it) at 0.5 m/s, faster than the route, and another crosses its end.
+    # No run keeps even the clearances: from rest the transport cannot be off the track in
+    # time. Braking and waiting at the start is run down; running on to the refuge clears it.
+    route = np.array([[-7.82, 46.76], [2.84, 44.05], [61.33, 98.3]])
+    vessels = [
+        MovingObstacle(start=(2.29, 41.74), end=(-18.83, 63.01), speed=0.381, depart=0.0, radius=0.4),
+        MovingObstacle(start=(-18.75, 49.91), end=(15.79, 40.45), speed=0.5, depart=0.0, radius=0.72),
+    ]
+
+    def planned():
+        return plan_route(route, 0.449, 1.0, np.zeros((0, 3)), vessels, FOOTPRINT)
+
+    passage = planned()
+    assert passage.refuge and passage.held_reason == ""
+    assert min(np.min(_gaps(passage, v)) for v in vessels) > 0.0
+    from cfot.optim import passage as module
+
+    monkeypatch.setattr(module._Grid, "worst_going", lambda self, *args, **kwargs: -np.inf)
+    assert np.min(_gaps(planned(), vessels[1])) < -1.0
 
 
 @pytest.mark.parametrize("start, end", [((12.0, 0.5), (-30.0, 1.5)), ((11.0, -0.7), (-13.0, 4.4))])

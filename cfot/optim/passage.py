@@ -549,8 +549,10 @@ def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, 
     the vessels' clearances themselves (``_Grid.close``: a vessel whose track runs through
     where it would wait), the shortest such run judged on those clearances, else also
     above the route's speed, up to ``ps.escape_speed``, slowing back to the route's speed
-    at the reference's deceleration. Otherwise it brakes, as hard as the reference may:
-    the margins are eaten into, the clearances kept."""
+    at the reference's deceleration. Where even that finds no way, it runs on if that comes
+    less near the vessels (``_Grid.worst_going``) than braking and waiting does: trapped on a
+    vessel's track, standing still is the worst choice. Otherwise it brakes, as hard as the
+    reference may: the margins are eaten into, the clearances kept."""
     v_limit = speed_limit(path, speed, settings)
     v_escape = speed_limit(path, max(ps.escape_speed, speed), settings)
     a_up, a_down = settings.max_acceleration, settings.max_deceleration
@@ -562,6 +564,7 @@ def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, 
     escape_until = -math.inf  # running on at full acceleration, out of a vessel's way, until then
     fast_until = -math.inf  # ... and above the route's speed
     next_search = 0.0
+    least_until = -math.inf  # running on, trapped, because that comes less near than waiting
 
     def cap(at: float) -> float:
         limit = float(np.interp(at, path.s, v_limit))
@@ -593,7 +596,11 @@ def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, 
                         fast_until = t + run
             if run is not None:
                 escape_until = t + run
-        if chosen is None and (t < escape_until or traffic.clear_going(s, v, t, path, v_limit, a_up)):
+            elif not traffic.close().safe(s, v, t, a_down) and traffic.worst_going(s, v, t, path, v_limit, a_up) > traffic.worst_waiting(s, v, t, a_down):
+                # Trapped: every way is run over on the clearances. Go on if that comes less near
+                # than braking and waiting (a vessel from astern along the track the transport stands on).
+                least_until = t + dt
+        if chosen is None and (t < escape_until or t < least_until or traffic.clear_going(s, v, t, path, v_limit, a_up)):
             # Waiting here would be run over, going on at full speed is not: go (out of the vessel's way).
             v1 = min(v + a_up * h, cap(s + v * h))
             chosen = (min(s + 0.5 * (v + v1) * h, total), v1)
@@ -691,19 +698,47 @@ class _Grid:
             out[inside] = np.maximum(out[inside], last[a[inside]])
         return out
 
-    def clear_going(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float) -> bool:
-        """Whether from (s, v) at t the transport, speeding up as fast as the reference may, stays clear of every vessel until all have gone."""
-        if not self.blocks:
-            return True
-        end = self._end()
-        times = np.arange(t, end + self.dt, self.dt)
+    def _going(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float) -> tuple[np.ndarray, np.ndarray]:
+        """The arc lengths and times (every ``dt`` until every vessel has gone) of the transport at
+        (s, v) at t speeding up as fast as the reference may, then keeping to the speed limit."""
+        times = np.arange(t, self._end() + self.dt, self.dt)
         ss, vv = np.empty(times.shape), v
         position = s
         for k in range(len(times)):
             ss[k] = position
             vv = min(vv + a_up * self.dt, float(np.interp(position, path.s, v_limit)) + 1e-3)
             position = min(position + vv * self.dt, path.length)
-        return not bool(np.any(self.blocked(ss, times)))
+        return ss, times
+
+    def clear_going(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float) -> bool:
+        """Whether from (s, v) at t the transport, speeding up as fast as the reference may, stays clear of every vessel until all have gone."""
+        if not self.blocks:
+            return True
+        return not bool(np.any(self.blocked(*self._going(s, v, t, path, v_limit, a_up))))
+
+    def _worst(self, s: np.ndarray, t: np.ndarray) -> float:
+        """The least clearance (m, beyond each point's safety distance, no margins; negative inside)
+        of the transport at arc lengths ``s`` [K] at times ``t`` [K] from the grid's vessels."""
+        pts = self.traffic.points(s)  # [K, 1 + N, 2]
+        worst = math.inf
+        for i in self.vessels:
+            o = self.traffic.movings[i]
+            d = np.hypot(*(pts - o.position(t)[:, None, :]).transpose(2, 0, 1)) - o.radius - self.traffic.footprint.safeties[None, :]
+            worst = min(worst, float(d.min()))
+        return worst
+
+    def worst_going(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float) -> float:
+        """``_worst`` of running on from (s, v) at t as ``clear_going`` does."""
+        return self._worst(*self._going(s, v, t, path, v_limit, a_up)) if self.blocks else math.inf
+
+    def worst_waiting(self, s: float, v: float, t: float, a_down: float) -> float:
+        """``_worst`` of braking from (s, v) at t as hard as the reference may and waiting there until every vessel has gone."""
+        if not self.blocks:
+            return math.inf
+        end = max(self._end(), t + v / a_down)
+        times = np.arange(t, end + self.dt, self.dt)
+        tb = np.minimum(times - t, v / a_down)
+        return self._worst(np.minimum(s + v * tb - 0.5 * a_down * tb**2, self.traffic.path.length), times)
 
     def close(self) -> _Grid:
         """The same vessels judged on their clearances with half the moving margin, no time margin, no
