@@ -66,7 +66,7 @@ def build(config: Config) -> Simulation:
 
 
 def initial_states(sim: Simulation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """At rest, in formation, the object on the first waypoint heading along the first leg."""
+    """At rest, in formation, the object on the first waypoint (heading: ``cfot.world.initial_states``)."""
     offsets = rest_offsets(sim.world)
     obj, asvs = start_states(sim.world, offsets)
     return obj, asvs, offsets

@@ -9,6 +9,7 @@ cannot drift apart.
 
 from __future__ import annotations
 
+import math
 import dataclasses
 from dataclasses import dataclass
 
@@ -29,7 +30,7 @@ from cfot.plant.reference import Reference
 from cfot.plant.scenario import Scenario
 from cfot.plant.simulator import CoupledPlant, CoupledSettings, IdealPlant, Plant
 from cfot.plant.tension_loop import TensionLoopSettings
-from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, Hull, froude_scaled
+from cfot.plant.vessel import ASV_LIMITS, CYBERSHIP_II, OBJECT_LIMITS, Hull, froude_scaled, wrap_angle
 
 #: The allocation of each configuration (cfot.config.CONFIGURATIONS).
 ALLOCATIONS = {"constant": ConstantAllocation, "towline": TowlineAllocation}
@@ -128,9 +129,13 @@ def allocation_settings(config: Config) -> AllocationSettings:
 
 
 def initial_states(w: World, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """At rest, in formation at ``offsets`` [N, 2], the object on the first waypoint heading along the first leg."""
+    """At rest, in formation at ``offsets`` [N, 2], the object on the first waypoint heading as
+    the scenario's ``heading`` says, or, without one, along its planned path: the first leg, or
+    where the passage steps to a refuge or goes round a disc from the start, that way (the
+    transport is taken to lie as it will leave; README, "Decisions where the paper is silent")."""
     ref = w.reference
-    obj = np.array([ref.position[0, 0], ref.position[0, 1], ref.yaw[0], 0.0, 0.0, 0.0])
+    yaw = ref.yaw[0] if w.scenario.heading is None else wrap_angle(math.radians(w.scenario.heading))
+    obj = np.array([ref.position[0, 0], ref.position[0, 1], yaw, 0.0, 0.0, 0.0])
     c, s = np.cos(obj[2]), np.sin(obj[2])
     asvs = np.array([[obj[0] + c * o[0] - s * o[1], obj[1] + s * o[0] + c * o[1], obj[2], 0, 0, 0] for o in offsets])
     return obj, asvs

@@ -42,7 +42,7 @@ from cfot.plant.vessel import OBJECT_LIMITS
 BUILTIN_DIR: Path = Path(__file__).parent / "scenarios"
 """Where the builtin scenarios ``<name>.toml`` live; read at each call, so a test can move it."""
 
-_TOP_LEVEL_KEYS = ("name", "dt", "speed", "waypoints", "static_obstacles", "moving_obstacles")
+_TOP_LEVEL_KEYS = ("name", "dt", "speed", "waypoints", "heading", "static_obstacles", "moving_obstacles")
 _REQUIRED_KEYS = ("name", "dt", "speed", "waypoints")
 _STATIC_KEYS = ("position", "radius")
 _MOVING_KEYS = ("start", "end", "speed", "depart", "radius")
@@ -131,6 +131,7 @@ class Scenario:
     waypoints: tuple[tuple[float, float], ...]  # m, [north, east], at least two
     static_obstacles: tuple[StaticObstacle, ...] = ()
     moving_obstacles: tuple[MovingObstacle, ...] = ()
+    heading: float | None = None  # deg clockwise from north, [0, 360): the transport's heading at rest at the start (None: along its planned path)
     tables: Mapping[str, Mapping[str, object]] = field(
         default_factory=lambda: types.MappingProxyType({}), hash=False
     )  # optional tables, by table name, for ``override``
@@ -309,6 +310,11 @@ def parse_scenario(data: Mapping, source: str) -> Scenario:
     dt = check.positive(data["dt"], "dt")
     speed = check.positive(data["speed"], "speed")
     waypoints = _waypoints(check, data["waypoints"])
+    heading = None
+    if "heading" in data:
+        heading = check.number(data["heading"], "heading")
+        if not 0.0 <= heading < 360.0:
+            raise check.fail("heading", f"expected degrees clockwise from north in [0, 360), got {heading!r}")
     static = tuple(
         _static(check, table, f"static_obstacles[{i}]")
         for i, table in enumerate(check.tables(data.get("static_obstacles", []), "static_obstacles"))
@@ -330,6 +336,7 @@ def parse_scenario(data: Mapping, source: str) -> Scenario:
         waypoints=waypoints,
         static_obstacles=static,
         moving_obstacles=moving,
+        heading=heading,
         tables=tables,
         source=source,
     )

@@ -59,6 +59,10 @@ def test_the_written_file_reloads_to_the_same_scenario(drawn, tmp_path):
         assert replace(loaded, source=d.scenario.source) == d.scenario
         checked += 1
     assert checked > 40
+    headed = replace(drawn[0].scenario, heading=123.25)  # the optional start heading too
+    path = tmp_path / "headed.toml"
+    path.write_text(scenario_toml(headed))
+    assert replace(load_scenario(str(path)), source=headed.source) == headed
 
 
 def test_drawn_scenarios_stay_in_their_ranges_and_cover_every_kind(drawn):

@@ -398,3 +398,30 @@ def test_a_vessel_at_rest_where_the_delayed_transport_passes_is_kept_clear_of():
     passage = build_world(config).passage
     assert passage.give_way and passage.held_reason == ""
     assert np.all(_planned_gaps(config, passage) >= 0.0), _planned_gaps(config, passage)
+
+
+def test_the_transport_starts_as_the_scenario_heads_it_or_else_along_its_planned_path():
+    # 100122's geometry: the passage steps to a refuge 6 m to port of the first leg from the
+    # start, so without a heading the transport lies that way at rest; with one, as it says.
+    from cfot.campaign.feasibility import TransportNeeds, start_positions
+    from cfot.world import initial_states, rest_offsets
+
+    route = ((-7.82, 46.76), (2.84, 44.05), (61.33, 98.3))
+    vessels = (
+        MovingObstacle(start=(2.29, 41.74), end=(-18.83, 63.01), speed=0.381, depart=0.0, radius=0.4),
+        MovingObstacle(start=(-18.75, 49.91), end=(15.79, 40.45), speed=0.5, depart=0.0, radius=0.72),
+    )
+    leg = np.arctan2(route[1][1] - route[0][1], route[1][0] - route[0][0])
+    for heading in (None, 100.0):
+        scenario = Scenario(name="start", dt=1.0, speed=0.449, waypoints=route, moving_obstacles=vessels, heading=heading)
+        world = build_world(config_from_scenario(scenario))
+        obj, asvs = initial_states(world, rest_offsets(world))
+        if heading is None:
+            assert world.passage.refuge and obj[2] == world.passage.reference.yaw[0]
+            assert abs(obj[2] - leg) > np.radians(30.0)  # the refuge's way, not the first leg's
+        else:
+            assert obj[2] == pytest.approx(np.radians(heading))
+        np.testing.assert_allclose(asvs[:, 2], obj[2])
+        _, places = start_positions(scenario, TransportNeeds())
+        yaw = leg if heading is None else np.radians(heading)  # the filter, before any plan
+        np.testing.assert_allclose(places[2], np.array(route[0]) + TransportNeeds().offsets[2, 0] * np.array([np.cos(yaw), np.sin(yaw)]), atol=1e-9)

@@ -128,6 +128,13 @@ def test_obstacles_are_optional_and_depart_defaults_to_zero():
     assert s.moving_positions(np.arange(4.0)).shape == (0, 4, 2)
 
 
+def test_the_start_heading_is_optional():
+    data = valid_data()
+    assert parse_scenario(data, "x.toml").heading is None
+    data["heading"] = 270
+    assert parse_scenario(data, "x.toml").heading == 270.0
+
+
 def spoil(path: str, value):
     """A mutation of valid_data() setting (or, for value DELETE, removing) the key at path."""
 
@@ -182,6 +189,9 @@ BAD_INPUTS = [
     ("sub-table in an optional table", spoil(["mpc", "weights"], {"q": 1.0}), "mpc.weights: expected a bool"),
     ("strings in an optional array", spoil(["mpc", "names"], ["a", "b"]), "mpc.names[0]: expected a number"),
     ("non-finite in an optional table", spoil(["mpc", "rho"], math.inf), "mpc.rho: expected a finite number"),
+    ("heading out of range", spoil(["heading"], 360.0), "heading: expected degrees clockwise from north in [0, 360), got 360.0"),
+    ("negative heading", spoil(["heading"], -10.0), "heading: expected degrees clockwise from north in [0, 360)"),
+    ("heading as text", spoil(["heading"], "north"), "heading: expected a number, got 'north'"),
 ]
 
 

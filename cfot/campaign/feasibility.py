@@ -5,7 +5,7 @@ controller might find it hard:
 
 - ``start``: an obstacle (static, or a moving one where it waits at t = 0) overlaps the
   object's start disc (the rule ``load_scenario`` refuses, ``start_overlaps``) or an
-  ASV's: the formation at rest on the first waypoint, heading along the first leg,
+  ASV's: the formation at rest on the first waypoint, heading as the scenario says or along the first leg,
   each ASV with its own safety distance.
 - ``goal``: no point within the goal tolerance of the last waypoint is outside an
   obstacle's disc plus the object's safety distance (a static obstacle, or a moving
@@ -92,10 +92,12 @@ def segments_cross(p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray) -
 
 
 def start_positions(scenario: Scenario, needs: TransportNeeds) -> tuple[np.ndarray, np.ndarray]:
-    """The object's and the ASVs' start positions [2], [3, 2]: at rest on the first waypoint, along the first leg."""
+    """The object's and the ASVs' start positions [2], [3, 2]: at rest on the first waypoint, heading
+    as the scenario's ``heading`` says, or along the first leg (before any plan: a passage that steps
+    off the first leg from the start turns the transport its way, ``cfot.world.initial_states``)."""
     w = scenario.waypoints_array()
     d = w[1] - w[0]
-    yaw = math.atan2(d[1], d[0])
+    yaw = math.atan2(d[1], d[0]) if scenario.heading is None else math.radians(scenario.heading)
     c, s = math.cos(yaw), math.sin(yaw)
     rotation = np.array([[c, -s], [s, c]])
     return w[0], w[0] + needs.offsets @ rotation.T

@@ -38,6 +38,8 @@ def scenario_toml(scenario: Scenario, comments: Iterable[str] = ()) -> str:
         f"speed = {_value(float(scenario.speed))}",
         f"waypoints = {_value([list(map(float, p)) for p in scenario.waypoints])}",
     ]
+    if scenario.heading is not None:
+        lines.append(f"heading = {_value(float(scenario.heading))}")
     for o in scenario.static_obstacles:
         lines += ["", "[[static_obstacles]]", f"position = {_value(list(map(float, o.position)))}", f"radius = {_value(float(o.radius))}"]
     for o in scenario.moving_obstacles:
