@@ -8,7 +8,8 @@ Every way of running judges alike (``cfot simulate``, ``cfot run``, the campaign
   and it has no violation other than not arriving.
 
 Limits are the code's: the safety distances, the velocity and thrust limits of
-Table 2 in ``cfot.plant.vessel`` (``ASV_LIMITS``, ``OBJECT_LIMITS``), the formation
+Table 2 in ``cfot.plant.vessel`` (``ASV_LIMITS``, ``OBJECT_LIMITS``), the line's F_max
+(``AllocationSettings.tension_max``: every towline's tension in [0, F_max]), the formation
 tolerance eps_con of ``AsvSettings``, the ADMM cap of ``AdmmSettings``. The formation bound
 (2 eps_con, constant configuration) is the agents' to hold: a step in which an ASV's own
 autopilot drove it, its agent's command missing (``autopilot`` in results.npz), is not
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cfot.plant.catenary import TENSION_MAX
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
 from cfot.summary import asv_separation, body_offsets, clearances, hull_gap
 
@@ -37,6 +39,7 @@ VIOLATIONS = (
     "asv_surge_negative",
     "asv_velocity",
     "asv_thrust",
+    "towline_tension",
     "object_velocity",
     "formation",
 )
@@ -51,11 +54,12 @@ class Limits:
     goal_tolerance: float = 0.5  # m, RunSettings.goal_tolerance
     eps_con: float = 0.01  # m, the larger of AsvSettings.formation_tolerance
     max_iterations: int = 20  # AdmmSettings.max_iterations
+    tension_max: float = TENSION_MAX  # N, AllocationSettings.tension_max (F_max, Table 2)
 
     @classmethod
     def of(cls, config) -> "Limits":
         """The limits of a ``Config``."""
-        return cls(config.configuration, config.run.goal_tolerance, float(max(config.asv.formation_tolerance)), config.admm.max_iterations)
+        return cls(config.configuration, config.run.goal_tolerance, float(max(config.asv.formation_tolerance)), config.admm.max_iterations, config.allocation.tension_max)
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,9 @@ def judge(results: Mapping[str, np.ndarray], goal: np.ndarray, limits: Limits = 
     thrust = results["asv_tau"] + results["asv_tow"]
     if np.any(np.abs(thrust) > np.asarray(ASV_LIMITS.force_max) + TOL):
         found.append("asv_thrust")
+    tension = np.asarray(results.get("towline_tension", np.zeros(0)), float)
+    if tension.size and (float(tension.min()) < -TOL or float(tension.max()) > limits.tension_max + TOL):
+        found.append("towline_tension")
     nu_obj = obj[:, 3:]
     if np.any(nu_obj < np.asarray(OBJECT_LIMITS.velocity_min) - TOL) or np.any(nu_obj > np.asarray(OBJECT_LIMITS.velocity_max) + TOL):
         found.append("object_velocity")

@@ -45,14 +45,19 @@ def _apart(asv):
     asv[1, 100, :2] = asv[0, 100, :2] + [0.1, 0.0]
 
 
+def _overloaded(tension):
+    tension[120, 0] = 20.5  # over F_max = 20 N
+
+
 @pytest.mark.parametrize(
     "changes,violation",
     [
         ({"object_state": _onto_the_obstacle}, "object_static_clearance"),
         ({"asv_state": _astern}, "asv_surge_negative"),
         ({"asv_state": _apart}, "asv_separation"),
+        ({"towline_tension": _overloaded}, "towline_tension"),
     ],
-    ids=["object inside the safety distance", "an ASV astern", "two ASVs touching"],
+    ids=["object inside the safety distance", "an ASV astern", "two ASVs touching", "a line over its limit"],
 )
 def test_a_violation_on_the_way_fails_a_run_that_reached_the_goal(rotterdam, changes, violation):
     config, results = rotterdam

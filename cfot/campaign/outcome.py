@@ -89,6 +89,7 @@ def assess(results: Mapping[str, np.ndarray], scenario: Scenario, limits: Limits
         "asv_separation_margin_m": separation - ASV_LIMITS.safety_distance,
         "hull_gap_m": gap,
         "formation_error_max_m": formation_max,
+        "tension_max_n": float(np.max(tension)) if (tension := np.asarray(results.get("towline_tension", ()), float)).size else math.nan,
         "cross_track_free_median_m": float(np.median(ct)) if ct.size else math.nan,
         "iterations_median": _percentile(iterations, 50),
         "iterations_p99": _percentile(iterations, 99),

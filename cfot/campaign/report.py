@@ -21,6 +21,7 @@ MARGINS = (
 )
 PERCENTILES = (
     ("formation_error_max_m", "worst formation error (m)"),
+    ("tension_max_n", "largest towline tension (N)"),
     ("cross_track_free_median_m", "median cross-track error in free water (m)"),
     ("iterations_median", "ADMM iterations, median"),
     ("iterations_p99", "ADMM iterations, p99"),

@@ -55,6 +55,7 @@ FIGURES = (
     "asv_separation_margin_m",
     "hull_gap_m",
     "formation_error_max_m",
+    "tension_max_n",
     "cross_track_free_median_m",
     "iterations_median",
     "iterations_p99",
