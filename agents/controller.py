@@ -60,6 +60,7 @@ class AsvSettings:
     separation_distance: float = 1.255 / 2  # m, d_ij,safe: centre to centre
     obstacle_reach: float = 25.0  # m: half-planes only where the prediction comes this close to a static disc
     moving_reach: float = 6.0  # m: and to a moving one (ObjectSettings.moving_reach)
+    bow_time: float = 12.0  # s: ObjectSettings.bow_time
     clearance_margin: float = 0.1  # m added to the safety distance in the plan, for the linearisation's error
     slack: SlackPenalty = field(default_factory=SlackPenalty)
 
@@ -67,6 +68,8 @@ class AsvSettings:
         if not (math.isfinite(self.input_rate_scale) and self.input_rate_scale >= 0):
             raise ValueError(f"AsvSettings.input_rate_scale must be a finite number >= 0, got {self.input_rate_scale!r}")
         check_plant_choice("AsvSettings.input_rate_plants", self.input_rate_plants)
+        if not self.bow_time > 0.0:
+            raise ValueError(f"AsvSettings.bow_time must be positive (s), got {self.bow_time!r}")
 
     def on_plant(self, plant: str) -> "AsvSettings":
         """These settings as a run on ``plant`` ("ideal" or "coupled") uses them: ``input_rate_scale``
@@ -205,6 +208,7 @@ class AsvController(FaultCount):
                 lim.safety_distance + s.clearance_margin,
                 s.moving_reach,
                 penalty=s.slack,
+                bow_time=s.bow_time,
             ),
         ]
         self._separation, self._separation_whose = separation_rows(predicted_xy, others, s.separation_distance, penalty=s.slack)

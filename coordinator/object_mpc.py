@@ -39,6 +39,7 @@ class ObjectSettings:
     lead: int = 3  # steps the reference may run ahead of the point nearest the object
     obstacle_reach: float = 25.0  # m: static discs' half-planes only where the prediction comes this close
     moving_reach: float = 6.0  # m: a moving vessel's only this close (its rule "never ahead of its bow" holds across its whole track: from afar it herded the object off a planned passage)
+    bow_time: float = 12.0  # s: the rule holds ahead of a vessel's bow only as far as it sails in this time (within moving_reach; PassageSettings.bow_time)
     clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
     velocity_margin: float = 0.01  # m/s kept inside the ASVs' sway limits at their formation points
     sideslip_limit: float = 0.05  # m/s of sway the object may plan (ObjectController._sideslip_rows)
@@ -54,6 +55,8 @@ class ObjectSettings:
         if not (math.isfinite(self.turn_margin) and self.turn_margin >= 0.0):
             raise ValueError(f"object.turn_margin must be a finite number >= 0, got {self.turn_margin!r}")
         check_plant_choice("object.turn_margin_plants", self.turn_margin_plants)
+        if not self.bow_time > 0.0:
+            raise ValueError(f"object.bow_time must be positive (s), got {self.bow_time!r}")
 
     def weights(self) -> np.ndarray:
         """The tracking weight of the state [north, east, yaw, u, v, r]."""
@@ -277,7 +280,7 @@ class ObjectController:
         margin = s.clearance_margin
         halfplanes = [
             tangent_halfplanes(xy, encounters, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
-            moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance + margin, s.moving_reach, penalty=s.slack),
+            moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance + margin, s.moving_reach, penalty=s.slack, bow_time=s.bow_time),
         ]
         # The formation points too: rows on the pose through h_i(eta) ~ G eta + c.
         formation_rows = []
@@ -286,7 +289,7 @@ class ObjectController:
             point = formation_poses(np.column_stack([xy, yaw]), offsets[:, i : i + 1])[0, :, :2]
             for hp in (
                 tangent_halfplanes(point, encounters, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
-                moving_halfplanes(point, moving_centres, moving_velocities, moving_radii, asv_safety + margin, s.moving_reach, penalty=s.slack),
+                moving_halfplanes(point, moving_centres, moving_velocities, moving_radii, asv_safety + margin, s.moving_reach, penalty=s.slack, bow_time=s.bow_time),
             ):
                 if hp.step.shape[0]:
                     Gs = G[hp.step, :2, :]  # [r, 2, 3]

@@ -136,6 +136,19 @@ def test_moving_row_dead_ahead_steps_to_the_obstacles_starboard():
     np.testing.assert_allclose(hp.normal[0], [-1.0, 0.0], atol=1e-12)
 
 
+def test_ahead_of_a_slow_vessel_beyond_its_bow_time_the_row_is_the_plain_tangent():
+    """The rule 'never ahead of its bow' holds only as far ahead as the vessel sails in bow_time (within reach):
+    a 0.1 m/s eastbound vessel of clearance 1.1 m, bow_time 12 s, so 1.2 m beyond its clearance."""
+    centres = np.array([[[0.0, 0.0], [0.0, 0.0]]])
+    velocities = np.array([[[0.0, 0.1], [0.0, 0.1]]])
+    predicted = np.array([[0.5, 5.0], [0.3, 2.0]])  # 5 m and 2 m ahead of its bow, a little north of the track
+    for bow_time, far_normal in ((np.inf, [1.0, 0.0]), (12.0, np.array([0.5, 5.0]) / np.hypot(0.5, 5.0))):
+        hp = moving_halfplanes(predicted, centres, velocities, np.array([0.5]), safety=0.6, bow_time=bow_time)
+        np.testing.assert_allclose(hp.normal[0], far_normal, atol=1e-12)  # across the track, or the plain tangent
+        np.testing.assert_allclose(hp.normal[1], [1.0, 0.0], atol=1e-12)  # 2 m ahead is within 1.1 + 1.2 m: across
+        rows_keep_disc_out(type(hp)(hp.step[:1], hp.normal[:1], hp.bound[:1]), centres[0, 0], 1.1)
+
+
 def test_stopped_obstacle_gets_the_separating_tangent():
     """An obstacle at rest gets the plain separating half-plane: n = (P - c) / |P - c|, b = n' c + clearance."""
     c = np.array([[[1.0, 2.0], [1.0, 2.0]]])

@@ -26,7 +26,7 @@ TOL = 1e-6  # numerical slack on limits that the plant's states meet to rounding
 #: Rotterdam, and harbours of other kinds (tests/scenarios), in both configurations: an
 #: obstacle on the route, inside a bend, a crossing vessel, a head-on one, a gate, a hairpin,
 #: a head-on one in a gate (waited for before it).
-HARBOURS = ("rotterdam",) + tuple(str(HERE / f"{name}.toml") for name in ("channel", "crossing", "gate", "hairpin", "on_route", "inside_bend", "head_on", "narrows_head_on"))
+HARBOURS = ("rotterdam",) + tuple(str(HERE / f"{name}.toml") for name in ("channel", "crossing", "gate", "hairpin", "on_route", "inside_bend", "head_on", "narrows_head_on", "slow_head_on_through_a_cluster"))
 CASES = [(name, configuration) for name in HARBOURS for configuration in ("constant", "towline")]
 
 
@@ -84,7 +84,11 @@ def test_the_transport_gives_way_to_the_agv(outcome):
     k = int(np.argmin(np.where(moving, d, np.inf)))
     if np.max(-(legs / np.hypot(*legs.T)[:, None]) @ course) > np.cos(np.radians(30.0)):
         if "by its timing alone" not in str(r["passage_notes"]):
-            pytest.skip("a vessel met head on is passed port to port (rule 14; test_harbours.py), not given way to astern")
+            # Rule 14: passed port to port, the vessel on the object's port side at the closest approach.
+            k_all = int(np.argmin(d))
+            c, s = np.cos(r["object_state"][k_all, 2]), np.sin(r["object_state"][k_all, 2])
+            assert -s * rel[k_all, 0] + c * rel[k_all, 1] > 0.0, "the vessel met head-on was passed starboard to starboard"
+            return
         # Met in a narrows (narrows_head_on): waited for, at rest short of it, as it comes by.
         assert abs(float(r["object_state"][k, 3])) < 0.02, f"the object was not waiting at the closest approach (surge {r['object_state'][k, 3]:.3f} m/s)"
         return

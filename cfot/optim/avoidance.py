@@ -90,11 +90,15 @@ def moving_halfplanes(
     safety: float,
     reach: float = 6.0,
     penalty: SlackPenalty = SlackPenalty(),
+    bow_time: float = np.inf,
 ) -> HalfPlanes:
     """Half-planes against moving obstacles with right of way.
 
     ``centres`` and ``velocities`` are [Q, H, 2]: each obstacle's predicted centre and
-    velocity at the steps of ``predicted`` [H, 2].
+    velocity at the steps of ``predicted`` [H, 2]. Ahead of a moving obstacle's bow, within
+    the lesser of ``reach`` and the distance it sails in ``bow_time`` beyond its clearance,
+    the normal is kept across its track; farther ahead it is the plain separating one, so
+    that a slow vessel's track may be crossed well ahead of it.
     """
     steps, normals, bounds = [], [], []
     for c, v, r in zip(centres, velocities, np.ravel(radii)):
@@ -113,7 +117,7 @@ def moving_halfplanes(
             along = np.einsum("ij,ij->i", n, ahead)
             # A normal pointing ahead of the obstacle would let the vessel cross its bow:
             # keep only the part across its track.
-            fix = moving & (along > 0)
+            fix = moving & (along > 0) & (dist[near] < clearance + np.minimum(reach, speed * bow_time))
             if fix.any():
                 n[fix] = n[fix] - along[fix, None] * ahead[fix]
                 norm = np.hypot(n[fix, 0], n[fix, 1])

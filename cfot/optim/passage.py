@@ -38,7 +38,8 @@ Two parts, each the smallest change to the paper's reference that makes it safe:
    ``give_way_lead`` seconds before it arrives, so the transport never crosses ahead
    of it. No vessel's track is crossed just ahead of its bow while it sails, from either
    side: the controllers' half-planes keep a vessel there on its side of the track
-   (``bow_reach``), so a crossing planned there would stop the transport on the track.
+   (``bow_reach``, or as far as the vessel sails in ``bow_time`` if less), so a crossing
+   planned there would stop the transport on the track.
    A meeting that waiting cannot avoid (a vessel head-on or overtaking along
    the route) is resolved in space instead: the path steps aside, to starboard for a
    vessel met head-on (rule 14, port to port), away from the vessel otherwise, by
@@ -122,6 +123,7 @@ class PassageSettings:
     give_way_lead: float = 30.0  # s before a vessel crossing from starboard reaches a point that the transport keeps off it
     head_on_angle: float = 30.0  # deg off the reciprocal course within which a vessel is met head-on
     bow_reach: float = 6.0  # m beyond its clearance ahead of a moving vessel's bow that the transport keeps off its track (the controllers' ``moving_reach``)
+    bow_time: float = 12.0  # s: ... or only as far as the vessel sails in this time, if less (the controllers' ``bow_time``)
     substeps: int = 4  # of the time law per sample of the reference
     rounds: int = 6  # of re-linearisation of the path's half-planes
     reroutes: int = 3  # times the route may be taken round a cluster that blocks it (``plan_route``)
@@ -136,7 +138,7 @@ class PassageSettings:
     narrows_speed: float = 0.4  # m/s the reference keeps to in narrow water (a safe speed, COLREG rule 6: tracking there has no room to spare)
 
     def __post_init__(self) -> None:
-        for name in ("spacing", "ramp", "added_curvature", "reroute_reach", "narrows_speed"):
+        for name in ("spacing", "ramp", "added_curvature", "reroute_reach", "narrows_speed", "bow_time"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PassageSettings.{name} must be positive, got {getattr(self, name)!r}")
         for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare", "bow_reach", "refuge_reach", "escape_speed", "narrows_spare"):
@@ -486,11 +488,12 @@ class _Traffic:
 
         The controllers' half-planes against a moving vessel never point ahead of it
         (``cfot.optim.avoidance.moving_halfplanes``): within ``moving_reach`` of its
-        clearance, a vessel ahead of its bow must stay on its side of the track, so a
+        clearance (or the distance it sails in ``bow_time``, if less), a vessel ahead of
+        its bow must stay on its side of the track, so a
         transport planned to cross there is stopped on the track by its own MPC and run
         down. The passage keeps the whole formation out of that box: each point off the
         track by the vessel's radius and the point's safety distance (with the margin),
-        or farther ahead than that plus ``bow_reach``, with ``time_margin`` either way.
+        or farther ahead than that plus ``_bow_reach``, with ``time_margin`` either way.
         """
         o = self.movings[i]
         tm = self.settings.time_margin
@@ -502,7 +505,7 @@ class _Traffic:
         sailing = ((t + tm >= o.depart) & (t - tm < o.arrival))[:, None]
         early = np.clip((t + tm - o.depart) * o.speed, 0.0, o.length)[:, None]  # as far along as it can be
         late = np.clip((t - tm - o.depart) * o.speed, 0.0, o.length)[:, None]  # as far back
-        box = (across < width) & (along > late) & (along < early + width + self.settings.bow_reach) & (along < o.length + width)
+        box = (across < width) & (along > late) & (along < early + width + _bow_reach(o, self.settings)) & (along < o.length + width)
         return np.any(box & sailing, axis=1)
 
     def _ahead_of_bow(self, i: int, pts: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -537,6 +540,12 @@ class _Traffic:
             k = np.unravel_index(np.argmin(d), d.shape)
             self._crossing[i] = float(self.path.s[::10][k[0]]) if d[k] < o.radius + self.footprint.half_width + 10.0 else None
         return self._crossing[i]
+
+
+def _bow_reach(o, settings: PassageSettings) -> float:
+    """How far beyond its clearance ahead of vessel ``o``'s bow its track is kept off: ``bow_reach``,
+    or as far as it sails in ``bow_time`` if less (the controllers' rule, ``moving_halfplanes``)."""
+    return min(settings.bow_reach, o.speed * settings.bow_time)
 
 
 def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, traffic: _Grid, ps: PassageSettings):
@@ -1057,7 +1066,7 @@ def _add_along_rows(knots, deviation, reference: Reference, path: Path, traffic:
             lon = np.einsum("ij,ij->i", rel, knots.tangent)
             lat = np.einsum("ij,ij->i", rel, knots.normal)
             ahead = np.einsum("ij,ij->i", knots.base - c, o.velocity(knot_time + shift)) / o.speed  # how far ahead of its bow, while it sails
-            bow = (ahead > 0.0) & (ahead <= clearance + settings.bow_reach + 2.0)
+            bow = (ahead > 0.0) & (ahead <= clearance + _bow_reach(o, settings) + 2.0)
             near = np.nonzero(((np.abs(lon) <= clearance + 2.0) | bow) & (np.abs(lat) < clearance + 2.0))[0]
             for j in near:
                 side = sides.get(i, 1.0 if head_on else (-1.0 if lat[j] > 0 else 1.0))
