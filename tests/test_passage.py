@@ -200,16 +200,23 @@ def test_a_slow_route_runs_above_its_speed_to_get_out_of_the_way():
     assert slow.reference.velocity[:, 0].max() <= speed + 1e-3 and np.min(_gaps(slow, first)) < 1.0
 
 
+# Campaign harbour 100122 (--seed 1): the route, and a vessel crossing its first leg's end and
+# one overtaking along it from 11.4 m astern at 0.5 m/s through the start.
+OVERTAKEN_AT_THE_START = (
+    ((-7.82, 46.76), (2.84, 44.05), (61.33, 98.3)),
+    (
+        MovingObstacle(start=(2.29, 41.74), end=(-18.83, 63.01), speed=0.381, depart=0.0, radius=0.4),
+        MovingObstacle(start=(-18.75, 49.91), end=(15.79, 40.45), speed=0.5, depart=0.0, radius=0.72),
+    ),
+)
+
+
 def test_trapped_on_the_track_of_a_vessel_from_astern_the_transport_runs_on_rather_than_waits(monkeypatch):
     # Campaign harbour 100122: a vessel from astern overtakes along the first leg through the
     # start (0.15 m off it) at 0.5 m/s, faster than the route, and another crosses its end.
     # No run keeps even the clearances: from rest the transport cannot be off the track in
     # time. Braking and waiting at the start is run down; running on to the refuge clears it.
-    route = np.array([[-7.82, 46.76], [2.84, 44.05], [61.33, 98.3]])
-    vessels = [
-        MovingObstacle(start=(2.29, 41.74), end=(-18.83, 63.01), speed=0.381, depart=0.0, radius=0.4),
-        MovingObstacle(start=(-18.75, 49.91), end=(15.79, 40.45), speed=0.5, depart=0.0, radius=0.72),
-    ]
+    route, vessels = np.array(OVERTAKEN_AT_THE_START[0]), list(OVERTAKEN_AT_THE_START[1])
 
     def planned():
         return plan_route(route, 0.449, 1.0, np.zeros((0, 3)), vessels, FOOTPRINT)
@@ -406,11 +413,7 @@ def test_the_transport_starts_as_the_scenario_heads_it_or_else_along_its_planned
     from cfot.campaign.feasibility import TransportNeeds, start_positions
     from cfot.world import initial_states, rest_offsets
 
-    route = ((-7.82, 46.76), (2.84, 44.05), (61.33, 98.3))
-    vessels = (
-        MovingObstacle(start=(2.29, 41.74), end=(-18.83, 63.01), speed=0.381, depart=0.0, radius=0.4),
-        MovingObstacle(start=(-18.75, 49.91), end=(15.79, 40.45), speed=0.5, depart=0.0, radius=0.72),
-    )
+    route, vessels = OVERTAKEN_AT_THE_START
     leg = np.arctan2(route[1][1] - route[0][1], route[1][0] - route[0][0])
     for heading in (None, 100.0):
         scenario = Scenario(name="start", dt=1.0, speed=0.449, waypoints=route, moving_obstacles=vessels, heading=heading)
