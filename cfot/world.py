@@ -9,8 +9,8 @@ cannot drift apart.
 
 from __future__ import annotations
 
-import math
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -596,7 +596,8 @@ def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, 
         if chosen is None and t >= escape_until and t >= next_search:
             next_search = t + dt  # (a way out looked for at most once a sample)
             run = traffic.escape(s, v, t, path, v_limit, a_up, a_down)
-            if run is None and not traffic.close().safe(s, v, t, a_down):
+            run_over = run is None and not traffic.close().safe(s, v, t, a_down)
+            if run_over:
                 # Braking here is run over on the clearances themselves, not only within the margins.
                 run = traffic.close().escape(s, v, t, path, v_limit, a_up, a_down)
                 if run is None and ps.escape_speed > speed:
@@ -605,7 +606,7 @@ def _time_law(path: Path, speed: float, dt: float, settings: ReferenceSettings, 
                         fast_until = t + run
             if run is not None:
                 escape_until = t + run
-            elif not traffic.close().safe(s, v, t, a_down) and traffic.worst_going(s, v, t, path, v_limit, a_up) > traffic.worst_waiting(s, v, t, a_down):
+            elif run_over and traffic.worst_going(s, v, t, path, v_limit, a_up) > traffic.worst_waiting(s, v, t, a_down):
                 # Trapped: every way is run over on the clearances. Go on if that comes less near
                 # than braking and waiting (a vessel from astern along the track the transport stands on).
                 least_until = t + dt
