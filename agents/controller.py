@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.optim.admm import AdmmSettings, Residuals, balanced_penalty, residuals
-from cfot.optim.avoidance import ObstacleForecast, carried, moving_halfplanes, separation_rows, tangent_halfplanes
+from cfot.optim.avoidance import Clearances, ObstacleForecast, carried, separation_rows
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.exchange import AsvReply, CoordinatorWord
 from cfot.optim.velocity_filter import FilteredInput, checked_easing, easing_rows, filter_velocity
@@ -91,6 +91,10 @@ class AsvSettings:
     def velocity_weights(self) -> np.ndarray:
         return 1.0 / np.asarray(self.velocity_scale, float) ** 2
 
+    def clearances(self) -> Clearances:
+        """How this ASV's plan keeps off the obstacles; the object's MPC keeps the ASV's formation point off them alike."""
+        return Clearances(self.clearance_margin, self.obstacle_reach, self.moving_reach, self.bow_time)
+
     def rate_weights(self, force_max) -> np.ndarray | None:
         """The weight [3] of the input's change per sample, or None where it has none."""
         return self.input_rate_scale / np.asarray(force_max, float) ** 2 if self.input_rate_scale > 0 else None
@@ -130,7 +134,8 @@ class AsvController(FaultCount):
         self._origin = np.zeros(3)
         self._prediction: Plan | None = None
         self._applied: Plan | None = None
-        self._structure: HorizonStructure | None = None  # built by prepare(), completed by open()
+        self._structure: HorizonStructure | None = None  # built by prepare() (by open() before any plan), completed by open()
+        self._pending: tuple | None = None  # prepare()'s linearisation, its seed's positions and the obstacles, for open()
         self.last_filter: FilteredInput | None = None  # what the velocity filter did to the last command
         # The separation rows of this step, whose other vessel each keeps off, the others' broadcast
         # positions and the object's planned poses they were placed about (_carry_others).
@@ -175,7 +180,7 @@ class AsvController(FaultCount):
         ``measured`` (the state is this ASV's own prediction): the disturbance estimate
         is not updated from it.
         """
-        s, lim = self.settings, self.limits
+        s = self.settings
         state = np.asarray(state, float)
         if measured:
             self.disturbance.update(state)
@@ -194,27 +199,7 @@ class AsvController(FaultCount):
             if not lin.usable():
                 self._inputs = np.zeros_like(self._inputs)
                 lin = self.model.linearise(state, self._inputs)
-        predicted_xy = lin.states[1:, :2]
-        if self._prediction is not None:
-            # The last plan, shifted, is a better guess of where the ASV will be.
-            predicted_xy = np.vstack([self._prediction.states[2:, :2], self._prediction.states[-1:, :2]])
-        halfplanes = [
-            tangent_halfplanes(predicted_xy, obstacles.encounters, lim.safety_distance + s.clearance_margin, s.obstacle_reach, penalty=s.slack),
-            moving_halfplanes(
-                predicted_xy,
-                obstacles.moving_centres,
-                obstacles.moving_velocities,
-                obstacles.moving_radii,
-                lim.safety_distance + s.clearance_margin,
-                s.moving_reach,
-                penalty=s.slack,
-                bow_time=s.bow_time,
-            ),
-        ]
-        self._separation, self._separation_whose = separation_rows(predicted_xy, others, s.separation_distance, penalty=s.slack)
-        self._others = [np.asarray(o, float) for o in others]
-        halfplanes.insert(SEPARATION, self._separation)
-        H = self.horizon
+        seed_xy = lin.states[1:, :2]
         self._drift_force = self._drift_now = None
         if self.disturbance.active:  # the seed moved by the estimate (the affine term of the prediction)
             self._drift_force = self.disturbance.force(lin.states[:-1])
@@ -222,8 +207,26 @@ class AsvController(FaultCount):
             gains = tracking_gains(lin, np.concatenate([self.Q, s.velocity_weights()]), self.R)
             lin = disturbed(lin, increments, gains)
             self._drift_now = increments[0]
+        self._others = [np.asarray(o, float) for o in others]
+        self._pending = (lin, seed_xy, obstacles)
+        self._structure = None
+        if self._prediction is not None:
+            # The last plan, shifted, is a better guess of where the ASV will be. Before any
+            # plan, the rows wait for the opening word (open).
+            self._structure = self._structure_about(np.vstack([self._prediction.states[2:, :2], self._prediction.states[-1:, :2]]))
+        self._origin = state[:3].copy()
+
+    def _structure_about(self, predicted_xy: np.ndarray) -> HorizonStructure:
+        """The step's QP structure (from :meth:`prepare`'s linearisation) with the obstacle and
+        separation rows made about the positions ``predicted_xy`` [H, 2]."""
+        s, lim = self.settings, self.limits
+        lin, _, obstacles = self._pending
+        H = self.horizon
+        halfplanes = list(s.clearances().rows(predicted_xy, obstacles, lim.safety_distance, s.slack))
+        self._separation, self._separation_whose = separation_rows(predicted_xy, self._others, s.separation_distance, penalty=s.slack)
+        halfplanes.insert(SEPARATION, self._separation)
         eye = np.broadcast_to(np.eye(3), (H, 3, 3))
-        self._structure = horizon_structure(
+        return horizon_structure(
             lin,
             tracking_weight=np.concatenate([np.zeros(3), s.velocity_weights()]),
             input_weight=self.R,
@@ -237,13 +240,21 @@ class AsvController(FaultCount):
             box_penalties=[s.slack],
             rate_weight=s.rate_weights(lim.force_max),
         )
-        self._origin = state[:3].copy()
 
     def open(self, word: CoordinatorWord) -> AsvReply:
         """Step 1 of iteration 1 against the coordinator's opening word (after :meth:`prepare`)."""
-        assert self._structure is not None, "prepare() first"
+        assert self._pending is not None, "prepare() first"
         s, lim = self.settings, self.limits
         structure, self._structure = self._structure, None
+        if structure is None:
+            # No plan yet (the first step): the rows about the poses the word expects, where
+            # the coordinator's MPC made this ASV's formation point's rows; they then agree
+            # (harbour 100122: made about the ASV's seed, at rest, its moving vessel's rows and
+            # the object's for its formation point differed by 1.3 m, and the first step ran
+            # to the iteration cap).
+            about = word.expected[:, :2]
+            structure = self._structure_about(about if _finite(about) else self._pending[1])
+        self._pending = None
         tau_ff, nu_ff = self._feed_forward(word)
         if self._drift_force is not None:  # the steady input with the disturbance (offset-free target)
             tau_ff = tau_ff - self._drift_force

@@ -192,6 +192,7 @@ def build_coordinator(w: World) -> Coordinator:
     controller = ObjectController(
         w.object_model, lo, hi, settings, config.admm, OBJECT_LIMITS,
         disturbance=disturbance_settings(config), stop_easing=config.run.stop_easing_on(config.plant),
+        asv_clearances=config.asv.clearances(),
     )  # fmt: skip
     return Coordinator(controller, allocation, w.reference, w.encounters, w.moving_obstacles, config.admm, w.geometry.n_asv)
 

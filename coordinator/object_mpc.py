@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.optim.admm import AdmmSettings
-from cfot.optim.avoidance import Encounter, moving_halfplanes, tangent_halfplanes
+from cfot.optim.avoidance import Clearances, Encounter, ObstacleForecast
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
 from cfot.optim.velocity_filter import FilteredInput, VelocityRows, checked_easing, easing_rows, filter_velocity
@@ -57,6 +57,10 @@ class ObjectSettings:
         check_plant_choice("object.turn_margin_plants", self.turn_margin_plants)
         if not self.bow_time > 0.0:
             raise ValueError(f"object.bow_time must be positive (s), got {self.bow_time!r}")
+
+    def clearances(self) -> Clearances:
+        """How the object's plan keeps the object itself off the obstacles."""
+        return Clearances(self.clearance_margin, self.obstacle_reach, self.moving_reach, self.bow_time)
 
     def weights(self) -> np.ndarray:
         """The tracking weight of the state [north, east, yaw, u, v, r]."""
@@ -157,8 +161,11 @@ class ObjectController:
         asv_limits: VesselLimits = ASV_LIMITS,
         disturbance: DisturbanceSettings = DisturbanceSettings(),
         stop_easing: float = 0.0,
+        asv_clearances: Clearances | None = None,
     ) -> None:
         self.asv_limits = asv_limits
+        # The ASVs' own rows (AsvSettings.clearances), for their formation points; by default the object's margin and reaches.
+        self.asv_clearances = asv_clearances or Clearances(settings.clearance_margin, settings.obstacle_reach, settings.moving_reach, settings.bow_time)
         self.stop_easing = checked_easing(stop_easing)  # the filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
         self.asv_safety = asv_limits.safety_distance
         self.model = model
@@ -277,20 +284,14 @@ class ObjectController:
         asv_safety = self.asv_safety
         xy = lin.states[1:, :2] if predicted_xy is None else predicted_xy
         yaw = lin.states[1:, 2]
-        margin = s.clearance_margin
-        halfplanes = [
-            tangent_halfplanes(xy, encounters, lim.safety_distance + margin, s.obstacle_reach, penalty=s.slack),
-            moving_halfplanes(xy, moving_centres, moving_velocities, moving_radii, lim.safety_distance + margin, s.moving_reach, penalty=s.slack, bow_time=s.bow_time),
-        ]
-        # The formation points too: rows on the pose through h_i(eta) ~ G eta + c.
+        obstacles = ObstacleForecast(encounters, moving_centres, moving_velocities, moving_radii)
+        halfplanes = list(s.clearances().rows(xy, obstacles, lim.safety_distance, s.slack))
+        # The formation points too, with the rows each ASV makes for itself: rows on the pose through h_i(eta) ~ G eta + c.
         formation_rows = []
         for i in range(offsets.shape[1]):
             G, c = formation_linearisation(yaw, offsets[:, i])
             point = formation_poses(np.column_stack([xy, yaw]), offsets[:, i : i + 1])[0, :, :2]
-            for hp in (
-                tangent_halfplanes(point, encounters, asv_safety + margin, s.obstacle_reach, penalty=s.slack),
-                moving_halfplanes(point, moving_centres, moving_velocities, moving_radii, asv_safety + margin, s.moving_reach, penalty=s.slack, bow_time=s.bow_time),
-            ):
+            for hp in self.asv_clearances.rows(point, obstacles, asv_safety, s.slack):
                 if hp.step.shape[0]:
                     Gs = G[hp.step, :2, :]  # [r, 2, 3]
                     normal = np.einsum("ri,rij->rj", hp.normal, Gs)

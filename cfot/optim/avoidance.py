@@ -50,6 +50,35 @@ def forecast(encounters: list["Encounter"], moving_obstacles, time: float, dt: f
 
 
 @dataclass(frozen=True)
+class Clearances:
+    """How a vessel's plan keeps off the obstacles: the margin on its safety distance, and how
+    near a disc (static, moving) its prediction must come for rows to be made; ahead of a
+    moving disc's bow, how many seconds of its sailing the across-track rule covers.
+
+    An ASV plans its own rows with these (``AsvSettings.clearances``), and the object's
+    MPC keeps each ASV's formation point off the obstacles with the same ones
+    (``ObjectController``'s ``asv_clearances``): a row the object planned and the ASV did not
+    have, or the other way, left them no pose to agree on.
+    """
+
+    margin: float  # m added to the safety distance
+    obstacle_reach: float  # m
+    moving_reach: float  # m
+    bow_time: float  # s
+
+    def rows(self, predicted: np.ndarray, obstacles: ObstacleForecast, safety: float, penalty: SlackPenalty) -> tuple[HalfPlanes, HalfPlanes]:
+        """The static and the moving discs' rows about ``predicted`` [H, 2] for a vessel of safety distance ``safety``."""
+        clearance = safety + self.margin
+        return (
+            tangent_halfplanes(predicted, obstacles.encounters, clearance, self.obstacle_reach, penalty=penalty),
+            moving_halfplanes(
+                predicted, obstacles.moving_centres, obstacles.moving_velocities, obstacles.moving_radii,
+                clearance, self.moving_reach, penalty=penalty, bow_time=self.bow_time,
+            ),
+        )  # fmt: skip
+
+
+@dataclass(frozen=True)
 class Encounter:
     """A static obstacle and the side the transport passes it on."""
 
