@@ -143,13 +143,23 @@ def initial_states(w: World, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def arrived(w: World, time: float, object_state: np.ndarray) -> bool:
     """The run's end: the reference is over and the object is at rest near its end (the
-    last waypoint, or where the passage holds)."""
+    last waypoint, or where the passage holds).
+
+    Where the passage holds, the object at rest anywhere its nearest point of the reference
+    is the hold has arrived too: carried past the hold while it kept off a vessel, it
+    cannot go back (it does not go astern, Table 2), and it is as far as it was to go.
+    Harbour 808000056 (a goal 2.1 m from a disc's edge) stopped so, 2.7 m past its hold,
+    and waited out the run's time there, judged as not arriving.
+    """
+    if time < w.reference.duration or np.hypot(object_state[3], object_state[4]) > w.run.goal_speed:
+        return False
     goal = w.reference.position[-1]
-    return (
-        time >= w.reference.duration
-        and np.hypot(*(object_state[:2] - goal)) <= w.run.goal_tolerance
-        and np.hypot(object_state[3], object_state[4]) <= w.run.goal_speed
-    )
+    if np.hypot(*(object_state[:2] - goal)) <= w.run.goal_tolerance:
+        return True
+    if not w.passage.held_reason:
+        return False
+    nearest = w.reference.position[w.reference.closest_index(object_state[:2])]
+    return bool(np.hypot(*(nearest - goal)) <= w.run.goal_tolerance)
 
 
 def step_limit(w: World) -> int:

@@ -18,7 +18,7 @@ from cfot.plant.reference import ReferenceSettings, make_reference, smoothed_pat
 from cfot.plant.scenario import MovingObstacle, Scenario, StaticObstacle, load_scenario
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
 from cfot.simulation import build, run
-from cfot.world import build_world, footprint
+from cfot.world import arrived, build_world, footprint
 
 FOOTPRINT = Footprint(OBJECT_LIMITS.safety_distance, ASV_LIMITS.safety_distance, TowGeometry().constant_offsets())
 SETTINGS = PassageSettings()
@@ -359,6 +359,29 @@ def test_a_start_with_no_clear_knot_ahead_is_held_where_it_starts_and_the_run_en
     results = run(build(config))
     verdict = judge(results, scenario.waypoints_array()[-1], Limits.of(config))
     assert verdict.outcome == "held" and verdict.violations == ("not_arrived",), verdict
+
+
+def test_a_held_transport_carried_past_its_hold_has_arrived_there():
+    """At rest, the reference over, nearest to the hold: arrived (it does not go astern to the hold);
+    nearer an earlier point of the reference, or where the passage does not hold, not."""
+    held = Scenario(name="by_the_goal", dt=1.0, speed=0.4, waypoints=((0.0, 0.0), (40.0, 0.0)),
+                    static_obstacles=(StaticObstacle(position=(40.0, 2.2), radius=0.5),))
+    w = build_world(config_from_scenario(held))
+    assert w.passage.held_reason.startswith("no passage near")
+    hold, end = w.reference.position[-1], w.reference.duration
+    assert hold[0] < 38.0  # held short of the goal
+    at_rest = lambda north, east: np.array([north, east, 0.0, 0.0, 0.0, 0.0])  # noqa: E731
+    assert arrived(w, end, at_rest(*hold))
+    assert arrived(w, end, at_rest(hold[0] + 1.5, hold[1] - 1.0))  # carried past it, and aside
+    assert not arrived(w, end - 1.0, at_rest(hold[0] + 1.5, hold[1] - 1.0))  # the reference not over
+    assert not arrived(w, end, at_rest(hold[0] - 3.0, hold[1]))  # short of it
+    moving = at_rest(hold[0] + 1.5, hold[1])
+    moving[3] = 0.1
+    assert not arrived(w, end, moving)
+    free = build_world(config_from_scenario(Scenario(name="free", dt=1.0, speed=0.4, waypoints=((0.0, 0.0), (40.0, 0.0)))))
+    assert free.passage.held_reason == ""
+    assert arrived(free, free.reference.duration, at_rest(40.2, 0.0))
+    assert not arrived(free, free.reference.duration, at_rest(41.5, 0.0))  # past the goal is not at it
 
 
 def test_a_wall_beyond_the_reroute_reach_still_holds():
