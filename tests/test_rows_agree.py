@@ -1,13 +1,13 @@
 """The object's MPC keeps each ASV's formation point off the obstacles with the rows the ASV makes for itself.
 
 Where the two differed, the negotiation had no pose to agree on: harbour 100122 (a vessel
-overtaking through the start area) ran 4 of its 275 steps to the iteration cap, each
-with the object's rows for an ASV's formation point 0.3 m (steps 1-7) or 1.3 m (step 0)
-away from the ASV's own. The object planned its ASVs with its own margin (0.15 m, the
-ASVs' is 0.1 m), and a moving vessel's across-track row, which starts where the
-prediction comes within the clearance plus ``moving_reach``, existed for one and not
-for the other; at the first step the ASV made its rows about its seed at rest, the
-object about its moving plan.
+overtaking through the start area) ran 4 of its 275 steps to the iteration cap (0, 2, 6,
+7). The object planned its ASVs with its own margin (0.15 m, the ASVs' is 0.1 m), and a
+moving vessel's across-track row, which starts where the prediction comes within the
+clearance plus ``moving_reach``, existed for one and not for the other (at step 7, 0.3 m
+inside what ASV 0 had); planned with the ASVs' margin, steps 2, 6 and 7 converge. At the
+first step the ASV made its rows about its seed at rest, the object about its moving
+plan (1.3 m apart).
 """
 
 from __future__ import annotations
