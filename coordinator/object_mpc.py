@@ -40,7 +40,7 @@ class ObjectSettings:
     obstacle_reach: float = 25.0  # m: static discs' half-planes only where the prediction comes this close
     moving_reach: float = 6.0  # m: a moving vessel's only this close (its rule "never ahead of its bow" holds across its whole track: from afar it herded the object off a planned passage)
     bow_time: float = 12.0  # s: the rule holds ahead of a vessel's bow only as far as it sails in this time (within moving_reach; PassageSettings.bow_time)
-    clearance_margin: float = 0.15  # m added to every safety distance in the plan, for the linearisation's error
+    clearance_margin: float = 0.15  # m added to the object's safety distance in the plan, for the linearisation's error (its ASVs' formation points get theirs: asv_clearances)
     velocity_margin: float = 0.01  # m/s kept inside the ASVs' sway limits at their formation points
     sideslip_limit: float = 0.05  # m/s of sway the object may plan (ObjectController._sideslip_rows)
     turn_margin: float = 1.0  # an inside ASV's surge u - r o_y kept >= turn_margin |r o_y| (ObjectController._formation_velocity_rows)
@@ -165,7 +165,7 @@ class ObjectController:
     ) -> None:
         self.asv_limits = asv_limits
         # The ASVs' own rows (AsvSettings.clearances), for their formation points; by default the object's margin and reaches.
-        self.asv_clearances = asv_clearances or Clearances(settings.clearance_margin, settings.obstacle_reach, settings.moving_reach, settings.bow_time)
+        self.asv_clearances = asv_clearances or settings.clearances()
         self.stop_easing = checked_easing(stop_easing)  # the filter's easing of a stop (cfot.optim.velocity_filter.easing_rows; 0: none)
         self.asv_safety = asv_limits.safety_distance
         self.model = model
