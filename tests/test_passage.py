@@ -248,6 +248,33 @@ def test_a_vessel_coming_down_the_route_through_the_start_is_waited_for_in_a_ref
     assert without.refuge == "" and np.min(_gaps(without, vessel)) < 0.0
 
 
+# Campaign harbour 808000067: a vessel crosses 0.4 m ahead of the forward ASV's place at the
+# start and is there in about 19 s; the object is at its clearance (2.89 of 2.91 m). Off
+# the track is astern of the start: a refuge ahead leaves the forward ASV on it.
+CROSSED_AHEAD_AT_THE_START = (
+    ((26.72, -11.25), (35.98, -16.65), (31.91, -47.54), (90.01, -29.85), (91.98, -76.03)),
+    ((87.18, -33.85, 0.35), (32.35, -18.43, 0.46)),
+    (
+        MovingObstacle(start=(25.97, -17.68), end=(41.0, 5.28), speed=0.314, depart=0.0, radius=0.4),
+        MovingObstacle(start=(95.81, -71.83), end=(81.41, -19.64), speed=0.32, depart=563.2, radius=0.69),
+    ),
+)
+
+
+def test_a_vessel_crossing_just_ahead_of_the_start_is_waited_for_in_a_refuge_astern():
+    route, statics, vessels = (np.array(x, float) if i < 2 else list(x) for i, x in enumerate(CROSSED_AHEAD_AT_THE_START))
+
+    def planned(settings):
+        return plan_route(route, 0.226, 1.0, statics, vessels, FOOTPRINT, ReferenceSettings(), settings)
+
+    passage = planned(SETTINGS)
+    assert "astern" in passage.refuge and passage.held_reason == "", passage.refuge
+    assert np.min(_gaps(passage, vessels[0])) > 0.4  # every point of the transport clear of the crossing vessel
+    np.testing.assert_allclose(passage.reference.position[-1], route[-1], atol=1e-6)
+    ahead_only = planned(PassageSettings(refuge_ahead=(4.0,)))
+    assert "astern" not in ahead_only.refuge and np.min(_gaps(ahead_only, vessels[0])) < 0.0
+
+
 def test_a_vessel_met_head_on_in_a_gate_too_narrow_to_pass_beside_it_is_waited_for_before_the_gate():
     # The gate has 6.8 m of water (the transport needs 5.4 m), the vessel is in it when the
     # transport would arrive: stepping aside of it there leaves no way (campaign harbours
@@ -275,6 +302,11 @@ def test_settings_refuse_what_cannot_plan():
         PassageSettings(margin=-0.1)
     with pytest.raises(ValueError, match="refuge_aside"):
         PassageSettings(refuge_aside=(4.0, -1.0))
+    with pytest.raises(ValueError, match="refuge_ahead"):
+        PassageSettings(refuge_ahead=(4.0, float("nan")))
+    with pytest.raises(ValueError, match="refuge_ahead"):
+        PassageSettings(refuge_ahead=[4.0])
+    assert PassageSettings(refuge_ahead=(4.0, -4.0, 0.0)).refuge_ahead == (4.0, -4.0, 0.0)  # astern and abeam refuges
     with pytest.raises(ValueError, match="escape_speed"):
         PassageSettings(escape_speed=-0.1)
     with pytest.raises(ValueError, match="narrows_speed"):

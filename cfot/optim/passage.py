@@ -60,9 +60,10 @@ route, cut to straight legs, smoothed and planned again.
 
 Traffic through the start area (a vessel whose track runs through where the transport
 starts, met before it can have gone ``refuge_reach``): ``plan_route`` tries a refuge, a
-waypoint a few metres on and to one side of the first leg, so that the vessel crosses the
-route ahead (the time law gives way to it there) instead of running down its start; the
-refuge with the fewest meetings left is kept.
+waypoint a few metres on (or astern) and to one side of the first leg, so that the vessel
+crosses the route ahead (the time law gives way to it there) instead of running down its
+start; the refuge with the fewest meetings left is kept. An astern refuge has the
+transport start facing it, off its first leg (the start heading is along the planned path).
 
 What the passage cannot resolve is reported (``Passage.unresolved``) and left to the
 MPCs' half-planes. The margins are the planner's, on top of the safety distances the
@@ -130,7 +131,7 @@ class PassageSettings:
     reroute_spare: float = 1.0  # m of water beyond the clearance that a re-routed leg keeps, for its corners
     reroute_reach: float = 25.0  # m off the route that a re-routed leg may go (the scenario knows no land: the route's water is the harbour's)
     refuge_reach: float = 10.0  # m: a meeting left while the transport is within this of its start is traffic through the start area (``plan_route``'s refuge)
-    refuge_ahead: tuple[float, ...] = (4.0,)  # m along the first leg at which a refuge is tried
+    refuge_ahead: tuple[float, ...] = (4.0, -4.0)  # m along the first leg at which a refuge is tried (negative: astern of the start)
     refuge_aside: tuple[float, ...] = (4.0, 6.0)  # m either side of the first leg
     iterations: int = 4  # of path and time law, for meetings resolved in space
     escape_speed: float = 0.4  # m/s the time law may run at, above the route's speed, to get out of a vessel's way
@@ -144,10 +145,12 @@ class PassageSettings:
         for name in ("margin", "moving_margin", "time_margin", "give_way_lead", "reroute_spare", "bow_reach", "refuge_reach", "escape_speed", "narrows_spare"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PassageSettings.{name} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("refuge_ahead", "refuge_aside"):
-            values = getattr(self, name)
-            if not (isinstance(values, tuple) and all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in values)):
-                raise ValueError(f"PassageSettings.{name} must be a tuple of positive numbers (m), got {values!r}")
+        ahead = self.refuge_ahead
+        if not (isinstance(ahead, tuple) and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in ahead)):
+            raise ValueError(f"PassageSettings.refuge_ahead must be a tuple of numbers (m; negative: astern of the start), got {ahead!r}")
+        aside = self.refuge_aside
+        if not (isinstance(aside, tuple) and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0 for x in aside)):
+            raise ValueError(f"PassageSettings.refuge_aside must be a tuple of positive numbers (m), got {aside!r}")
 
 
 @dataclass(frozen=True)
@@ -1180,7 +1183,11 @@ def plan_route(
     Where a vessel is still met within ``refuge_reach`` of the start, the route is planned
     again through each refuge (``refuge_ahead`` m along the first leg, ``refuge_aside`` m to
     either side) and the passage with the fewest meetings (then not held, then the
-    shortest) is kept, naming its refuge in ``Passage.refuge``.
+    shortest) is kept, naming its refuge in ``Passage.refuge``. The refuges astern of the
+    start (negative ``refuge_ahead``) are tried only where the passage kept so far still
+    brings the transport within a vessel's safety distance (judged without margins):
+    campaign harbour 808000067, a vessel crossing 0.4 m ahead of the forward ASV's place
+    at the start, is clear of it only astern.
     """
     movings = list(movings)
     waypoints = np.asarray(waypoints, float)
@@ -1197,18 +1204,36 @@ def plan_route(
     tangent = first / leg
     normal = np.array([-tangent[1], tangent[0]])  # to starboard
     best = (passage.meetings, bool(passage.held_reason), passage.reference.duration)
-    for side in (1.0, -1.0):
-        for ahead in settings.refuge_ahead:
-            for aside in settings.refuge_aside:
-                if ahead > leg - 1.0:
-                    continue
-                refuge = waypoints[0] + ahead * tangent + side * aside * normal
-                trial = _plan_route(np.vstack([waypoints[:1], refuge, waypoints[1:]]), speed, dt, statics, movings, footprint, reference_settings, settings)
-                score = (trial.meetings, bool(trial.held_reason), trial.reference.duration)
-                if score < best:
-                    trial.refuge = f"({refuge[0]:.1f}, {refuge[1]:.1f}), {ahead:g} m on and {aside:g} m to {'starboard' if side > 0 else 'port'} of the first leg"
-                    passage, best = trial, score
+    # Astern of the start only where none ahead keeps the transport out of every vessel's
+    # safety distance: the transport then starts facing away from its first leg.
+    for aheads in ([a for a in settings.refuge_ahead if a >= 0], [a for a in settings.refuge_ahead if a < 0]):
+        if not aheads or (aheads[0] < 0 and _least_moving_clearance(passage, movings, footprint) >= 0.0):
+            continue
+        for side in (1.0, -1.0):
+            for ahead in aheads:
+                for aside in settings.refuge_aside:
+                    if ahead > leg - 1.0:
+                        continue
+                    refuge = waypoints[0] + ahead * tangent + side * aside * normal
+                    trial = _plan_route(np.vstack([waypoints[:1], refuge, waypoints[1:]]), speed, dt, statics, movings, footprint, reference_settings, settings)
+                    score = (trial.meetings, bool(trial.held_reason), trial.reference.duration)
+                    if score < best:
+                        along = f"{ahead:g} m on" if ahead >= 0 else f"{-ahead:g} m astern"
+                        trial.refuge = f"({refuge[0]:.1f}, {refuge[1]:.1f}), {along} and {aside:g} m to {'starboard' if side > 0 else 'port'} of the first leg"
+                        passage, best = trial, score
     return passage
+
+
+def _least_moving_clearance(passage: Passage, movings: list, footprint: Footprint) -> float:
+    """The least distance, less the safety distances and no margin, between any point of the
+    planned transport and any vessel over the passage's reference (inf without vessels)."""
+    ref = passage.reference
+    points = footprint.points(ref.position, ref.yaw)  # [K, 1 + N, 2]
+    least = np.inf
+    for vessel in movings:
+        gap = np.hypot(*(points - vessel.position(ref.t)[:, None, :]).transpose(2, 0, 1)) - vessel.radius - footprint.safeties[None, :]
+        least = min(least, float(gap.min()))
+    return least
 
 
 def _plan_route(waypoints: np.ndarray, speed: float, dt: float, statics: np.ndarray, movings: list, footprint: Footprint, reference_settings: ReferenceSettings, settings: PassageSettings) -> Passage:
