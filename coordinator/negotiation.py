@@ -186,10 +186,7 @@ class Coordinator(FaultCount):
             reference_state,
             tau_ff,
             offsets,
-            obstacles.encounters,
-            obstacles.moving_centres,
-            obstacles.moving_velocities,
-            obstacles.moving_radii,
+            obstacles,
             predicted_xy,
         )
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfot.optim.admm import AdmmSettings
-from cfot.optim.avoidance import Clearances, Encounter, ObstacleForecast
+from cfot.optim.avoidance import Clearances, ObstacleForecast
 from cfot.optim.disturbance import DisturbanceEstimate, DisturbanceSettings, disturbed
 from cfot.optim.mpc import ConsensusTerm, HalfPlanes, HorizonQP, Plan, SlackPenalty, build_horizon_qp
 from cfot.optim.velocity_filter import FilteredInput, VelocityRows, checked_easing, easing_rows, filter_velocity
@@ -270,10 +270,7 @@ class ObjectController:
         reference_state: np.ndarray,
         input_reference: np.ndarray,
         offsets: np.ndarray,
-        encounters: list[Encounter],
-        moving_centres: np.ndarray,
-        moving_velocities: np.ndarray,
-        moving_radii: np.ndarray,
+        obstacles: ObstacleForecast,
         predicted_xy: np.ndarray | None = None,
     ) -> None:
         """Build this step's QP about ``lin`` (from :meth:`linearise`). ``offsets`` [H, N, 2] place the ASVs for h_i."""
@@ -284,7 +281,6 @@ class ObjectController:
         asv_safety = self.asv_safety
         xy = lin.states[1:, :2] if predicted_xy is None else predicted_xy
         yaw = lin.states[1:, 2]
-        obstacles = ObstacleForecast(encounters, moving_centres, moving_velocities, moving_radii)
         halfplanes = list(s.clearances().rows(xy, obstacles, lim.safety_distance, s.slack))
         # The formation points too, with the rows each ASV makes for itself: rows on the pose through h_i(eta) ~ G eta + c.
         formation_rows = []

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cfot.config import load_config
-from cfot.optim.avoidance import Encounter
+from cfot.optim.avoidance import Encounter, ObstacleForecast
 from cfot.plant.vessel import ASV_LIMITS, OBJECT_LIMITS
 from cfot.coordinator.object_mpc import ObjectController, ObjectSettings, formation_poses
 from cfot.world import build_coordinator, build_world, rest_offsets
@@ -70,7 +70,7 @@ def test_a_disc_the_object_could_clear_only_by_going_astern_is_entered_rather_th
     disc = Encounter(centre=np.array([OBJECT_LIMITS.safety_distance + radius - 1.0, 0.0]), radius=radius, tangent=np.array([1.0, 0.0]), side=1.0)
     offsets = np.broadcast_to(rest_offsets(world), (H, world.geometry.n_asv, 2))
     none = np.zeros((0, H, 2))
-    ctrl.prepare(lin, reference, seed, offsets, [disc], none, none, np.zeros(0))
+    ctrl.prepare(lin, reference, seed, offsets, ObstacleForecast([disc], none, none, np.zeros(0)))
     targets = formation_poses(lin.states[1:, :3], offsets)  # the ASVs where the seed puts them
     plan = ctrl.solve(targets)
     velocity, discs, formation_velocity, sideslip = plan.slack[0], plan.slack[1], plan.slack[4], plan.slack[5]
@@ -95,7 +95,7 @@ def test_the_plan_keeps_every_asv_within_its_speed_on_the_outside_of_a_turn(worl
     reference[:, 3], reference[:, 5] = u_max, -0.03
     offsets = np.broadcast_to(rest_offsets(world), (H, world.geometry.n_asv, 2))
     none = np.zeros((0, H, 2))
-    ctrl.prepare(lin, reference, np.zeros((H, 3)), offsets, [], none, none, np.zeros(0))
+    ctrl.prepare(lin, reference, np.zeros((H, 3)), offsets, ObstacleForecast([], none, none, np.zeros(0)))
     plan = ctrl.solve(formation_poses(reference[:, :3], offsets))
     u, r = plan.states[1:, 3], plan.states[1:, 5]
     fastest = max(float(np.max(u - r * offsets[0, i, 1])) for i in range(offsets.shape[1]))
@@ -115,7 +115,7 @@ def _coming_to_rest_while_turning(world, ctrl, speed: float = 0.02):
     reference[:, 2] = -0.05
     offsets = np.broadcast_to(rest_offsets(world), (H, world.geometry.n_asv, 2))
     none = np.zeros((0, H, 2))
-    ctrl.prepare(lin, reference, np.zeros((H, 3)), offsets, [], none, none, np.zeros(0))
+    ctrl.prepare(lin, reference, np.zeros((H, 3)), offsets, ObstacleForecast([], none, none, np.zeros(0)))
     return state, offsets, formation_poses(reference[:, :3], offsets)
 
 

@@ -732,13 +732,8 @@ class _Grid:
     def _worst(self, s: np.ndarray, t: np.ndarray) -> float:
         """The least clearance (m, beyond each point's safety distance, no margins; negative inside)
         of the transport at arc lengths ``s`` [K] at times ``t`` [K] from the grid's vessels."""
-        pts = self.traffic.points(s)  # [K, 1 + N, 2]
-        worst = math.inf
-        for i in self.vessels:
-            o = self.traffic.movings[i]
-            d = np.hypot(*(pts - o.position(t)[:, None, :]).transpose(2, 0, 1)) - o.radius - self.traffic.footprint.safeties[None, :]
-            worst = min(worst, float(d.min()))
-        return worst
+        vessels = [self.traffic.movings[i] for i in self.vessels]
+        return _least_clearance(self.traffic.points(s), t, vessels, self.traffic.footprint)
 
     def worst_going(self, s: float, v: float, t: float, path: Path, v_limit: np.ndarray, a_up: float) -> float:
         """``_worst`` of running on from (s, v) at t as ``clear_going`` does."""
@@ -1225,14 +1220,18 @@ def plan_route(
 
 
 def _least_moving_clearance(passage: Passage, movings: list, footprint: Footprint) -> float:
-    """The least distance, less the safety distances and no margin, between any point of the
-    planned transport and any vessel over the passage's reference (inf without vessels)."""
+    """``_least_clearance`` of the planned transport over the passage's reference."""
     ref = passage.reference
-    points = footprint.points(ref.position, ref.yaw)  # [K, 1 + N, 2]
-    least = np.inf
-    for vessel in movings:
-        gap = np.hypot(*(points - vessel.position(ref.t)[:, None, :]).transpose(2, 0, 1)) - vessel.radius - footprint.safeties[None, :]
-        least = min(least, float(gap.min()))
+    return _least_clearance(footprint.points(ref.position, ref.yaw), ref.t, movings, footprint)
+
+
+def _least_clearance(points: np.ndarray, t: np.ndarray, vessels: list, footprint: Footprint) -> float:
+    """The least distance, less each point's safety distance and no margin (negative inside),
+    between the transport's points [K, 1 + N, 2] at times ``t`` [K] and ``vessels`` (inf without)."""
+    least = math.inf
+    for o in vessels:
+        d = np.hypot(*(points - o.position(t)[:, None, :]).transpose(2, 0, 1)) - o.radius - footprint.safeties[None, :]
+        least = min(least, float(d.min()))
     return least
 
 
